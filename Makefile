@@ -1,0 +1,27 @@
+# The two commands of the README: `make run` (main job) and `make test` (CI set).
+# Both create .venv when missing; the install step re-runs only when pyproject.toml changes.
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: run test test-slow lint bench
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --disable-pip-version-check torch==2.13.0
+	$(PY) -m pip install -q --disable-pip-version-check -e '.[dev]' --config-settings editable_mode=compat
+	@touch $(STAMP)
+
+run: $(STAMP)
+	$(PY) -m pipeline stage=all
+
+test: $(STAMP)
+	$(PY) -m ruff check pipeline tests hydra_plugins
+	$(PY) -m pytest -m "not slow" -q
+
+test-slow: $(STAMP)
+	$(PY) -m pytest -m slow -q
+
+bench: $(STAMP)
+	$(PY) -m pipeline stage=bench bench=startup

@@ -1,0 +1,33 @@
+# Primary config. Groups mirror pipeline/ modules; paper presets are `+experiment=<name>`
+# (experiments/experiment/, on Hydra's search path through hydra_plugins/pipeline_searchpath).
+defaults:
+  - stage: all
+  - robot: nubot
+  - terrain: flat
+  - model: residual_mlp
+  - controller: nmpc_fixed
+  - llm: rules
+  - tracking: local
+  - bench: startup
+  - _self_
+
+# The one seed: every RNG of a job is seeded from it (pipeline.seeding).
+seed: 0
+
+paths:
+  root: ${repo_root:}
+  # Read-only material laid beside the checkout (paper, notes, real IMU logs).
+  shared: ${oc.env:PIPELINE_SHARED,${paths.root}/../shared}
+
+hydra:
+  job:
+    name: ${stage.name}
+    chdir: false
+  run:
+    dir: ${paths.root}/outputs/${stage.name}/${now:%Y-%m-%d_%H-%M-%S_%f}
+  sweep:
+    dir: ${paths.root}/multirun/${stage.name}/${now:%Y-%m-%d_%H-%M-%S_%f}
+    subdir: ${hydra.job.num}
+  callbacks:
+    mlflow_parent_run:
+      _target_: pipeline.tracking.callbacks.MlflowMultirunCallback

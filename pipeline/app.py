@@ -1,0 +1,60 @@
+"""The job runner: one Hydra job = one stage (or ``stage=all``: every stage, in order).
+
+For each stage: seed every RNG from ``cfg.seed``, open its MLflow run, call the stage, write
+``metrics.json`` and log the same numbers to MLflow.
+"""
+
+import logging
+from pathlib import Path
+
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig
+
+from pipeline import stages
+from pipeline.results import Scalar, validate_metrics, write_metrics
+from pipeline.seeding import seed_everything
+from pipeline.tracking.callbacks import sweep_dir_if_multirun
+from pipeline.tracking.mlflow import MlflowRun, job_run
+
+log = logging.getLogger(__name__)
+
+
+def run_stage(name: str, cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
+    module = stages.load(name)
+    seed_everything(int(cfg.seed))
+    log.info("stage %s → %s", name, out_dir)
+    metrics = validate_metrics(module.run(cfg, out_dir, run))
+    path = write_metrics(out_dir, metrics)
+    run.log_metrics(metrics)
+    run.log_artifact(path)
+    return metrics
+
+
+def run_all(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
+    """Every listed stage in dependency order, each in ``out_dir/<stage>`` under a child run."""
+    merged: dict[str, Scalar] = {}
+    for name in cfg.stage.stages:
+        sub = out_dir / name
+        sub.mkdir(parents=True, exist_ok=True)
+        with run.child(name) as child:
+            child.set_tags({"hydra.output_dir": str(sub), "stage": name})
+            merged.update({f"{name}.{k}": v for k, v in run_stage(name, cfg, sub, child).items()})
+    return merged
+
+
+def run_job(cfg: DictConfig) -> dict[str, Scalar]:
+    out_dir = Path(HydraConfig.get().runtime.output_dir)
+    name = cfg.stage.name
+    with job_run(cfg, out_dir, name, sweep_dir_if_multirun()) as run:
+        try:
+            if name == "all":
+                metrics = run_all(cfg, out_dir, run)
+                path = write_metrics(out_dir, metrics)
+                run.log_metrics(metrics)
+                run.log_artifact(path)
+            else:
+                metrics = run_stage(name, cfg, out_dir, run)
+        except Exception:
+            log.exception("stage %s failed", name)  # full traceback into the job's log file
+            raise
+    return metrics

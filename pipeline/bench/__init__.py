@@ -1,0 +1,1 @@
+"""Benchmarks behind ``stage=bench bench=<name>`` (see ``pipeline.stages.bench``)."""

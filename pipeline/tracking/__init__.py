@@ -1,0 +1,1 @@
+"""Experiment tracking: MLflow runs (metrics, params, artifacts) and Rerun recordings (traces)."""

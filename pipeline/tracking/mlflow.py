@@ -1,0 +1,196 @@
+"""MLflow runs for Hydra jobs.
+
+The embedded default is a SQLite database at ``.mlflow/mlflow.db`` in the repository with artifacts
+under ``.mlflow/artifacts`` (MLflow 3.18 refuses plain file stores). ``tracking.mlflow.uri`` points
+at a team's server instead. Everything goes through ``MlflowClient`` with explicit run ids, so
+several runs (a stage=all parent and its stage children) can be open in one process.
+"""
+
+import hashlib
+import logging
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from omegaconf import DictConfig, OmegaConf
+
+from pipeline.results import Scalar
+
+log = logging.getLogger(__name__)
+
+PARENT_RUN_FILE = "mlflow_parent_run_id"
+_BATCH = 100  # MLflow caps params per log_batch call at 100; metrics at 1000
+
+
+def _sqlite_path(uri: str) -> Path | None:
+    return Path(uri.removeprefix("sqlite:///")).resolve() if uri.startswith("sqlite:///") else None
+
+
+def tracking_uri(cfg: DictConfig) -> str:
+    m = cfg.tracking.mlflow
+    uri = str(m.uri) if m.uri else f"sqlite:///{Path(m.local_dir) / 'mlflow.db'}"
+    db = _sqlite_path(uri)
+    if db is not None:
+        db.parent.mkdir(parents=True, exist_ok=True)
+        uri = f"sqlite:///{db}"
+    return uri
+
+
+def _client(cfg: DictConfig):
+    # Imported here: `import mlflow` costs seconds and only jobs that log need it.
+    from mlflow.tracking import MlflowClient
+
+    return MlflowClient(tracking_uri=tracking_uri(cfg))
+
+
+def ensure_experiment(cfg: DictConfig) -> tuple[Any, str]:
+    """Create the database (schema) and the experiment once; return (client, experiment id)."""
+    client = _client(cfg)
+    name = cfg.tracking.mlflow.experiment
+    exp = client.get_experiment_by_name(name)
+    if exp is not None:
+        return client, exp.experiment_id
+    uri = tracking_uri(cfg)
+    # A SQLite store keeps artifacts beside the database; a server decides for itself.
+    db = _sqlite_path(uri)
+    artifact_location = (db.parent / "artifacts").as_uri() if db is not None else None
+    try:
+        return client, client.create_experiment(name, artifact_location=artifact_location)
+    except Exception:  # another process created it between our lookup and create
+        exp = client.get_experiment_by_name(name)
+        if exp is None:
+            raise
+        return client, exp.experiment_id
+
+
+def config_hash(cfg: DictConfig) -> str:
+    """SHA-256 (first 12 hex) of the resolved config without the hydra node: what produced a number."""
+    text = OmegaConf.to_yaml(OmegaConf.create(resolved_without_hydra(cfg)), sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+def resolved_without_hydra(cfg: DictConfig) -> dict[str, Any]:
+    """The resolved config as plain containers, minus the ``hydra`` node (present in callbacks)."""
+    return {k: OmegaConf.to_container(cfg[k], resolve=True) if OmegaConf.is_config(cfg[k]) else cfg[k]
+            for k in cfg if k != "hydra"}
+
+
+def _flatten(node: Any, prefix: str = "") -> dict[str, str]:
+    out: dict[str, str] = {}
+    if isinstance(node, Mapping):
+        for k, v in node.items():
+            out.update(_flatten(v, f"{prefix}{k}."))
+    else:
+        out[prefix[:-1]] = str(node)[:6000]
+    return out
+
+
+class MlflowRun:
+    """One MLflow run, addressed by id. Stages log through this object, never through globals."""
+
+    def __init__(self, client: Any, experiment_id: str, run_id: str):
+        self.client, self.experiment_id, self.run_id = client, experiment_id, run_id
+
+    def log_params(self, params: Mapping[str, Any]) -> None:
+        from mlflow.entities import Param
+
+        items = [Param(k, str(v)) for k, v in params.items()]
+        for i in range(0, len(items), _BATCH):
+            self.client.log_batch(self.run_id, params=items[i : i + _BATCH])
+
+    def log_metrics(self, metrics: Mapping[str, Scalar], step: int = 0) -> None:
+        """Numbers and booleans become metrics (one batched call); strings become tags."""
+        import time
+
+        from mlflow.entities import Metric, RunTag
+
+        ts = int(time.time() * 1000)
+        nums = [Metric(k, float(v), ts, step) for k, v in metrics.items() if not isinstance(v, str)]
+        tags = [RunTag(f"metric.{k}", v) for k, v in metrics.items() if isinstance(v, str)]
+        for i in range(0, len(nums), 1000):
+            self.client.log_batch(self.run_id, metrics=nums[i : i + 1000])
+        if tags:
+            self.client.log_batch(self.run_id, tags=tags)
+
+    def set_tags(self, tags: Mapping[str, Any]) -> None:
+        from mlflow.entities import RunTag
+
+        self.client.log_batch(self.run_id, tags=[RunTag(k, str(v)) for k, v in tags.items()])
+
+    def log_artifact(self, path: Path, artifact_path: str | None = None) -> None:
+        self.client.log_artifact(self.run_id, str(path), artifact_path)
+
+    @contextmanager
+    def child(self, name: str) -> Iterator["MlflowRun"]:
+        with open_run(self.client, self.experiment_id, name, parent_run_id=self.run_id) as run:
+            yield run
+
+
+@contextmanager
+def open_run(client: Any, experiment_id: str, name: str, parent_run_id: str | None = None,
+             tags: Mapping[str, str] | None = None) -> Iterator[MlflowRun]:
+    """A run that always ends: FINISHED on success, KILLED on Ctrl-C/SIGTERM, FAILED otherwise."""
+    all_tags = {"mlflow.runName": name, **(tags or {})}
+    if parent_run_id:
+        all_tags["mlflow.parentRunId"] = parent_run_id
+    run = client.create_run(experiment_id, tags=all_tags, run_name=name)
+    handle = MlflowRun(client, experiment_id, run.info.run_id)
+    try:
+        yield handle
+    except KeyboardInterrupt:
+        client.set_terminated(handle.run_id, status="KILLED")
+        raise
+    except BaseException as exc:
+        client.set_tag(handle.run_id, "error", f"{type(exc).__name__}: {exc}"[:5000])
+        client.set_terminated(handle.run_id, status="FAILED")
+        raise
+    client.set_terminated(handle.run_id, status="FINISHED")
+
+
+def parent_run_id_for(sweep_dir: Path) -> str | None:
+    f = Path(sweep_dir) / PARENT_RUN_FILE
+    return f.read_text().strip() if f.exists() else None
+
+
+@contextmanager
+def job_run(cfg: DictConfig, out_dir: Path, name: str, sweep_dir: Path | None) -> Iterator[MlflowRun]:
+    """The run of one Hydra job: a child of the multirun's parent when there is one.
+
+    Logs the flattened config as params, the composed config and overrides as artifacts, and tags
+    the output dir and config hash.
+    """
+    client, exp_id = ensure_experiment(cfg)
+    parent = parent_run_id_for(sweep_dir) if sweep_dir is not None else None
+    tags = {"hydra.output_dir": str(out_dir), "config_hash": config_hash(cfg), "stage": name,
+            "seed": str(cfg.seed)}
+    with open_run(client, exp_id, name, parent_run_id=parent, tags=tags) as run:
+        run.log_params(_flatten(resolved_without_hydra(cfg)))
+        for f in ("config.yaml", "overrides.yaml", "hydra.yaml"):
+            p = out_dir / ".hydra" / f
+            if p.exists():
+                run.log_artifact(p, "hydra")
+        yield run
+
+
+def start_parent_run(cfg: DictConfig, sweep_dir: Path, name: str) -> str:
+    """Create the DB, experiment and the multirun's parent run before any worker starts."""
+    client, exp_id = ensure_experiment(cfg)
+    run = client.create_run(exp_id, tags={"mlflow.runName": name, "hydra.sweep_dir": str(sweep_dir),
+                                          "config_hash": config_hash(cfg)}, run_name=name)
+    sweep_dir.mkdir(parents=True, exist_ok=True)
+    (sweep_dir / PARENT_RUN_FILE).write_text(run.info.run_id)
+    log.info("MLflow parent run %s (%s)", run.info.run_id, tracking_uri(cfg))
+    return run.info.run_id
+
+
+def end_parent_run(cfg: DictConfig, run_id: str) -> None:
+    """FINISHED when every child finished, FAILED otherwise; a no-op for a parent already ended."""
+    client = _client(cfg)
+    if client.get_run(run_id).info.status != "RUNNING":
+        return
+    children = client.search_runs([client.get_run(run_id).info.experiment_id],
+                                  filter_string=f"tags.mlflow.parentRunId = '{run_id}'")
+    ok = children and all(c.info.status == "FINISHED" for c in children)
+    client.set_terminated(run_id, status="FINISHED" if ok else "FAILED")
+

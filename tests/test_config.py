@@ -1,0 +1,54 @@
+"""Every option of every config group composes with Hydra's compose API."""
+
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+import pipeline  # noqa: F401  (registers the repo_root resolver)
+from pipeline import REPO_ROOT
+
+CONF = REPO_ROOT / "conf"
+GROUPS = ["stage", "terrain", "robot", "model", "controller", "llm", "tracking", "bench"]
+
+
+def _options(folder: Path) -> list[str]:
+    return sorted(p.stem for p in folder.glob("*.yaml"))
+
+
+CASES = [(g, o) for g in GROUPS for o in _options(CONF / g)]
+
+
+@pytest.mark.parametrize(("group", "option"), CASES)
+def test_group_option_composes(group: str, option: str) -> None:
+    with initialize_config_dir(version_base="1.3", config_dir=str(CONF)):
+        cfg = compose("config", overrides=[f"{group}={option}"])
+    OmegaConf.resolve(cfg)
+    assert cfg[group] is not None
+
+
+def test_every_group_has_options() -> None:
+    for g in [*GROUPS, "hydra/launcher"]:
+        assert _options(CONF / g), f"conf/{g} is empty"
+
+
+@pytest.mark.parametrize("option", [*_options(CONF / "hydra" / "launcher"), "basic", "joblib"])
+def test_launcher_composes(option: str) -> None:
+    with initialize_config_dir(version_base="1.3", config_dir=str(CONF)):
+        cfg = compose("config", overrides=[f"hydra/launcher={option}"], return_hydra_config=True)
+    assert cfg.hydra.launcher._target_.startswith(("hydra", "hydra_plugins"))
+
+
+@pytest.mark.parametrize("preset", _options(REPO_ROOT / "experiments" / "experiment"))
+def test_experiment_preset_composes(preset: str) -> None:
+    with initialize_config_dir(version_base="1.3", config_dir=str(CONF)):
+        cfg = compose("config", overrides=[f"+experiment={preset}"])
+    OmegaConf.resolve(cfg)
+
+
+def test_paths_are_absolute() -> None:
+    with initialize_config_dir(version_base="1.3", config_dir=str(CONF)):
+        cfg = compose("config")
+    assert Path(cfg.paths.root) == REPO_ROOT
+    assert Path(cfg.tracking.mlflow.local_dir).is_absolute()
