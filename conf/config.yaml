@@ -9,6 +9,7 @@ defaults:
   - llm: rules
   - tracking: local
   - bench: startup
+  - imu: default
   - _self_
 
 # The one seed: every RNG of a job is seeded from it (pipeline.seeding).

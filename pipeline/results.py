@@ -53,3 +53,36 @@ def read_metrics(out_dir: Path) -> dict[str, Scalar]:
 
 def deterministic_part(metrics: Mapping[str, Scalar]) -> dict[str, Scalar]:
     return {k: v for k, v in metrics.items() if not is_wall_clock(k)}
+
+
+def sweep_rows(sweep_dir: Path) -> list[dict[str, Scalar]]:
+    """One row per finished job of a multirun: job number, its overrides, its metrics."""
+    import yaml
+
+    rows = []
+    jobs = [p for p in Path(sweep_dir).iterdir() if (p / METRICS_FILE).exists()]
+    for job in sorted(jobs, key=lambda p: (not p.name.isdigit(), int(p.name) if p.name.isdigit() else 0, p.name)):
+        overrides_file = job / ".hydra" / "overrides.yaml"
+        overrides = yaml.safe_load(overrides_file.read_text()) if overrides_file.exists() else []
+        rows.append({"job": job.name, "overrides": " ".join(overrides), **read_metrics(job)})
+    return rows
+
+
+def write_table(rows: list[dict[str, Scalar]], stem: Path) -> list[Path]:
+    """``stem.csv`` and ``stem.md`` with the union of the rows' keys as columns."""
+    import csv
+
+    columns = list(dict.fromkeys(k for row in rows for k in row))
+    csv_path, md_path = stem.with_suffix(".csv"), stem.with_suffix(".md")
+    with csv_path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=columns)
+        writer.writeheader()
+        writer.writerows(rows)
+
+    def cell(v: object) -> str:
+        return f"{v:.4g}" if isinstance(v, float) else ("" if v is None else str(v))
+
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(cell(row.get(c)) for c in columns) + " |" for row in rows]
+    md_path.write_text("\n".join(lines) + "\n")
+    return [csv_path, md_path]

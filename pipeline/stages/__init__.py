@@ -11,6 +11,7 @@ from pipeline.errors import ConfigError
 
 STAGES: dict[str, str] = {
     "bench": "pipeline.stages.bench",
+    "imu": "pipeline.stages.imu",
 }
 
 

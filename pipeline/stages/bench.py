@@ -17,6 +17,7 @@ from pipeline.tracking.mlflow import MlflowRun
 
 BENCHMARKS: dict[str, str] = {
     "startup": "pipeline.bench.startup",
+    "imu": "pipeline.bench.imu",
 }
 
 

@@ -14,6 +14,7 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig
 
+from pipeline.results import sweep_rows, write_table
 from pipeline.tracking import mlflow as tracking
 
 log = logging.getLogger(__name__)
@@ -31,6 +32,15 @@ class MlflowMultirunCallback(Callback):
         atexit.register(tracking.end_parent_run, config, self._parent)
 
     def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
+        """Write one comparison table of every job's metrics (summary.csv/.md), then end the parent."""
+        sweep_dir = Path(config.hydra.sweep.dir)
+        rows = sweep_rows(sweep_dir)
+        if rows and self._parent is not None:
+            paths = write_table(rows, sweep_dir / "summary")
+            client = tracking.MlflowRun(tracking.ensure_experiment(config)[0], "", self._parent)
+            for p in paths:
+                client.log_artifact(p)
+            log.info("multirun summary: %s", paths[1])
         if self._parent is not None:
             tracking.end_parent_run(config, self._parent)
 

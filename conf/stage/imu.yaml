@@ -1,0 +1,2 @@
+# Real-log IMU residual analysis; parameters in the `imu` group.
+name: imu
