@@ -2,10 +2,11 @@
 # (experiments/experiment/, on Hydra's search path through hydra_plugins/pipeline_searchpath).
 defaults:
   - stage: all
+  - sim: default
   - robot: nubot
-  - terrain: flat
+  - terrain: stairs_up
   - model: residual_mlp
-  - controller: nmpc_fixed
+  - controller: geometric   # the runnable controller until the neural MPC lands
   - llm: rules
   - tracking: local
   - bench: startup

@@ -1,8 +1,5 @@
 # Terrain-conditioned neural kinematics (Sec. III-B, V-B): residual MLP, linear 5-D increment head.
 name: residual_mlp
-n_m: 32            # height sequence has 2·n_m+1 samples spaced d_m (≈ the paper's 64 bins)
-d_m: 0.0625
-history: 4         # k, length of the history buffer B_t
 hidden: 128
 blocks: 3
 loss_type: 3       # Table I: 1 = L_fit, 2 = + L_over + L_mag + L_reg, 3 = 2 + L_sm

@@ -12,6 +12,7 @@ from pipeline.errors import ConfigError
 STAGES: dict[str, str] = {
     "bench": "pipeline.stages.bench",
     "imu": "pipeline.stages.imu",
+    "control": "pipeline.stages.control",
 }
 
 

@@ -18,6 +18,7 @@ from pipeline.tracking.mlflow import MlflowRun
 BENCHMARKS: dict[str, str] = {
     "startup": "pipeline.bench.startup",
     "imu": "pipeline.bench.imu",
+    "sim": "pipeline.bench.sim",
 }
 
 

@@ -1,0 +1,9 @@
+# Generalisation course (Sec. V-E): one course, blocks of several heights.
+defaults: [flat, _self_]
+name: multi_height
+kind: multi_height
+heights: [0.10, 0.15, 0.20]
+length: 0.6
+gap: 1.2
+goal_x: null
+randomize: {}

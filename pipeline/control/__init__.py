@@ -1,0 +1,1 @@
+"""Controllers: the geometric flipper baseline; the neural MPC (references, feedforward, solver)."""

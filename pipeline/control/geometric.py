@@ -1,0 +1,89 @@
+"""Geometric flipper controller: a baseline and the data-collection driver.
+
+It reads the height sequence M_t ahead of the front pivots and behind the rear pivots and points
+each flipper pair just over the terrain it is about to meet: the world elevation φ of the flipper
+line is the smallest that keeps the tip wheel ``clearance`` above every ground sample within
+``reach`` of the pivot, i.e. φ = max_i atan2(h_i + clearance − z_pivot, d_i). Relative to the
+chassis this gives θ_f = φ_f − θ_p and θ_r = φ_r + θ_p (conventions in ``pipeline.sim``), which
+yields the classic rules: the front pair rises before a rising edge and rides the stair noses
+aligned with the chassis once pitched (on a rising flight dipping at most ``flight_dip`` onto the
+next nose: more would lift the weight off the tracks); it folds down onto the landing at a crest;
+before a drop it is lowered (``drop``) to touch down first. A pitch guard pushes the rear pair down when the nose
+rises beyond ``pitch_max``. Targets are tracked by a P-law on the flipper rates,
+ω = clip(K_p (θ_target − θ)); the robot drives at ``v_ref``.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+from omegaconf import DictConfig
+
+from pipeline.sim.episode import Observation
+
+
+@dataclass
+class GeometricController:
+    v_ref: float
+    kp: float
+    rate_limit: float
+    angle_limit: float
+    reach: float            # ground samples within this distance past a pivot count (m)
+    pivot_x: float
+    axle_below_com: float   # pivot axes lie this far below the chassis COM (m)
+    clearance: float        # tip wheel above the ground samples (m)
+    drop: float             # front target (tip down) before a drop, chassis level (rad)
+    flight_dip: float       # on a rising flight the front pair dips at most this far below the chassis (rad)
+    pitch_max: float        # pitch guard (rad)
+    level_tolerance: float  # |θ_p| below this counts as level (rad)
+    edge_tolerance: float   # height changes below this are flat (m)
+    d_m: float
+
+    @classmethod
+    def from_config(cls, ctrl: DictConfig, robot: DictConfig, d_m: float) -> "GeometricController":
+        deg = np.radians
+        return cls(float(ctrl.v_ref), float(ctrl.kp), float(robot.limits.flipper_rate),
+                   float(robot.limits.flipper_angle), float(robot.flipper.length + ctrl.reach_margin),
+                   float(robot.flipper.pivot_x), float(robot.chassis.z_offset), float(ctrl.clearance),
+                   float(deg(ctrl.drop_deg)), float(deg(ctrl.flight_dip_deg)), float(deg(ctrl.pitch_max_deg)),
+                   float(deg(ctrl.level_tolerance_deg)),
+                   float(ctrl.edge_tolerance), d_m)
+
+    def _pivots(self, state: np.ndarray) -> list[tuple[float, float]]:
+        """(x offset from the COM, z) of the front and rear pivot axes."""
+        z, pitch = state[1], state[2]
+        c, s = np.cos(pitch), np.sin(pitch)
+        out = []
+        for sign in (1, -1):
+            out.append((sign * self.pivot_x * c + self.axle_below_com * s,
+                        z + sign * self.pivot_x * s - self.axle_below_com * c))
+        return out
+
+    def targets(self, obs: Observation) -> tuple[float, float]:
+        m = obs.height_sequence
+        n_m = (len(m) - 1) // 2
+        offsets = np.arange(-n_m, n_m + 1) * self.d_m
+        pitch = obs.state[2]
+        phis = []
+        drop_ahead = rise_ahead = False
+        for sign, (px, pz) in zip((1, -1), self._pivots(obs.state), strict=True):
+            d = sign * (offsets - px)
+            window = (d > 0) & (d <= self.reach)
+            phis.append(float(np.max(np.arctan2(m[window] + self.clearance - pz, d[window]))))
+            if sign > 0:
+                ground = np.interp(px, offsets, m)
+                drop_ahead = bool(m[window].min() < ground - self.edge_tolerance)
+                rise_ahead = bool(m[window].max() > ground + self.edge_tolerance)
+        theta_f, theta_r = phis[0] - pitch, phis[1] + pitch
+        if drop_ahead and abs(pitch) < self.level_tolerance:
+            theta_f = min(theta_f, -self.drop)
+        if rise_ahead and pitch > self.level_tolerance:  # on a rising flight: keep the weight on the tracks
+            theta_f = max(theta_f, -self.flight_dip)
+        if pitch > self.pitch_max:
+            theta_r = min(theta_r, -(pitch - self.pitch_max) * 2.0)
+        lim = self.angle_limit
+        return float(np.clip(theta_f, -lim, lim)), float(np.clip(theta_r, -lim, lim))
+
+    def __call__(self, obs: Observation) -> np.ndarray:
+        tf, tr = self.targets(obs)
+        w = np.clip(self.kp * (np.array([tf, tr]) - obs.state[3:5]), -self.rate_limit, self.rate_limit)
+        return np.array([self.v_ref, w[0], w[1]])

@@ -1,0 +1,1 @@
+"""Traversal-quality metrics (paper Sec. V-D): raw indicators per run."""

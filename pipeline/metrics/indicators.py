@@ -1,0 +1,30 @@
+"""The six raw indicators of Sec. V-D, per run, in SI units, from the simulated IMU.
+
+φ, θ_p (rad) from the IMU attitude; φ̇, θ̇_p (rad/s) from the body rates; a_x, a_z (m/s²) the
+chassis-frame linear acceleration of the COM without gravity (specific force minus Rᵀg), after the
+IMU model's low-pass. Impacts: control steps whose chassis–terrain contact impulse exceeds
+``impact_impulse`` (N·s).
+"""
+
+import numpy as np
+
+from pipeline.sim.episode import EpisodeLog
+
+
+def raw_indicators(log: EpisodeLog, impact_impulse: float) -> dict[str, float | int]:
+    a = log.arrays()
+    if len(a["imu"]) == 0:
+        raise ValueError("episode has no IMU samples: step() was never called")
+    roll, pitch = a["imu_roll_pitch"].T
+    imu, lin = a["imu"], a["linear_acceleration"]
+    impulses = a["chassis_impulse"]
+    return {
+        "max_abs_roll": float(np.abs(roll).max()),
+        "max_abs_pitch": float(np.abs(pitch).max()),
+        "max_abs_roll_rate": float(np.abs(imu[:, 3]).max()),
+        "max_abs_pitch_rate": float(np.abs(imu[:, 4]).max()),
+        "max_abs_ax": float(np.abs(lin[:, 0]).max()),
+        "max_abs_az": float(np.abs(lin[:, 2]).max()),
+        "impact_count": int((impulses > impact_impulse).sum()),
+        "max_chassis_impulse": float(impulses.max()),
+    }

@@ -1,0 +1,138 @@
+"""Terrains of the paper's experiments, as a height profile h(x) along the course.
+
+A terrain is first an analytic profile (piecewise-constant segments), then a height map sampled at
+``map_resolution`` (≤ d_m), and in PyBullet the height map's runs of equal height merged into
+static boxes: true vertical risers, and about twice as fast as a heightfield.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet as p
+from omegaconf import DictConfig
+
+from pipeline.errors import ConfigError
+
+KINDS = ("flat", "block", "stairs_up", "stairs_down", "multi_height")
+
+
+@dataclass(frozen=True)
+class Terrain:
+    name: str
+    edges: np.ndarray     # segment boundaries along x (m), increasing; len = len(heights) + 1
+    heights: np.ndarray   # segment heights (m)
+    start_x: float
+    goal_x: float
+    width: float
+    resolution: float
+    params: dict[str, float]
+
+    def height(self, x: np.ndarray | float) -> np.ndarray:
+        """Analytic ground height h(x); outside the course, the nearest end segment."""
+        i = np.clip(np.searchsorted(self.edges, x, side="right") - 1, 0, len(self.heights) - 1)
+        return self.heights[i]
+
+    def height_map(self) -> tuple[np.ndarray, np.ndarray]:
+        """(cell centres x, cell heights) at ``resolution``: what the simulator builds."""
+        n = int(np.ceil((self.edges[-1] - self.edges[0]) / self.resolution))
+        xc = self.edges[0] + (np.arange(n) + 0.5) * self.resolution
+        return xc, self.height(xc)
+
+    def boxes(self) -> list[tuple[float, float, float]]:
+        """Merged runs of equal height as (x_start, x_end, height), heights > 0 only."""
+        xc, hc = self.height_map()
+        runs, start = [], 0
+        for i in range(1, len(hc) + 1):
+            if i == len(hc) or hc[i] != hc[start]:
+                if hc[start] > 0:
+                    runs.append((float(xc[start] - self.resolution / 2), float(xc[i - 1] + self.resolution / 2),
+                                 float(hc[start])))
+                start = i
+        return runs
+
+
+def _positive(cfg: DictConfig, *keys: str) -> None:
+    for k in keys:
+        if cfg[k] is None or float(cfg[k]) <= 0:
+            raise ConfigError(f"terrain.{k}={cfg[k]} must be > 0 (terrain '{cfg.name}')")
+
+
+def sample_parameters(cfg: DictConfig, rng: np.random.Generator) -> dict[str, float]:
+    """The terrain's geometric parameters, drawn from ``terrain.randomize`` ranges when given."""
+    params = {k: float(cfg[k]) for k in ("height", "length", "riser", "tread", "steps") if cfg.get(k) is not None}
+    for key, (lo, hi) in (cfg.get("randomize") or {}).items():
+        if key not in params:
+            raise ConfigError(f"terrain.randomize.{key}: terrain '{cfg.name}' has no parameter '{key}'")
+        params[key] = float(rng.uniform(lo, hi)) if key != "steps" else float(rng.integers(int(lo), int(hi) + 1))
+    return params
+
+
+def build_terrain(cfg: DictConfig, d_m: float, rng: np.random.Generator | None = None) -> Terrain:
+    """Validate ``conf/terrain`` and make the profile; every error names the offending key."""
+    kind = cfg.kind
+    if kind not in KINDS:
+        raise ConfigError(f"terrain.kind={kind!r}; use one of {', '.join(KINDS)}")
+    res = float(cfg.map_resolution)
+    if res <= 0 or res > d_m + 1e-12:
+        raise ConfigError(f"terrain.map_resolution={res} must be in (0, d_m={d_m}]: a coarser map cannot "
+                          "resolve the height sequence")
+    params = sample_parameters(cfg, rng or np.random.default_rng(0))
+    x0 = float(cfg.feature_x)
+    edges: list[float] = [float(cfg.start_x) - 1.5, x0]
+    heights: list[float] = [0.0]
+    if kind == "flat":
+        end = x0
+    elif kind in ("block", "multi_height"):
+        blocks = [params["height"]] if kind == "block" else [float(h) for h in cfg.heights]
+        if kind == "block":
+            _positive(cfg, "height", "length")
+        if any(h <= 0 for h in blocks):
+            raise ConfigError(f"terrain.heights={blocks}: block heights must be > 0")
+        length = params.get("length", float(cfg.get("length", 0.6)))
+        x = x0
+        for i, h in enumerate(blocks):
+            heights += [h, 0.0]
+            x += length
+            edges.append(x)
+            if i < len(blocks) - 1:
+                x += float(cfg.gap)
+                edges.append(x)
+        end = x
+    else:
+        _positive(cfg, "riser", "tread", "steps")
+        n, riser, tread = int(params["steps"]), params["riser"], params["tread"]
+        levels = [riser * (i + 1) for i in range(n)]
+        if kind == "stairs_down":  # start on the top platform, descend to 0
+            heights = [n * riser]
+            levels = [riser * (n - 1 - i) for i in range(n)]
+        x = x0
+        for i, h in enumerate(levels):
+            heights.append(h)
+            x += tread if i < n - 1 else float(cfg.landing)
+            edges.append(x)
+        end = edges[-1] - float(cfg.landing)  # the last edge (top for ascent, bottom for descent)
+    goal_x = float(cfg.goal_x) if cfg.get("goal_x") is not None else end + float(cfg.goal_margin)
+    if goal_x <= float(cfg.start_x):
+        raise ConfigError(f"terrain.goal_x={goal_x} lies behind the start x={cfg.start_x}")
+    course_end = max(edges[-1], goal_x + 1.5)
+    if edges[-1] < course_end:
+        edges.append(course_end)
+        heights.append(heights[-1] if kind == "stairs_up" else 0.0)
+    return Terrain(cfg.name, np.array(edges), np.array(heights), float(cfg.start_x), goal_x, float(cfg.width),
+                   res, params)
+
+
+def load_into(client: int, terrain: Terrain, group: int, mask: int, friction: float) -> list[int]:
+    """Static ground plane and boxes; returns the body ids."""
+    ids = []
+    plane = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=client)
+    ids.append(p.createMultiBody(0, plane, physicsClientId=client))
+    for x0, x1, h in terrain.boxes():
+        half = [(x1 - x0) / 2, terrain.width / 2, h / 2]
+        shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=client)
+        visual = p.createVisualShape(p.GEOM_BOX, halfExtents=half, physicsClientId=client)
+        ids.append(p.createMultiBody(0, shape, visual, [(x0 + x1) / 2, 0, h / 2], physicsClientId=client))
+    for body in ids:
+        p.changeDynamics(body, -1, lateralFriction=friction, restitution=0.0, physicsClientId=client)
+        p.setCollisionFilterGroupMask(body, -1, group, mask, physicsClientId=client)
+    return ids

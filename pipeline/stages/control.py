@@ -1,0 +1,70 @@
+"""Stage ``control``: one closed-loop episode of a controller on a terrain (Alg. 1's while loop).
+
+``python -m pipeline stage=control controller=geometric terrain=stairs_up``
+Build the terrain → reset the episode → observe, command, step until goal / tip-over / timeout →
+indicators, ``episode.npz`` (control-rate log), ``imu.npz`` (the simulator's IMU log, readable by
+``stage=imu imu.format=sim``), ``episode.rrd``.
+"""
+
+import time
+from pathlib import Path
+
+import numpy as np
+from omegaconf import DictConfig
+from tqdm import tqdm
+
+from pipeline.control.geometric import GeometricController
+from pipeline.errors import ConfigError
+from pipeline.imu.readers import write_sim_log
+from pipeline.metrics.indicators import raw_indicators
+from pipeline.results import Scalar
+from pipeline.sim import recording
+from pipeline.sim.episode import Episode
+from pipeline.sim.terrain import build_terrain
+from pipeline.tracking.mlflow import MlflowRun
+from pipeline.tracking.rerun import recording as rerun_recording
+
+CONTROLLERS = {"geometric": GeometricController.from_config}
+
+
+def make_controller(cfg: DictConfig):
+    name = cfg.controller.name
+    if name not in CONTROLLERS:
+        raise ConfigError(f"controller={name!r} cannot run in stage=control yet; available: {', '.join(CONTROLLERS)}")
+    return CONTROLLERS[name](cfg.controller, cfg.robot, float(cfg.sim.sensing.d_m))
+
+
+def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
+    rng = np.random.default_rng(int(cfg.seed))
+    terrain = build_terrain(cfg.terrain, float(cfg.sim.sensing.d_m), rng)
+    controller = make_controller(cfg)
+    steps = round(float(cfg.sim.timeout_s) / float(cfg.sim.control_dt))
+    with Episode(cfg.sim, cfg.robot, terrain, int(cfg.seed)) as episode, \
+            rerun_recording(out_dir, "episode", run, views=recording.views()) as rec:
+        obs = episode.reset()
+        recording.log_scene(rec, episode)
+        t0 = time.process_time()
+        with tqdm(total=steps, desc=f"{cfg.controller.name} on {terrain.name}", unit="step") as bar:
+            while not episode.done:
+                u = controller(obs)
+                obs = episode.step(u)
+                recording.log_step(rec, episode, obs, u)
+                bar.update()
+        cpu = time.process_time() - t0
+        recording.log_imu(rec, episode.log)
+        log = episode.log.arrays()
+        np.savez_compressed(out_dir / "episode.npz", **{k: log[k] for k in (
+            "t", "state", "command", "height_sequence", "history", "rates", "chassis_impulse")})
+        write_sim_log(out_dir / "imu.npz", log["imu_t"], log["imu"][:, :3], log["imu"][:, 3:], log["true_speed"])
+        success, tipped, sim_t = episode.success, episode.tipped, episode.t
+    metrics: dict[str, Scalar] = {
+        "controller": cfg.controller.name, "terrain": terrain.name, "success": success, "tipped": tipped,
+        "sim_time_s": sim_t,
+        "final_x": float(log["state"][-1, 0]), "goal_x": terrain.goal_x,
+        **{f"terrain_{k}": v for k, v in terrain.params.items()},
+        **raw_indicators(episode.log, float(cfg.sim.impact_impulse)),
+        "wall_real_time_factor": sim_t / max(cpu, 1e-9),
+    }
+    if success:
+        metrics["time_to_goal_s"] = sim_t
+    return metrics
