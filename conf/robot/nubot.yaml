@@ -17,7 +17,7 @@ track:
   width: 0.18
   wheel_base: 0.552      # centre distance of the end wheels
   lateral_offset: 0.145  # tracks at y = ±0.145
-  wheels_per_side: 11    # spacing ≈ 0.6 r (7 per side stall on 0.17 m stairs: noses settle between wheels)
+  wheels_per_side: 9     # spacing ≈ 0.76 r (7 per side stall on 0.17 m stairs: noses settle between wheels)
 flipper:
   pivot_x: 0.276         # pivots at the track ends, x = ±0.276
   lateral_offset: 0.266

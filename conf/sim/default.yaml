@@ -1,5 +1,5 @@
 # PyBullet world, sensing front end and episode rules (Sec. III-A/B, V-A).
-physics_hz: 80             # 1/80 s steps (1/60 fails to climb); commands held for control_dt
+physics_hz: 100            # 1/100 s steps (1/60 fails to climb); commands held for control_dt
 control_dt: 0.1            # u = [v, ω_f, ω_r] at 10 Hz
 solver_iterations: 25      # 20 stalls on 0.20/0.28 stairs; 50 costs 1.4× the step time
 solver_residual_threshold: 1.0e-7  # the solver stops iterating once the residual is below this
