@@ -11,6 +11,8 @@ defaults:
   - tracking: local
   - bench: startup
   - imu: default
+  - data: default
+  - ablation: default
   - _self_
 
 # The one seed: every RNG of a job is seeded from it (pipeline.seeding).

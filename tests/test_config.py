@@ -10,7 +10,8 @@ import pipeline  # noqa: F401  (registers the repo_root resolver)
 from pipeline import REPO_ROOT
 
 CONF = REPO_ROOT / "conf"
-GROUPS = ["stage", "terrain", "robot", "model", "controller", "llm", "tracking", "bench"]
+REQUIRED = ["stage", "terrain", "robot", "model", "controller", "llm", "tracking", "bench"]
+GROUPS = sorted(p.name for p in CONF.iterdir() if p.is_dir() and p.name != "hydra")
 
 
 def _options(folder: Path) -> list[str]:
@@ -29,6 +30,7 @@ def test_group_option_composes(group: str, option: str) -> None:
 
 
 def test_every_group_has_options() -> None:
+    assert set(REQUIRED) <= set(GROUPS)
     for g in [*GROUPS, "hydra/launcher"]:
         assert _options(CONF / g), f"conf/{g} is empty"
 

@@ -1,3 +1,3 @@
 # The main job: every implemented stage, in dependency order (data → model → control → report).
 name: all
-stages: [control, imu]
+stages: [datagen, train, ablation, control, imu]

@@ -3,3 +3,11 @@
 bench:
   repeats: 2
   compose_repeats: 3
+data:
+  samples: 1200
+model:
+  train:
+    max_epochs: 400
+    patience: 60
+ablation:
+  seeds: [0, 1, 2]

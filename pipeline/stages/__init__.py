@@ -13,6 +13,9 @@ STAGES: dict[str, str] = {
     "bench": "pipeline.stages.bench",
     "imu": "pipeline.stages.imu",
     "control": "pipeline.stages.control",
+    "datagen": "pipeline.stages.datagen",
+    "train": "pipeline.stages.train",
+    "ablation": "pipeline.stages.ablation",
 }
 
 

@@ -19,6 +19,8 @@ BENCHMARKS: dict[str, str] = {
     "startup": "pipeline.bench.startup",
     "imu": "pipeline.bench.imu",
     "sim": "pipeline.bench.sim",
+    "datagen": "pipeline.bench.datagen",
+    "train": "pipeline.bench.train",
 }
 
 

@@ -1,0 +1,2 @@
+# Loss ablation of the neural kinematics (ablation/ for types, seeds, horizon).
+name: ablation

@@ -1,0 +1,2 @@
+# Perturbed geometric-controller episodes → the kinematics dataset (parameters in data/).
+name: datagen

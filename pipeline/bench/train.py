@@ -1,0 +1,43 @@
+"""bench=train: wall time to train f_θ to convergence (early stopping) on the configured dataset.
+
+Target ≤ 60 s on the CPU for the 5k-sample dataset. A dataset missing from the store is generated
+first (not timed).
+"""
+
+import time
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig
+
+from pipeline.errors import InputError
+from pipeline.kinematics import dataset as ds
+from pipeline.kinematics.training import train
+from pipeline.stages.datagen import store_path
+from pipeline.stages.train import load_dataset
+
+Row = tuple[str, float | int | str, str]
+
+
+def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int | bool], list[Row]]:
+    torch.set_num_threads(int(cfg.model.train.threads))
+    try:
+        data = load_dataset(cfg)
+    except InputError:
+        path = store_path(cfg)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        data = ds.load(ds.save(ds.generate(cfg), path))
+    tr, te = data.train_test()
+    t0 = time.perf_counter()
+    _, result = train(cfg.model, tr, te, int(cfg.seed), int(cfg.model.loss_type))
+    wall = time.perf_counter() - t0
+    s = result["summary"]
+    converged = s["epochs"] < int(cfg.model.train.max_epochs)
+    target = float(cfg.bench.target_s)
+    metrics = {"samples_train": tr.n, "epochs": s["epochs"], "converged": converged,
+               "best_val_fit": s["best_val_fit"], "wall_training_s": wall, "wall_s_per_epoch": wall / s["epochs"],
+               "wall_target_s": target, "wall_meets_target": bool(converged and wall <= target)}
+    rows: list[Row] = [("training samples", tr.n, ""), ("epochs (early-stopped)", f"{s['epochs']} ({converged})", ""),
+                       ("best held-out fit", s["best_val_fit"], "normalised MSE"),
+                       ("training", wall, f"s (target ≤ {target:g})")]
+    return metrics, rows

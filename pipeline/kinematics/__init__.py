@@ -1,0 +1,1 @@
+"""Terrain-conditioned neural kinematics (paper Sec. III-B, V-B/C): data, model, loss, training, evaluation."""

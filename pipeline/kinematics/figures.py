@@ -1,0 +1,61 @@
+"""The ablation's figures: per-step RMSE (paper Fig. 5) and prediction vs ground truth (Fig. 4)."""
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+COLORS = {1: "#d62728", 2: "#ff7f0e", 3: "#1f77b4", "kinematic": "#7f7f7f"}
+PANELS = (("x", "(a) x (m)"), ("z", "(b) z (m)"), ("pitch", "(c) pitch (rad)"),
+          (("front_flipper", "rear_flipper"), "(d) flipper angles (rad)"))
+
+
+def plot_rmse(rmse: dict, horizon: int, path: Path) -> Path:
+    """rmse[label][component] = (mean (H,), std (H,)); labels: loss types 1..3 and 'kinematic'."""
+    j = np.arange(1, horizon + 1)
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.8), constrained_layout=True)
+    for ax, (comp, title) in zip(axes, PANELS, strict=True):
+        for label, per_comp in rmse.items():
+            for c, style in zip(comp if isinstance(comp, tuple) else (comp,), ("-", "--"), strict=False):
+                mean, std = per_comp[c]
+                name = f"Type {label}" if label != "kinematic" else "commanded kinematics"
+                if isinstance(comp, tuple):
+                    name += " front" if style == "-" else " rear"
+                ax.plot(j, mean, style, color=COLORS[label], label=name, lw=1.6)
+                ax.fill_between(j, mean - std, mean + std, color=COLORS[label], alpha=0.18, lw=0)
+        ax.set_title(title)
+        ax.set_xlabel("prediction step j")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("RMSE (mean ± std over seeds)")
+    axes[3].legend(fontsize=7, ncol=2)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_trajectories(samples: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]], path: Path) -> Path:
+    """samples[type] = (pred (3, H, 5), truth (3, H, 5), start (3, 5)): x–z paths with pitch ticks."""
+    fig, axes = plt.subplots(3, 3, figsize=(11, 9), constrained_layout=True)
+    for r, (loss_type, (pred, truth, start)) in enumerate(samples.items()):
+        for c in range(3):
+            ax = axes[r, c]
+            for traj, color, name in ((truth[c], "#c00000", "ground truth"), (pred[c], "#1f5fbf", "prediction")):
+                xs = np.concatenate([[start[c, 0]], traj[:, 0]])
+                zs = np.concatenate([[start[c, 1]], traj[:, 1]])
+                ax.plot(xs, zs, "o-", color=color, ms=3, lw=1.4, label=name)
+                ax.quiver(traj[:, 0], traj[:, 1], np.cos(traj[:, 2]), np.sin(traj[:, 2]), color=color,
+                          angles="xy", scale=25, width=0.004, alpha=0.6)
+            ax.set_title(f"Type {loss_type}, window {c + 1}", fontsize=9)
+            ax.set_aspect("equal", adjustable="datalim")
+            ax.grid(alpha=0.3)
+            if r == 2:
+                ax.set_xlabel("x (m)")
+            if c == 0:
+                ax.set_ylabel("z (m)")
+    axes[0, 0].legend(fontsize=8)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,122 @@
+"""Training f_θ on a dataset (Sec. V-B): Adam, mini-batches, early stopping on the held-out split.
+
+Each epoch draws, for every sample at step t, an anchor lag j ∈ [0, anchor_lags) (within its
+episode): the inputs then use M_{t−j} and the buffer relative to the anchor t−j, exactly what the
+model meets at stage j of an MPC horizon where M_t is frozen (eq. 5b). The trend of L_sm comes from
+the two previous ground-truth x increments in B_t.
+"""
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from omegaconf import DictConfig
+
+from pipeline.kinematics.dataset import Dataset
+from pipeline.kinematics.features import absolute_history, make_inputs, n_inputs
+from pipeline.kinematics.losses import LossWeights, loss_terms, total_loss
+from pipeline.kinematics.model import ResidualMLP
+
+
+@dataclass
+class Samples:
+    """A dataset as arrays the trainer draws from."""
+
+    heights: np.ndarray
+    anchor_xz: np.ndarray
+    history_abs: np.ndarray
+    u: np.ndarray
+    delta: np.ndarray
+    trend_x: np.ndarray
+    episode: np.ndarray
+    step: np.ndarray
+
+    @classmethod
+    def from_dataset(cls, data: Dataset) -> "Samples":
+        a = data.arrays
+        hist = absolute_history(a["history"], a["state"])
+        dx = np.diff(hist[:, :, 0], axis=1)  # ground-truth x increments inside B_t
+        trend = 0.5 * (dx[:, -1] + dx[:, -2]) if dx.shape[1] >= 2 else dx[:, -1]
+        return cls(a["height_sequence"], a["state"][:, :2], hist, a["u"], a["next_state"] - a["state"], trend,
+                   a["episode"], a["step"])
+
+    def inputs(self, lag: np.ndarray | None = None) -> np.ndarray:
+        """Features with the anchor ``lag`` steps back (0: the sample's own time)."""
+        idx = np.arange(len(self.u))
+        if lag is not None:
+            anchor = idx - lag
+            ok = (anchor >= 0) & (self.step >= lag)
+            ok[ok] &= self.episode[anchor[ok]] == self.episode[idx[ok]]
+            idx = np.where(ok, anchor, idx)
+        return make_inputs(self.heights[idx], self.anchor_xz[idx], self.history_abs, self.u)
+
+
+def loss_weights(cfg: DictConfig) -> LossWeights:
+    lw = cfg.loss
+    return LossWeights(tuple(float(w) for w in lw.w_fit), float(lw.over), float(lw.sm), float(lw.mag),
+                       float(lw.delta), float(lw.reg))
+
+
+def train(model_cfg: DictConfig, train_data: Dataset, val_data: Dataset, seed: int, loss_type: int,
+          on_epoch: Callable[[int, dict[str, float]], None] | None = None) -> tuple[ResidualMLP, dict]:
+    """Returns the best model (by validation fit) and a summary; ``on_epoch`` sees every epoch's metrics."""
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    tr, va = Samples.from_dataset(train_data), Samples.from_dataset(val_data)
+    card = train_data.card
+    n_in = n_inputs(card["n_m"], card["k"])
+    model = ResidualMLP(n_in, int(model_cfg.hidden), int(model_cfg.blocks))
+    t = model_cfg.train
+    lags = int(t.anchor_lags)
+    model.set_normalisation(tr.inputs(rng.integers(0, lags, len(tr.u))), tr.delta)
+    opt = torch.optim.Adam(model.parameters(), lr=float(t.lr))
+    weights = loss_weights(model_cfg)
+    matrices = [p for n, p in model.named_parameters() if n.endswith("weight")]
+    as_t = lambda v: torch.as_tensor(v, dtype=torch.float32)  # noqa: E731
+    xv = as_t(va.inputs(np.random.default_rng(seed + 1).integers(0, lags, len(va.u))))
+    yv = (as_t(va.delta) - model.out_mean) / model.out_std
+    # inputs for every anchor lag, built once (lags × N × n_in); an epoch gathers one lag per sample
+    x_lags = torch.stack([as_t(tr.inputs(np.full(len(tr.u), j))) for j in range(lags)])
+    y_all = (as_t(tr.delta) - model.out_mean) / model.out_std
+    trend_all = as_t(tr.trend_x)
+    rows = torch.arange(len(tr.u))
+    best, best_state, since = np.inf, None, 0
+    history: list[dict[str, float]] = []
+    for epoch in range(int(t.max_epochs)):
+        model.train()
+        x_all = x_lags[torch.as_tensor(rng.integers(0, lags, len(tr.u))), rows]
+        perm = torch.as_tensor(rng.permutation(len(tr.u)))
+        sums: dict[str, float] = {}
+        for i in range(0, len(perm), int(t.batch_size)):
+            b = perm[i: i + int(t.batch_size)]
+            terms = loss_terms(model.normalised(x_all[b]), y_all[b], model.out_mean, model.out_std, trend_all[b],
+                               weights, matrices)
+            loss = total_loss(terms, loss_type)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            for k, v in {**terms, "total": loss}.items():
+                sums[k] = sums.get(k, 0.0) + v.item() * len(b) / len(perm)
+        model.eval()
+        with torch.no_grad():
+            val_fit = float(((model.normalised(xv) - yv) ** 2).sum(1).mean())
+        metrics = {f"train_{k}": v for k, v in sums.items()} | {"val_fit": val_fit}
+        history.append(metrics)
+        if on_epoch is not None:
+            on_epoch(epoch, metrics)
+        if val_fit < best - float(t.min_delta):
+            best, since = val_fit, 0
+            best_state = {k: v.clone() for k, v in model.state_dict().items()}
+        else:
+            since += 1
+            if since >= int(t.patience):
+                break
+    model.load_state_dict(best_state)
+    model.eval()
+    meta = {"n_in": n_in, "n_m": card["n_m"], "k": card["k"], "d_m": card["d_m"], "hidden": int(model_cfg.hidden),
+            "blocks": int(model_cfg.blocks), "loss_type": loss_type, "seed": seed,
+            "dataset_hash": card["dataset_hash"]}
+    summary = {"epochs": len(history), "best_val_fit": best, "final_train_total": history[-1]["train_total"],
+               "first_train_total": history[0]["train_total"]}
+    return model, {"meta": meta, "summary": summary, "history": history}
