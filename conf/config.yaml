@@ -6,7 +6,7 @@ defaults:
   - robot: nubot
   - terrain: stairs_up
   - model: residual_mlp
-  - controller: geometric   # the runnable controller until the neural MPC lands
+  - controller: geometric   # the baseline; controller=nmpc_fixed needs the model stage=train stores
   - llm: rules
   - tracking: local
   - bench: startup

@@ -19,15 +19,20 @@ from pipeline.tracking.mlflow import MlflowRun, job_run
 log = logging.getLogger(__name__)
 
 
+def record(metrics: dict[str, object], out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
+    """The results contract: validated metrics to ``metrics.json`` and the same to MLflow."""
+    clean = validate_metrics(metrics)
+    path = write_metrics(out_dir, clean)
+    run.log_metrics(clean)
+    run.log_artifact(path)
+    return clean
+
+
 def run_stage(name: str, cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     module = stages.load(name)
     seed_everything(int(cfg.seed))
     log.info("stage %s → %s", name, out_dir)
-    metrics = validate_metrics(module.run(cfg, out_dir, run))
-    path = write_metrics(out_dir, metrics)
-    run.log_metrics(metrics)
-    run.log_artifact(path)
-    return metrics
+    return record(module.run(cfg, out_dir, run), out_dir, run)
 
 
 def run_all(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
@@ -48,10 +53,7 @@ def run_job(cfg: DictConfig) -> dict[str, Scalar]:
     with job_run(cfg, out_dir, name, sweep_dir_if_multirun()) as run:
         try:
             if name == "all":
-                metrics = run_all(cfg, out_dir, run)
-                path = write_metrics(out_dir, metrics)
-                run.log_metrics(metrics)
-                run.log_artifact(path)
+                metrics = record(run_all(cfg, out_dir, run), out_dir, run)
             else:
                 metrics = run_stage(name, cfg, out_dir, run)
         except Exception:

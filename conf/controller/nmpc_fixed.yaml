@@ -1,11 +1,35 @@
-# Constrained neural MPC with the paper's default parameters (Sec. V-A), λ held fixed.
+# Constrained neural MPC (Sec. III-C) with the paper's default parameters (Sec. V-A), λ held fixed.
+defaults:
+  - geometric@flipper_reference   # flipper reference angles: the geometric rules on M_t (see nmpc.py)
+  - _self_
+
 name: nmpc_fixed
-horizon: 12
-dt: 0.1
-weights: {fwd: 3.0, z: 0.5, pitch: 15.0, front_flipper: 5.0, rear_flipper: 5.0}
-input_penalty: {v: 1.0e-3, front_rate: 2.0e-2, rear_rate: 2.0e-2}
-pd_gains: {kp_front: 2.0, kd_front: 0.3, kp_rear: 2.0, kd_rear: 0.3}
-du_max: 0.18
-alpha_sm: 0.8
-v_ref: 0.30
-v0: 0.12
+horizon: 12                 # H
+model: null                 # weights.npz of f_θ; null: the model store entry of this config (stage=train)
+params:                     # λ: every entry is a run-time solver parameter (Table III)
+  W_fwd: 3.0
+  W_z: 0.5
+  W_pitch: 15.0
+  W_front: 5.0
+  W_rear: 5.0
+  R_v: 1.0e-3
+  R_front: 2.0e-2
+  R_rear: 2.0e-2
+  Kp_front: 2.0
+  Kd_front: 0.3
+  Kp_rear: 2.0
+  Kd_rear: 0.3
+  du_max: 0.18              # per control step, every input
+  alpha_sm: 0.8
+  v_ref: 0.30
+  v_min: 0.0
+  v_max: 0.5
+v0: 0.12                    # the command before the first cycle (m/s)
+terminal_scale: 1.0         # W_e = terminal_scale · W
+state_bounds:               # s_lb ≤ ŝ ≤ s_ub on [x, z, θ_p, θ_f, θ_r] (x, z unbounded)
+  lower: [-1.0e6, -1.0e6, -1.2, -1.0472, -1.0472]
+  upper: [1.0e6, 1.0e6, 1.2, 1.0472, 1.0472]
+solver:
+  rti_iterations: 1         # SQP iterations per cycle (1: real-time iteration)
+  qp: daqp                  # CasADi conic plugin: daqp (0.9 ms here) | qrqp (4 ms) | qpoases | osqp
+  deadline_ms: 50.0         # a slower solve counts as failed: shifted plan, then safe stop

@@ -13,8 +13,6 @@ from omegaconf import DictConfig
 from pipeline.errors import InputError
 from pipeline.kinematics import dataset as ds
 from pipeline.kinematics.training import train
-from pipeline.stages.datagen import store_path
-from pipeline.stages.train import load_dataset
 
 Row = tuple[str, float | int | str, str]
 
@@ -22,9 +20,9 @@ Row = tuple[str, float | int | str, str]
 def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int | bool], list[Row]]:
     torch.set_num_threads(int(cfg.model.train.threads))
     try:
-        data = load_dataset(cfg)
+        data = ds.for_config(cfg)
     except InputError:
-        path = store_path(cfg)
+        path = ds.store_path(cfg)
         path.parent.mkdir(parents=True, exist_ok=True)
         data = ds.load(ds.save(ds.generate(cfg), path))
     tr, te = data.train_test()

@@ -66,6 +66,19 @@ def dataset_hash(cfg: DictConfig) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:12]
 
 
+def store_path(cfg: DictConfig) -> Path:
+    """Where the dataset this config describes lives in the store (``data.store``)."""
+    return Path(cfg.data.store) / f"dataset_s{SCHEMA}_{dataset_hash(cfg)}.npz"
+
+
+def for_config(cfg: DictConfig) -> Dataset:
+    """``data.path`` when set, else the store entry of this config (``stage=datagen`` writes it)."""
+    path = Path(cfg.data.path) if cfg.data.get("path") else store_path(cfg)
+    if not path.exists():
+        raise InputError(f"no dataset at {path}: run stage=datagen with this config first, or set data.path")
+    return load(path)
+
+
 # ------------------------------------------------------------------------------------------ generation
 def _ou(rng: np.random.Generator, n: int, sigma: np.ndarray, tau: float, dt: float) -> np.ndarray:
     """An Ornstein–Uhlenbeck path (n × dims): stationary std ``sigma``, correlation time ``tau``."""

@@ -10,11 +10,13 @@ Export for the MPC (no training code needed to load it), written by ``export``:
   Δŝ = (W_head h + b_head) ⊙ out_std + out_mean.
 """
 
+import hashlib
 import json
 from pathlib import Path
 
 import numpy as np
 import torch
+from omegaconf import DictConfig, OmegaConf
 from torch import nn
 
 from pipeline.errors import InputError
@@ -76,6 +78,20 @@ def load_checkpoint(path: Path) -> tuple[ResidualMLP, dict]:
     model = ResidualMLP(meta["n_in"], meta["hidden"], meta["blocks"])
     model.load_state_dict(ckpt["state_dict"])
     return model.eval(), meta
+
+
+def model_hash(cfg: DictConfig) -> str:
+    """What determines a trained model: the model config, the dataset it was trained on, the seed."""
+    from pipeline.kinematics.dataset import dataset_hash
+
+    text = json.dumps({"model": OmegaConf.to_container(cfg.model, resolve=True), "dataset": dataset_hash(cfg),
+                       "seed": int(cfg.seed)}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+def store_dir(cfg: DictConfig) -> Path:
+    """Where ``stage=train`` puts the model this config describes (``model.store/<hash>``)."""
+    return Path(cfg.model.store) / model_hash(cfg)
 
 
 def check_compatible(meta: dict, card: dict, where: str) -> None:

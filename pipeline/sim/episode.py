@@ -73,6 +73,9 @@ class Episode:
         self.tip_limit = np.radians(float(sim.tipover_deg))
         lim = robot.limits
         self.u_max = np.array([float(lim.speed), float(lim.flipper_rate), float(lim.flipper_rate)])
+        if sim.heightmap.source not in ("prior", "scan"):
+            raise ConfigError(f"sim.heightmap.source={sim.heightmap.source!r}; use prior or scan")
+        self.scan_map = sim.heightmap.source == "scan"
         self.model = build_model(robot)
         self.client: int | None = None
 
@@ -104,10 +107,8 @@ class Episode:
         x_range = (float(self.terrain.edges[0]), float(self.terrain.edges[-1]))
         y_range = (-float(hm.half_width), float(hm.half_width))
         self.height_map = HeightMap.empty(x_range, y_range, float(hm.resolution))
-        if hm.source == "prior":
+        if not self.scan_map:
             self.height_map.insert(survey_cloud(c, x_range, y_range, float(hm.resolution) / 2, Robot.TERRAIN_GROUP))
-        elif hm.source != "scan":
-            raise ConfigError(f"sim.heightmap.source={hm.source!r}; use prior or scan")
         self.log = EpisodeLog()
         self.t, self.steps = 0.0, 0
         self.tipped = self.success = False
@@ -184,7 +185,7 @@ class Episode:
         v_fwd = float((rot.T @ lin)[0])
         rates = np.array([v_fwd, dth_f, dth_r, roll, body_rates[0], -body_rates[1], pos[1], yaw - self.yaw0])
         points = self.lidar.scan(c, pos, quat, self.rng)
-        if self.sim.heightmap.source == "scan":
+        if self.scan_map:
             self.height_map.insert(points)
         sen = self.sim.sensing
         m_t = height_sequence(self.height_map, pos[0], pos[1], yaw, int(sen.n_m), float(sen.d_m))

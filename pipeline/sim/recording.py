@@ -71,6 +71,16 @@ def log_step(rec: rr.RecordingStream, episode: Episode, obs: Observation, u: np.
     rec.log("contact/chassis_impulse", rr.Scalars(obs.chassis_impulse))
 
 
+def log_plan(rec: rr.RecordingStream, mpc) -> None:
+    """The NMPC cycle just solved: predicted horizon (x–z path), cost, solve time, status."""
+    if mpc.predicted is not None:
+        path = np.column_stack([mpc.predicted[:, 0], np.zeros(len(mpc.predicted)), mpc.predicted[:, 1]])
+        rec.log("world/nmpc/predicted", rr.LineStrips3D([path], colors=[(0, 200, 255)], radii=0.008))
+    rec.log("nmpc/cost", rr.Scalars(float(mpc.stats.cost[-1])))
+    rec.log("nmpc/solve_ms", rr.Scalars(mpc.stats.solve_ms[-1]))
+    rec.log("nmpc/status", rr.TextLog(mpc.stats.status[-1]))
+
+
 def log_imu(rec: rr.RecordingStream, log: EpisodeLog) -> None:
     a = log.arrays()
     if not len(a["imu_t"]):

@@ -113,7 +113,7 @@ class Robot:
     TERRAIN_GROUP, ROBOT_GROUP = 1, 2
 
     def __init__(self, client: int, model: RobotModel, cfg: DictConfig, start_xyz: tuple[float, float, float]):
-        self.client, self.model, self.cfg = client, model, cfg
+        self.client, self.model = client, model
         # PyBullet caches URDFs by file name within a process: every load gets a fresh name.
         with tempfile.NamedTemporaryFile("w", suffix=f"_{next(_COUNTER)}.urdf", delete=False) as f:
             f.write(model.urdf)

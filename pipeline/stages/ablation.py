@@ -14,19 +14,18 @@ import torch
 from omegaconf import DictConfig
 from tqdm import tqdm
 
-from pipeline.kinematics.dataset import STATE_NAMES
+from pipeline.kinematics.dataset import STATE_NAMES, for_config
 from pipeline.kinematics.evaluation import per_step_rmse, rollout, windows
 from pipeline.kinematics.figures import plot_rmse, plot_trajectories
 from pipeline.kinematics.training import train
 from pipeline.results import Scalar
-from pipeline.stages.train import load_dataset
 from pipeline.tracking.mlflow import MlflowRun
 
 
 def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     torch.set_num_threads(int(cfg.model.train.threads))
     a = cfg.ablation
-    data = load_dataset(cfg)
+    data = for_config(cfg)
     train_data, test_data = data.train_test()
     dt, horizon = float(data.card["control_dt"]), int(a.horizon)
     types, seeds = [int(t) for t in a.types], [int(s) for s in a.seeds]

@@ -14,8 +14,10 @@ from omegaconf import DictConfig
 from tqdm import tqdm
 
 from pipeline.control.geometric import GeometricController
+from pipeline.control.nmpc import NeuralMpc, learned_model
 from pipeline.errors import ConfigError
 from pipeline.imu.readers import write_sim_log
+from pipeline.kinematics.model import check_compatible, store_dir
 from pipeline.metrics.indicators import raw_indicators
 from pipeline.results import Scalar
 from pipeline.sim import recording
@@ -24,14 +26,22 @@ from pipeline.sim.terrain import build_terrain
 from pipeline.tracking.mlflow import MlflowRun
 from pipeline.tracking.rerun import recording as rerun_recording
 
-CONTROLLERS = {"geometric": GeometricController.from_config}
+
+def neural_mpc(cfg: DictConfig) -> NeuralMpc:
+    """The NMPC with f_θ from ``controller.model`` or the model store entry of this config."""
+    path = Path(cfg.controller.model) if cfg.controller.model else store_dir(cfg) / "weights.npz"
+    f, jac, meta = learned_model(path)
+    check_compatible(meta, {"n_m": int(cfg.sim.sensing.n_m), "k": int(cfg.sim.sensing.history)}, str(path))
+    return NeuralMpc(cfg.controller, cfg.robot, cfg.sim, f, jac)
 
 
 def make_controller(cfg: DictConfig):
     name = cfg.controller.name
-    if name not in CONTROLLERS:
-        raise ConfigError(f"controller={name!r} cannot run in stage=control yet; available: {', '.join(CONTROLLERS)}")
-    return CONTROLLERS[name](cfg.controller, cfg.robot, float(cfg.sim.sensing.d_m))
+    if name == "geometric":
+        return GeometricController.from_config(cfg.controller, cfg.robot, float(cfg.sim.sensing.d_m))
+    if name == "nmpc_fixed":
+        return neural_mpc(cfg)
+    raise ConfigError(f"controller={name!r} cannot run in stage=control yet; available: geometric, nmpc_fixed")
 
 
 def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
@@ -49,6 +59,8 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
                 u = controller(obs)
                 obs = episode.step(u)
                 recording.log_step(rec, episode, obs, u)
+                if isinstance(controller, NeuralMpc):
+                    recording.log_plan(rec, controller)
                 bar.update()
         cpu = time.process_time() - t0
         recording.log_imu(rec, episode.log)
@@ -67,4 +79,9 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     }
     if success:
         metrics["time_to_goal_s"] = sim_t
+    if isinstance(controller, NeuralMpc):
+        st = controller.stats
+        metrics |= {"solver_failures": st.failures, "safe_stops": st.safe_stops, "cycles": len(st.solve_ms),
+                    "wall_solve_ms_median": float(np.median(st.solve_ms)),
+                    "wall_solve_ms_p99": float(np.percentile(st.solve_ms, 99))}
     return metrics

@@ -17,10 +17,6 @@ from pipeline.results import Scalar
 from pipeline.tracking.mlflow import MlflowRun
 
 
-def store_path(cfg: DictConfig) -> Path:
-    return Path(cfg.data.store) / f"dataset_s{ds.SCHEMA}_{ds.dataset_hash(cfg)}.npz"
-
-
 def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     t0 = time.perf_counter()
     with tqdm(total=int(cfg.data.samples), desc="datagen", unit="sample") as bar:
@@ -28,7 +24,7 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     wall = time.perf_counter() - t0
     path = ds.save(data, out_dir / "dataset.npz")
     (out_dir / "dataset_card.json").write_text(json.dumps(data.card, indent=2, sort_keys=True) + "\n")
-    store = store_path(cfg)
+    store = ds.store_path(cfg)
     store.parent.mkdir(parents=True, exist_ok=True)
     ds.save(data, store)
     run.log_artifact(out_dir / "dataset_card.json")

@@ -37,9 +37,7 @@ class MlflowMultirunCallback(Callback):
         rows = sweep_rows(sweep_dir)
         if rows and self._parent is not None:
             paths = write_table(rows, sweep_dir / "summary")
-            client = tracking.MlflowRun(tracking.ensure_experiment(config)[0], "", self._parent)
-            for p in paths:
-                client.log_artifact(p)
+            tracking.log_artifacts(config, self._parent, paths)
             log.info("multirun summary: %s", paths[1])
         if self._parent is not None:
             tracking.end_parent_run(config, self._parent)

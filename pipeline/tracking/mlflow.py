@@ -184,6 +184,12 @@ def start_parent_run(cfg: DictConfig, sweep_dir: Path, name: str) -> str:
     return run.info.run_id
 
 
+def log_artifacts(cfg: DictConfig, run_id: str, paths: list[Path]) -> None:
+    client = _client(cfg)
+    for path in paths:
+        client.log_artifact(run_id, str(path))
+
+
 def end_parent_run(cfg: DictConfig, run_id: str) -> None:
     """FINISHED when every child finished, FAILED otherwise; a no-op for a parent already ended."""
     client = _client(cfg)
