@@ -21,6 +21,7 @@ BENCHMARKS: dict[str, str] = {
     "sim": "pipeline.bench.sim",
     "datagen": "pipeline.bench.datagen",
     "train": "pipeline.bench.train",
+    "nmpc": "pipeline.bench.nmpc",
 }
 
 
