@@ -13,6 +13,7 @@ defaults:
   - imu: default
   - data: default
   - ablation: default
+  - adapt: default
   - _self_
 
 # The one seed: every RNG of a job is seeded from it (pipeline.seeding).

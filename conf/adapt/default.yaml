@@ -1,0 +1,24 @@
+# Language-guided adaptation (Sec. III-D): the editable set S (Table III) and the safety gate.
+# Nothing outside `editable` can be changed by the regulator. Initial values: controller.params.
+editable:
+  W_fwd:    {lb: 0.5,    ub: 10.0,  unit: "-",     meaning: "forward-progress tracking weight"}
+  W_z:      {lb: 0.05,   ub: 5.0,   unit: "-",     meaning: "COM height tracking weight"}
+  W_pitch:  {lb: 1.0,    ub: 40.0,  unit: "-",     meaning: "pitch tracking weight"}
+  W_front:  {lb: 0.5,    ub: 20.0,  unit: "-",     meaning: "front flipper angle tracking weight"}
+  W_rear:   {lb: 0.5,    ub: 20.0,  unit: "-",     meaning: "rear flipper angle tracking weight"}
+  R_v:      {lb: 1.0e-4, ub: 0.1,   unit: "-",     meaning: "speed input penalty"}
+  R_front:  {lb: 1.0e-3, ub: 0.5,   unit: "-",     meaning: "front flipper rate penalty"}
+  R_rear:   {lb: 1.0e-3, ub: 0.5,   unit: "-",     meaning: "rear flipper rate penalty"}
+  Kp_front: {lb: 0.5,    ub: 5.0,   unit: "1/s",   meaning: "front flipper feedforward P gain"}
+  Kd_front: {lb: 0.0,    ub: 1.0,   unit: "-",     meaning: "front flipper feedforward D gain"}
+  Kp_rear:  {lb: 0.5,    ub: 5.0,   unit: "1/s",   meaning: "rear flipper feedforward P gain"}
+  Kd_rear:  {lb: 0.0,    ub: 1.0,   unit: "-",     meaning: "rear flipper feedforward D gain"}
+  du_max:   {lb: 0.05,   ub: 0.4,   unit: "per step", meaning: "input rate limit"}
+  alpha_sm: {lb: 0.3,    ub: 1.0,   unit: "-",     meaning: "input smoothing factor"}
+  v_ref:    {lb: 0.05,   ub: 0.45,  unit: "m/s",   meaning: "speed target"}
+  v_min:    {lb: 0.0,    ub: 0.2,   unit: "m/s",   meaning: "lower speed bound"}
+  v_max:    {lb: 0.1,    ub: 0.5,   unit: "m/s",   meaning: "upper speed bound"}
+gate:
+  # eq. 17 projects onto ‖λ − λ_{t−1}‖∞ ≤ Δu_max; λ mixes weights, gains and speeds of very different
+  # scales, so the cap is read per parameter as rate_fraction × (ub − lb) of its range
+  rate_fraction: 0.25

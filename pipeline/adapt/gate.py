@@ -1,0 +1,120 @@
+"""From LLM text to a guarded update of λ (eqs. 16–19).
+
+``extract_edits`` reads one JSON object of edits out of arbitrary text (plain, inside a markdown
+fence, or with prose around it) and keeps only numeric entries of the editable set S (eq. 16b);
+``guarded_update`` clips to the bounds (eq. 17), projects onto the per-parameter rate cap around
+λ_{t−1} (eq. 18, cap = rate_fraction × range — see ``conf/adapt``), smooths with α_sm of λ_{t−1}
+(eq. 19) and checks feasibility (v_min < v_ref ≤ v_max, W, R ≻ 0) before applying; any failure keeps
+λ_{t−1}. Every dropped key or value is reported with its reason.
+"""
+
+import json
+import math
+import re
+from dataclasses import asdict, dataclass, fields
+
+import numpy as np
+from omegaconf import DictConfig
+
+from pipeline.control.nmpc import NmpcParams
+from pipeline.errors import ConfigError
+
+FENCE = re.compile(r"```(?:json)?\s*(.*?)```", re.S | re.I)
+
+
+@dataclass(frozen=True)
+class EditableSet:
+    names: tuple[str, ...]
+    lb: np.ndarray
+    ub: np.ndarray
+    rate_fraction: float
+
+    @classmethod
+    def from_config(cls, adapt: DictConfig) -> "EditableSet":
+        known = {f.name for f in fields(NmpcParams)}
+        names = tuple(adapt.editable)
+        unknown = set(names) - known
+        if unknown:
+            raise ConfigError(f"adapt.editable: {sorted(unknown)} are not NMPC parameters")
+        lb = np.array([float(adapt.editable[n].lb) for n in names])
+        ub = np.array([float(adapt.editable[n].ub) for n in names])
+        bad = [n for n, lo, hi in zip(names, lb, ub, strict=True) if not lo < hi]
+        if bad:
+            raise ConfigError(f"adapt.editable: lb ≥ ub for {bad}")
+        return cls(names, lb, ub, float(adapt.gate.rate_fraction))
+
+    def vector(self, params: NmpcParams) -> np.ndarray:
+        return np.array([getattr(params, n) for n in self.names])
+
+
+def _json_objects(text: str) -> list[str]:
+    """Candidate JSON objects: fenced blocks first, then every balanced {...} span in the text."""
+    candidates = [m.group(1) for m in FENCE.finditer(text)]
+    depth, start = 0, None
+    for i, ch in enumerate(text):
+        if ch == "{":
+            start = i if depth == 0 else start
+            depth += 1
+        elif ch == "}" and depth:
+            depth -= 1
+            if depth == 0:
+                candidates.append(text[start: i + 1])
+    return [text.strip(), *candidates]
+
+
+def extract_edits(text: str, editable: EditableSet) -> tuple[dict[str, float], list[tuple[str, str]]]:
+    """(edits restricted to S, [(key, why dropped)]); no parsable object → no edits."""
+    obj = None
+    for candidate in _json_objects(text if isinstance(text, str) else ""):
+        try:
+            parsed = json.loads(candidate)
+        except (json.JSONDecodeError, ValueError):
+            continue
+        if isinstance(parsed, dict):
+            obj = parsed
+            break
+    if obj is None:
+        return {}, [("*", "no JSON object in the response")]
+    edits, dropped = {}, []
+    for key, value in obj.items():
+        if key not in editable.names:
+            dropped.append((str(key), "not in the editable set"))
+            continue
+        if isinstance(value, bool) or not isinstance(value, int | float | str):
+            dropped.append((key, f"not a number: {value!r}"[:120]))
+            continue
+        try:
+            number = float(value)
+        except ValueError:
+            dropped.append((key, f"not a number: {value!r}"[:120]))
+            continue
+        if not math.isfinite(number):
+            dropped.append((key, f"not finite: {value!r}"))
+            continue
+        edits[key] = number
+    return edits, dropped
+
+
+def feasible(params: NmpcParams) -> str | None:
+    """None when λ may be applied, else the reason."""
+    if not params.v_min < params.v_ref <= params.v_max:
+        return f"v_min < v_ref ≤ v_max fails ({params.v_min:g}, {params.v_ref:g}, {params.v_max:g})"
+    if np.any(params.W <= 0) or np.any(params.R <= 0):
+        return "W, R must be positive definite"
+    return None
+
+
+def guarded_update(prev: NmpcParams, edits: dict[str, float], editable: EditableSet) -> tuple[NmpcParams, dict]:
+    """λ_t from λ_{t−1} and the extracted edits (eqs. 17–19); infeasible → λ_{t−1}."""
+    lam_prev = editable.vector(prev)
+    proposed = np.array([edits.get(n, v) for n, v in zip(editable.names, lam_prev, strict=True)])
+    clipped = np.clip(proposed, editable.lb, editable.ub)                       # eq. 17
+    cap = editable.rate_fraction * (editable.ub - editable.lb)
+    projected = np.clip(clipped, lam_prev - cap, lam_prev + cap)                # eq. 18 (ℓ∞ ball, per parameter)
+    lam = (1 - prev.alpha_sm) * lam_prev + prev.alpha_sm * projected            # eq. 19
+    candidate = NmpcParams(**{**asdict(prev), **dict(zip(editable.names, lam.tolist(), strict=True))})
+    reason = feasible(candidate)
+    report = {"clipped": [n for n, a, b in zip(editable.names, proposed, clipped, strict=True) if a != b],
+              "rate_limited": [n for n, a, b in zip(editable.names, clipped, projected, strict=True) if a != b],
+              "rejected": reason}
+    return (prev, report) if reason else (candidate, report)
