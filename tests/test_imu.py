@@ -14,8 +14,7 @@ from hydra import compose, initialize_config_dir
 from pipeline import REPO_ROOT
 from pipeline.errors import InputError
 from pipeline.imu.analysis import analyse, impact_events, moving_average, summary_metrics
-from pipeline.imu.log import TimebasePolicy, clean_timebase
-from pipeline.imu.readers import G0, read_log, write_sim_log
+from pipeline.imu.readers import G0, load, read_log, write_sim_log
 from pipeline.tracking.rerun import entity_paths
 from tests.conftest import SHARED, error_lines, mlflow_runs, run_cli
 
@@ -38,7 +37,7 @@ def opts():
 
 
 def analyse_file(path: Path, opts, fmt: str = "auto"):
-    imu = clean_timebase(read_log(path, fmt, opts), TimebasePolicy(**opts.timebase))
+    imu = load(path, fmt, opts)
     res = analyse(imu, opts)
     return imu, res, summary_metrics(imu, res)
 

@@ -13,15 +13,14 @@ import pandas as pd
 from omegaconf import DictConfig
 
 from pipeline.imu.analysis import analyse
-from pipeline.imu.log import TimebasePolicy, clean_timebase
-from pipeline.imu.readers import read_log
+from pipeline.imu.readers import load
 from pipeline.imu.views import log_signals, plot_residual_and_speed
 
 Row = tuple[str, float | int | str, str]
 
 
 def hour_long_csv(source: Path, opts: DictConfig, hours: float, rate_hz: float, path: Path) -> int:
-    one = clean_timebase(read_log(source, opts.format, opts), TimebasePolicy(**opts.timebase))
+    one = load(source, opts.format, opts)
     n = round(hours * 3600 * rate_hz)
     idx = np.arange(n) % len(one.t)
     frame = pd.DataFrame({"time": np.arange(n) / rate_hz,
@@ -37,7 +36,7 @@ def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int], list[Ro
     n = hour_long_csv(Path(opts.log), opts, float(b.hours), float(b.rate_hz), log_path)
 
     t0 = time.perf_counter()
-    imu = clean_timebase(read_log(log_path, "csv", {**opts, "reference": "none"}), TimebasePolicy(**opts.timebase))
+    imu = load(log_path, "csv", {**opts, "reference": "none"})
     t1 = time.perf_counter()
     res = analyse(imu, opts)
     t2 = time.perf_counter()

@@ -34,7 +34,7 @@ from omegaconf import DictConfig
 
 from pipeline.control.geometric import GeometricController
 from pipeline.errors import ConfigError, InputError
-from pipeline.kinematics.features import HISTORY_WIDTH, n_inputs
+from pipeline.kinematics.features import HISTORY_WIDTH, absolute_history, make_inputs, n_inputs
 from pipeline.sim.episode import Observation
 
 
@@ -171,10 +171,8 @@ class Problem:
         H, k = self.horizon, self.k
         S, U = w[: 5 * H].reshape(H, 5), w[5 * H:].reshape(H, 3)
         seq = np.vstack([history_abs, np.hstack([S, U])])
-        rows = np.stack([seq[j: j + k] for j in range(H)]).copy()
-        rows[:, :, 0] -= s0[0]
-        rows[:, :, 1] -= s0[1]
-        return np.hstack([np.tile(heights - s0[1], (H, 1)), rows.reshape(H, -1), U])
+        rows = np.stack([seq[j: j + k] for j in range(H)])
+        return make_inputs(np.tile(heights, (H, 1)), np.tile(s0[:2], (H, 1)), rows, U)
 
     def rollout(self, U: np.ndarray, s0: np.ndarray, history_abs: np.ndarray, heights: np.ndarray) -> np.ndarray:
         """ŝ_1..ŝ_H (H × 5) by forward simulation of f_θ with the buffer recursion (a consistent w)."""
@@ -314,8 +312,7 @@ class NeuralMpc:
     def __call__(self, obs: Observation) -> np.ndarray:
         t0 = time.perf_counter()
         s_ref, u_ff = self.references(obs)
-        history_abs = obs.history.copy()
-        history_abs[:, 0] += obs.state[0]
+        history_abs = absolute_history(obs.history[None], obs.state[None])[0]
         args = (obs.state, history_abs, obs.height_sequence)
         try:
             w, cost, status = self.solve(self.warm_start(*args), *args, s_ref, u_ff, self.rti_iterations)

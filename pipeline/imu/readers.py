@@ -16,7 +16,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline.errors import InputError
-from pipeline.imu.log import ImuLog, SpeedReference
+from pipeline.imu.log import ImuLog, SpeedReference, TimebasePolicy, clean_timebase
 
 log = logging.getLogger(__name__)
 
@@ -55,6 +55,11 @@ def read_log(path: Path, fmt: str, opts: Mapping) -> ImuLog:
     if fmt not in readers:
         raise InputError(f"imu.format={fmt!r} is unknown; use auto or one of {', '.join(FORMATS)}")
     return readers[fmt](path, opts)
+
+
+def load(path: Path, fmt: str, opts: Mapping) -> ImuLog:
+    """``read_log`` then ``clean_timebase`` with the policy in ``opts.timebase``: what analyses consume."""
+    return clean_timebase(read_log(path, fmt, opts), TimebasePolicy(**opts["timebase"]))
 
 
 # --------------------------------------------------------------------------------------------- CSV

@@ -11,8 +11,7 @@ from pathlib import Path
 from omegaconf import DictConfig
 
 from pipeline.imu.analysis import analyse, summary_metrics
-from pipeline.imu.log import TimebasePolicy, clean_timebase
-from pipeline.imu.readers import read_log
+from pipeline.imu.readers import load
 from pipeline.imu.views import log_signals, plot_residual_and_speed, rerun_views
 from pipeline.results import Scalar
 from pipeline.tracking.mlflow import MlflowRun
@@ -22,7 +21,7 @@ from pipeline.tracking.rerun import recording
 def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     opts = cfg.imu
     t_start = time.perf_counter()
-    imu = clean_timebase(read_log(Path(opts.log), opts.format, opts), TimebasePolicy(**opts.timebase))
+    imu = load(Path(opts.log), opts.format, opts)
     result = analyse(imu, opts)
     wall_analysis = time.perf_counter() - t_start
 

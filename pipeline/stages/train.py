@@ -42,9 +42,10 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     shutil.copytree(out_dir / "model", store, dirs_exist_ok=True)
     for f in [*files, out_dir / "model" / "card.json"]:
         run.log_artifact(f, "model")
-    rmse = per_step_rmse(test_data, model.predict, 10, float(data.card["control_dt"]))
+    horizon = int(cfg.ablation.horizon)
+    rmse = per_step_rmse(test_data, model.predict, horizon, float(data.card["control_dt"]))
     return {"samples_train": train_data.n, "samples_test": test_data.n, "epochs": card["epochs"],
             "best_val_fit": card["best_val_fit"], "first_train_loss": card["first_train_total"],
             "final_train_loss": card["final_train_total"], "model_hash": card["model_hash"],
-            **{f"rmse_{c}_step{j}": float(v[j - 1]) for c, v in rmse.items() for j in (1, 10)},
+            **{f"rmse_{c}_step{j}": float(v[j - 1]) for c, v in rmse.items() for j in (1, horizon)},
             "wall_training_s": wall}
