@@ -6,7 +6,7 @@ defaults:
   - robot: nubot
   - terrain: stairs_up
   - model: residual_mlp
-  - controller: geometric   # the baseline; controller=nmpc_fixed needs the model stage=train stores
+  - controller: nmpc_adaptive  # the paper's method; it and nmpc_fixed need the model stage=train stores
   - llm: rules
   - tracking: local
   - bench: startup

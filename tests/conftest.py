@@ -37,3 +37,48 @@ def mlflow_runs(uri: str) -> list:
 
 def error_lines(proc: subprocess.CompletedProcess) -> list[str]:
     return [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+
+
+NETGUARD = REPO / "tests" / "netguard"
+
+
+def offline_env() -> dict[str, str]:
+    """Environment for a CLI subprocess that must not touch the network (see tests/netguard)."""
+    return {"PYTHONPATH": os.pathsep.join(filter(None, [str(NETGUARD), os.environ.get("PYTHONPATH", "")]))}
+
+
+@pytest.fixture
+def no_network(monkeypatch):
+    """In-process socket guard: any IPv4/IPv6 connection attempt fails, and the test with it."""
+    import socket
+
+    attempts: list = []
+    connect = socket.socket.connect
+
+    def guarded(self, address):
+        if self.family in (socket.AF_INET, socket.AF_INET6):
+            attempts.append(address)
+            raise OSError(f"network attempt to {address!r} under no_network")
+        return connect(self, address)
+
+    monkeypatch.setattr(socket.socket, "connect", guarded)
+    monkeypatch.setattr(socket.socket, "connect_ex", guarded)
+    yield attempts
+    assert not attempts, f"network attempts: {attempts}"
+
+
+@pytest.fixture(scope="session")
+def trained_weights(tmp_path_factory) -> Path:
+    """A small f_θ trained on block episodes (600 samples, seconds): weights.npz for closed loops."""
+    from pipeline.kinematics import dataset as ds
+    from pipeline.kinematics.model import export
+    from pipeline.kinematics.training import train
+    from tests.test_sim import config
+
+    cfg = config("controller=nmpc_fixed", "terrain=block", "data.samples=600", "data.max_episode_s=15")
+    tr, te = ds.generate(cfg).train_test()
+    model, result = train(config("model.train.max_epochs=300", "model.train.lr=1e-3").model, tr, te, seed=0,
+                          loss_type=3)
+    out = tmp_path_factory.mktemp("trained_model")
+    export(model, result["meta"], out)
+    return out / "weights.npz"

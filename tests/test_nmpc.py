@@ -6,10 +6,8 @@ import torch
 
 from pipeline.control.nmpc import NeuralMpc, NmpcParams, Problem, analytic_model, learned_model
 from pipeline.errors import ConfigError, InputError
-from pipeline.kinematics import dataset as ds
 from pipeline.kinematics.features import absolute_history, make_inputs, n_inputs, push_history
 from pipeline.kinematics.model import ResidualMLP, export
-from pipeline.kinematics.training import train
 from pipeline.sim.episode import Episode
 from pipeline.sim.terrain import build_terrain
 from tests.test_sim import D_M, config
@@ -116,18 +114,14 @@ def test_an_injected_solver_failure_takes_the_fallback_path() -> None:
     assert set(mpc.stats.status[-14:]) == {"qp_failed"}
 
 
-def test_closed_loop_on_a_block_with_the_learned_model(tmp_path) -> None:
-    cfg = config("controller=nmpc_fixed", "terrain=block", "data.samples=600", "data.max_episode_s=15")
-    data = ds.generate(cfg)
-    tr, te = data.train_test()
-    mcfg = config("model.train.max_epochs=300", "model.train.lr=1e-3").model
-    model, result = train(mcfg, tr, te, seed=0, loss_type=3)
-    export(model, result["meta"], tmp_path)
-    f, jac, _ = learned_model(tmp_path / "weights.npz")
+def test_closed_loop_on_a_block_with_the_learned_model(trained_weights) -> None:
+    cfg = config("controller=nmpc_fixed", "terrain=block")
+    f, jac, _ = learned_model(trained_weights)
     mpc = NeuralMpc(cfg.controller, cfg.robot, cfg.sim, f, jac)
     ep, _, log = run_closed_loop(cfg, mpc)
     assert ep.success, f"x={log['state'][-1, 0]:.2f}, failures={mpc.stats.failures}"
-    assert mpc.stats.safe_stops == 0 and log["state"][:, 2].max() > np.radians(10)
+    climbed = log["state"][:, 1].max() - log["state"][0, 1]
+    assert mpc.stats.safe_stops == 0 and climbed > 0.8 * cfg.terrain.height  # over the block, not through it
 
 
 def test_bad_construction_is_a_clear_error() -> None:

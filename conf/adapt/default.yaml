@@ -22,3 +22,8 @@ gate:
   # eq. 17 projects onto ‖λ − λ_{t−1}‖∞ ≤ Δu_max; λ mixes weights, gains and speeds of very different
   # scales, so the cap is read per parameter as rate_fraction × (ub − lb) of its range
   rate_fraction: 0.25
+prompt:
+  # the terrain summary of M_t in the prompt (and the terrain class that triggers guidance)
+  lookahead_m: 0.8       # how far ahead of the robot's centre a rise or drop counts
+  edge_tolerance: 0.04   # height changes below this are flat (m)
+  profile_stride: 2      # the height profile ahead, every this many bins

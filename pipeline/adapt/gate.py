@@ -28,6 +28,8 @@ class EditableSet:
     lb: np.ndarray
     ub: np.ndarray
     rate_fraction: float
+    units: tuple[str, ...]
+    meanings: tuple[str, ...]
 
     @classmethod
     def from_config(cls, adapt: DictConfig) -> "EditableSet":
@@ -41,7 +43,8 @@ class EditableSet:
         bad = [n for n, lo, hi in zip(names, lb, ub, strict=True) if not lo < hi]
         if bad:
             raise ConfigError(f"adapt.editable: lb ≥ ub for {bad}")
-        return cls(names, lb, ub, float(adapt.gate.rate_fraction))
+        return cls(names, lb, ub, float(adapt.gate.rate_fraction), tuple(str(adapt.editable[n].unit) for n in names),
+                   tuple(str(adapt.editable[n].meaning) for n in names))
 
     def vector(self, params: NmpcParams) -> np.ndarray:
         return np.array([getattr(params, n) for n in self.names])
@@ -62,17 +65,25 @@ def _json_objects(text: str) -> list[str]:
     return [text.strip(), *candidates]
 
 
-def extract_edits(text: str, editable: EditableSet) -> tuple[dict[str, float], list[tuple[str, str]]]:
-    """(edits restricted to S, [(key, why dropped)]); no parsable object → no edits."""
-    obj = None
+def _first_object(text: str) -> dict | None:
     for candidate in _json_objects(text if isinstance(text, str) else ""):
         try:
             parsed = json.loads(candidate)
         except (json.JSONDecodeError, ValueError):
             continue
         if isinstance(parsed, dict):
-            obj = parsed
-            break
+            return parsed
+    return None
+
+
+def has_json_object(text: str) -> bool:
+    """Parseable in the sense of eq. 16b: the text holds a JSON object (only such answers are cached)."""
+    return _first_object(text) is not None
+
+
+def extract_edits(text: str, editable: EditableSet) -> tuple[dict[str, float], list[tuple[str, str]]]:
+    """(edits restricted to S, [(key, why dropped)]); no parsable object → no edits."""
+    obj = _first_object(text)
     if obj is None:
         return {}, [("*", "no JSON object in the response")]
     edits, dropped = {}, []

@@ -16,8 +16,11 @@ call — and solves the QP
 from a warm start that shifts the previous plan. One iteration per cycle is the RTI scheme.
 
 References (GenerateReference(M)): x from the ramped speed (eq. 14), the ramp reaching v_ref at
-the last stage and starting from the last command — from the measured speed, as the paper writes,
-the first input equals that speed, so a robot slowed by an obstacle never accelerates again;
+the last stage and starting from the last command, never below v_0 (the paper's initial command) —
+from the measured speed, as the paper writes, the first input equals that speed, so a robot slowed
+by an obstacle never accelerates again; and a ramp from a near-zero command (after a stop or the
+adaptive controller's freeze) asks for so little progress that, in front of a step, not pitching
+up is cheaper than moving: the robot stalls;
 z following the terrain under x_ref at the current clearance; pitch the terrain slope over the
 track length; flipper angles the geometric controller's targets for M_t (held over the horizon).
 Feedforward (eq. 13): per-pair PD on the flipper references; the speed channel is the ramp. u_ff is
@@ -230,7 +233,8 @@ class NeuralMpc:
         qp = str(ctrl.solver.qp)
         self.qp = ca.conic("nmpc_qp", qp, {"h": ca.Sparsity.dense(n_w, n_w), "a": ca.Sparsity.dense(n_g, n_w)},
                            {**quiet.get(qp, {}), "error_on_fail": False})
-        self.u_prev = np.array([float(ctrl.v0), 0.0, 0.0])
+        self.v0 = float(ctrl.v0)
+        self.u_prev = np.array([self.v0, 0.0, 0.0])
         self.plan: np.ndarray | None = None       # U of the last good solve (H × 3)
         self.predicted: np.ndarray | None = None  # ŝ_1..H of the last good solve
         self.stats = SolveStats()
@@ -261,7 +265,7 @@ class NeuralMpc:
             return np.interp(x - s[0], offsets, obs.height_sequence)
 
         # eq. 14 from the last command, reaching v_ref at the last stage (see the module docstring)
-        v0 = float(np.clip(self.u_prev[0], p.v_min, p.v_max))
+        v0 = float(np.clip(max(self.u_prev[0], self.v0), p.v_min, p.v_max))
         v_ramp = v0 + np.arange(1, H + 1) / H * (p.v_ref - v0)
         x_ref = s[0] + np.concatenate([[0.0], np.cumsum(v_ramp * self.dt)])
         clearance = s[1] - ground(np.array([s[0]]))[0]
@@ -335,6 +339,12 @@ class NeuralMpc:
         self.stats.cost.append(cost)
         self.stats.status.append(status)
         return u
+
+    def hold(self) -> np.ndarray:
+        """Frozen actuation while λ is updated (Algorithm 1): a zero command; the plan, made under the
+        old λ, is dropped, so the next cycle warm-starts from a rollout."""
+        self.u_prev, self.plan, self.predicted = np.zeros(3), None, None
+        return self.u_prev.copy()
 
     def _fallback(self) -> None:
         """The shifted previous plan while it lasts (``plan``), then a safe stop (``plan`` None)."""

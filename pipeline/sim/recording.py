@@ -19,7 +19,8 @@ def views() -> list[rrb.View]:
     return [rrb.Spatial3DView(origin="/world", name="robot, terrain, lidar, height sequence"),
             rrb.TimeSeriesView(origin="/state", name="task state s_t"),
             rrb.TimeSeriesView(origin="/command", name="command u_t"),
-            rrb.TimeSeriesView(origin="/imu", name="IMU")]
+            rrb.TimeSeriesView(origin="/imu", name="IMU"),
+            rrb.TimeSeriesView(origin="/adapt/lambda", name="λ (language-guided updates)")]
 
 
 def log_scene(rec: rr.RecordingStream, episode: Episode) -> None:
@@ -79,6 +80,17 @@ def log_plan(rec: rr.RecordingStream, mpc) -> None:
     rec.log("nmpc/cost", rr.Scalars(float(mpc.stats.cost[-1])))
     rec.log("nmpc/solve_ms", rr.Scalars(mpc.stats.solve_ms[-1]))
     rec.log("nmpc/status", rr.TextLog(mpc.stats.status[-1]))
+
+
+def log_update(rec: rr.RecordingStream, update) -> None:
+    """A language-guided update (a frozen cycle): instruction, answer, gate outcome and the new λ."""
+    rec.log("adapt/instruction", rr.TextLog(update.instruction))
+    outcome = update.error or update.gate.get("rejected") or f"applied {sorted(update.changed)}"
+    rec.log("adapt/outcome", rr.TextLog(f"{'cached' if update.cached else 'called'} {update.key[:12]}: {outcome}"))
+    rec.log("adapt/response", rr.TextLog(update.response[:2000]))
+    for name, value in update.after.items():
+        rec.log(f"adapt/lambda/{name}", rr.Scalars(value))
+    rec.log("nmpc/status", rr.TextLog("frozen: λ update"))
 
 
 def log_imu(rec: rr.RecordingStream, log: EpisodeLog) -> None:

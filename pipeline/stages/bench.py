@@ -22,6 +22,7 @@ BENCHMARKS: dict[str, str] = {
     "datagen": "pipeline.bench.datagen",
     "train": "pipeline.bench.train",
     "nmpc": "pipeline.bench.nmpc",
+    "cache": "pipeline.bench.cache",
 }
 
 

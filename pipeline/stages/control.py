@@ -6,6 +6,7 @@ indicators, ``episode.npz`` (control-rate log), ``imu.npz`` (the simulator's IMU
 ``stage=imu imu.format=sim``), ``episode.rrd``.
 """
 
+import json
 import time
 from pathlib import Path
 
@@ -13,6 +14,8 @@ import numpy as np
 from omegaconf import DictConfig
 from tqdm import tqdm
 
+from pipeline.adapt.regulator import LanguageRegulator
+from pipeline.control.adaptive import AdaptiveNmpc
 from pipeline.control.geometric import GeometricController
 from pipeline.control.nmpc import NeuralMpc, learned_model
 from pipeline.errors import ConfigError
@@ -41,13 +44,37 @@ def make_controller(cfg: DictConfig):
         return GeometricController.from_config(cfg.controller, cfg.robot, float(cfg.sim.sensing.d_m))
     if name == "nmpc_fixed":
         return neural_mpc(cfg)
-    raise ConfigError(f"controller={name!r} cannot run in stage=control yet; available: geometric, nmpc_fixed")
+    if name == "nmpc_adaptive":
+        return AdaptiveNmpc(neural_mpc(cfg), LanguageRegulator(cfg.llm, cfg.adapt), cfg.controller.guidance,
+                            cfg.adapt, float(cfg.robot.track.wheel_base))
+    raise ConfigError(f"controller={name!r} cannot run in stage=control yet; available: geometric, nmpc_fixed, "
+                      "nmpc_adaptive")
+
+
+def adaptation_metrics(controller: AdaptiveNmpc, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
+    """Every λ change to MLflow (step = control cycle) and ``adaptation.jsonl``; counts and final λ."""
+    updates = controller.updates
+    path = out_dir / "adaptation.jsonl"
+    path.write_text("".join(json.dumps(u.as_dict(), ensure_ascii=False) + "\n" for u in updates))
+    run.log_artifact(path)
+    for u in updates:
+        if u.changed:
+            run.log_metrics({f"lambda.{k}": v for k, v in u.changed.items()}, step=u.cycle)
+    # how many answers came from the cache is bookkeeping, not a result: a first run records, a second replays
+    run.set_tags({"llm.cache_hits": sum(u.cached for u in updates), "llm.model": controller.regulator.model})
+    final = controller.mpc.params
+    return {"adapt_instructions": len(updates), "adapt_applied": sum(bool(u.changed) for u in updates),
+            "adapt_rejected": sum(bool(u.gate.get("rejected")) for u in updates),
+            "adapt_errors": sum(u.error is not None for u in updates),
+            "adapt_dropped_keys": sum(len(u.dropped) for u in updates),
+            **{f"lambda_final.{n}": getattr(final, n) for n in controller.regulator.editable.names}}
 
 
 def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     rng = np.random.default_rng(int(cfg.seed))
     terrain = build_terrain(cfg.terrain, float(cfg.sim.sensing.d_m), rng)
     controller = make_controller(cfg)
+    mpc = controller.mpc if isinstance(controller, AdaptiveNmpc) else controller
     steps = round(float(cfg.sim.timeout_s) / float(cfg.sim.control_dt))
     with Episode(cfg.sim, cfg.robot, terrain, int(cfg.seed)) as episode, \
             rerun_recording(out_dir, "episode", run, views=recording.views()) as rec:
@@ -59,8 +86,10 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
                 u = controller(obs)
                 obs = episode.step(u)
                 recording.log_step(rec, episode, obs, u)
-                if isinstance(controller, NeuralMpc):
-                    recording.log_plan(rec, controller)
+                if isinstance(controller, AdaptiveNmpc) and controller.frozen:
+                    recording.log_update(rec, controller.updates[-1])
+                elif isinstance(mpc, NeuralMpc):
+                    recording.log_plan(rec, mpc)
                 bar.update()
         cpu = time.process_time() - t0
         recording.log_imu(rec, episode.log)
@@ -79,8 +108,11 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     }
     if success:
         metrics["time_to_goal_s"] = sim_t
-    if isinstance(controller, NeuralMpc):
-        st = controller.stats
+    if isinstance(controller, AdaptiveNmpc):
+        controller.regulator.close()
+        metrics |= adaptation_metrics(controller, out_dir, run)
+    if isinstance(mpc, NeuralMpc):
+        st = mpc.stats
         metrics |= {"solver_failures": st.failures, "safe_stops": st.safe_stops, "cycles": len(st.solve_ms),
                     "wall_solve_ms_median": float(np.median(st.solve_ms)),
                     "wall_solve_ms_p99": float(np.percentile(st.solve_ms, 99))}

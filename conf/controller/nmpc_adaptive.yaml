@@ -1,0 +1,15 @@
+# Language-guided terrain-adaptive NMPC (Sec. III-D, Algorithm 1): the fixed NMPC's problem and λ_0,
+# plus operator guidance. The regulator is chosen with llm=… (rules | qwen_plus | openai_compatible),
+# the editable set and the safety gate with adapt=….
+defaults:
+  - nmpc_fixed
+  - _self_
+
+name: nmpc_adaptive
+guidance:
+  on_class:     # the operator's instruction for the terrain class ahead: at t = 0 and on every class change
+    flat: "Drive efficiently towards the goal on flat ground."
+    ascend: "Climb the step steadily: keep the pitch moderate and both flipper pairs in contact."
+    descend: "Descend the stairs gently, avoid impacts."
+  hold_cycles: 3  # a new class counts once it persists this many control cycles
+  schedule: []    # extra timed instructions, e.g. [{at_s: 4.0, text: "slow down, people ahead"}]

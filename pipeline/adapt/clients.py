@@ -1,0 +1,223 @@
+"""The LLM behind eq. 15b: DashScope (the paper's Qwen-Plus), any OpenAI-compatible server, or the
+offline rule-based regulator. Every client maps an ``LlmRequest`` to a ``Completion`` or raises
+``LlmError``; ``complete`` adds the timeouts, bounded retries with backoff on 429/5xx/timeouts and
+the overall deadline. API keys come from the environment only and never leave this module.
+"""
+
+import hashlib
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+from omegaconf import DictConfig, OmegaConf
+
+from pipeline.adapt.prompt import context_of
+from pipeline.errors import ConfigError
+
+# Sampling parameters that reach the provider and the cache key; anything else in llm.sampling is an error,
+# so no setting can change the answer without changing the key.
+SAMPLING_KEYS = ("temperature", "seed", "top_p", "max_tokens", "response_format")
+
+
+@dataclass(frozen=True)
+class LlmRequest:
+    provider: str
+    model: str
+    template_version: str
+    messages: list[dict[str, str]]
+    sampling: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Completion:
+    text: str
+    returned_model: str
+    finish_reason: str
+    usage: dict[str, int]
+    latency_s: float
+    sdk: str
+
+
+class LlmError(RuntimeError):
+    def __init__(self, message: str, retryable: bool = False):
+        super().__init__(message)
+        self.retryable = retryable
+
+
+class Client(Protocol):
+    provider: str
+    model: str
+
+    def __call__(self, request: LlmRequest, timeout_s: float) -> Completion: ...
+
+
+def sampling_of(llm: DictConfig) -> dict[str, Any]:
+    sampling = OmegaConf.to_container(llm.sampling, resolve=True) if llm.get("sampling") else {}
+    unknown = set(sampling) - set(SAMPLING_KEYS)
+    if unknown:
+        raise ConfigError(f"llm.sampling: {sorted(unknown)} not allowed (allowed: {', '.join(SAMPLING_KEYS)})")
+    return sampling
+
+
+def api_key(llm: DictConfig) -> str | None:
+    """The key from the environment variable ``llm.api_key_env`` (null: a local server without keys)."""
+    if not llm.get("api_key_env"):
+        return None
+    key = os.environ.get(str(llm.api_key_env), "")
+    if not key:
+        raise ConfigError(f"llm={llm.provider}: set the API key in the environment variable {llm.api_key_env} "
+                          "(keys are never read from configs)")
+    return key
+
+
+def _retryable_status(status: int) -> bool:
+    return status == 429 or status >= 500
+
+
+class DashScopeClient:
+    """``dashscope.Generation.call`` in message format; non-200 answers come back as objects, not raised."""
+
+    provider = "dashscope"
+
+    def __init__(self, llm: DictConfig):
+        import dashscope
+
+        self.model, self._key = str(llm.model), api_key(llm)
+        if llm.get("base_url"):
+            dashscope.base_http_api_url = str(llm.base_url)
+        self._sdk = f"dashscope {dashscope.__version__}"
+
+    def __call__(self, request: LlmRequest, timeout_s: float) -> Completion:
+        import dashscope
+        import requests
+
+        t0 = time.perf_counter()
+        try:
+            rsp = dashscope.Generation.call(model=request.model, messages=request.messages, api_key=self._key,
+                                            result_format="message", request_timeout=timeout_s, **request.sampling)
+        except requests.exceptions.Timeout as exc:
+            raise LlmError(f"DashScope: no answer within {timeout_s:.1f} s", retryable=True) from exc
+        except (ValueError, KeyError, TypeError) as exc:  # an unreadable body (requests' JSONDecodeError too)
+            raise LlmError(f"DashScope: unreadable answer ({type(exc).__name__}: {exc})"[:200]) from exc
+        except (requests.exceptions.ConnectionError, OSError) as exc:
+            raise LlmError(f"DashScope: connection failed ({type(exc).__name__})", retryable=True) from exc
+        if rsp.status_code != 200:
+            raise LlmError(f"DashScope HTTP {rsp.status_code} {rsp.code}: {rsp.message}"[:300],
+                           retryable=_retryable_status(int(rsp.status_code)))
+        try:
+            choice = rsp.output.choices[0]
+            text = choice["message"]["content"]
+        except (AttributeError, IndexError, KeyError, TypeError) as exc:
+            raise LlmError("DashScope: HTTP 200 without output.choices[0].message.content") from exc
+        usage = {k: int(v) for k, v in (rsp.usage or {}).items() if isinstance(v, int)}
+        return Completion(str(text), str(getattr(rsp.output, "model", None) or request.model),
+                          str(choice.get("finish_reason", "")), usage, time.perf_counter() - t0, self._sdk)
+
+
+class OpenAICompatibleClient:
+    """Chat completions on any OpenAI-compatible endpoint (vLLM, Ollama, DashScope compatible mode)."""
+
+    provider = "openai"
+
+    def __init__(self, llm: DictConfig):
+        import openai
+
+        if not llm.get("base_url"):
+            raise ConfigError("llm.base_url: an OpenAI-compatible server needs its URL (e.g. http://localhost:8000/v1)")
+        self.model = str(llm.model)
+        self._client = openai.OpenAI(api_key=api_key(llm) or "not-needed", base_url=str(llm.base_url),
+                                     max_retries=0)
+        self._sdk = f"openai {openai.__version__}"
+
+    def __call__(self, request: LlmRequest, timeout_s: float) -> Completion:
+        import openai
+
+        t0 = time.perf_counter()
+        try:
+            rsp = self._client.chat.completions.create(model=request.model, messages=request.messages,
+                                                       timeout=timeout_s, **request.sampling)
+        except openai.APITimeoutError as exc:
+            raise LlmError(f"OpenAI-compatible server: no answer within {timeout_s:.1f} s", retryable=True) from exc
+        except openai.APIConnectionError as exc:
+            raise LlmError("OpenAI-compatible server: connection failed", retryable=True) from exc
+        except openai.APIStatusError as exc:
+            raise LlmError(f"OpenAI-compatible server HTTP {exc.status_code}: {exc.message}"[:300],
+                           retryable=_retryable_status(exc.status_code)) from exc
+        except (openai.APIResponseValidationError, ValueError) as exc:
+            raise LlmError(f"OpenAI-compatible server: unreadable answer ({type(exc).__name__}: {exc})"[:200]) from exc
+        if not rsp.choices or rsp.choices[0].message.content is None:
+            raise LlmError("OpenAI-compatible server: an answer without choices[0].message.content")
+        counts = {"prompt_tokens", "completion_tokens", "total_tokens"}
+        usage = rsp.usage.model_dump(include=counts) if rsp.usage else {}
+        return Completion(rsp.choices[0].message.content, str(rsp.model or request.model),
+                          str(rsp.choices[0].finish_reason or ""), usage, time.perf_counter() - t0, self._sdk)
+
+
+class RulesClient:
+    """Not an LLM: a transparent regulator over the prompt's context (terrain class, instruction).
+
+    Every rule of ``llm.rules`` whose terrain classes contain the context's class and whose keywords
+    (any; none = always) occur in the instruction contributes its edits, later rules overriding
+    earlier ones. The answer is prose naming the matched rules plus a fenced JSON object, so it
+    takes the same extraction path as an LLM's. The model name carries a hash of the rule table:
+    editing a rule never replays an old answer.
+    """
+
+    provider = "rules"
+
+    def __init__(self, llm: DictConfig):
+        self.rules = OmegaConf.to_container(llm.rules, resolve=True)
+        for i, rule in enumerate(self.rules):
+            missing = {"name", "terrain", "edits"} - set(rule)
+            if missing:
+                raise ConfigError(f"llm.rules[{i}]: missing {sorted(missing)}")
+        table = json.dumps(self.rules, sort_keys=True, separators=(",", ":"))
+        self.model = f"{llm.model}-{hashlib.sha256(table.encode()).hexdigest()[:10]}"
+
+    def __call__(self, request: LlmRequest, timeout_s: float) -> Completion:
+        t0 = time.perf_counter()
+        context = context_of(request.messages)
+        terrain, instruction = context["terrain"]["class"], context["instruction"].lower()
+        matched, edits = [], {}
+        for rule in self.rules:
+            words = rule.get("keywords") or []
+            if terrain in rule["terrain"] and (not words or any(w.lower() in instruction for w in words)):
+                matched.append(rule["name"])
+                edits.update(rule["edits"])
+        text = (f"Rule-based regulator (not an LLM); terrain class {terrain!r}; matched rules: "
+                f"{', '.join(matched) or 'none'}.\n```json\n{json.dumps(edits, sort_keys=True)}\n```")
+        return Completion(text, self.model, "stop", {}, time.perf_counter() - t0, "rules")
+
+
+CLIENTS: dict[str, type] = {"dashscope": DashScopeClient, "openai": OpenAICompatibleClient, "rules": RulesClient}
+
+
+def model_id(llm: DictConfig) -> str:
+    """The model name that goes into the cache key (the rule table's hash for ``rules``)."""
+    return RulesClient(llm).model if llm.provider == "rules" else str(llm.model)
+
+
+def make_client(llm: DictConfig) -> Client:
+    if llm.provider not in CLIENTS:
+        raise ConfigError(f"llm.provider={llm.provider!r}: one of {', '.join(CLIENTS)}")
+    return CLIENTS[str(llm.provider)](llm)
+
+
+def complete(client: Client, request: LlmRequest, llm: DictConfig) -> Completion:
+    """One answer within ``llm.deadline_s``: per-attempt timeout, retries with exponential backoff."""
+    deadline = time.monotonic() + float(llm.deadline_s)
+    attempts, attempt = int(llm.max_retries) + 1, 0
+    while True:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise LlmError(f"{client.provider}: overall deadline of {llm.deadline_s} s passed")
+        try:
+            return client(request, min(float(llm.timeout_s), left))
+        except LlmError as exc:
+            wait = float(llm.backoff_s) * 2**attempt
+            attempt += 1
+            if not exc.retryable or attempt == attempts or time.monotonic() + wait >= deadline:
+                raise LlmError(f"{exc} (attempt {attempt}/{attempts})", exc.retryable) from exc
+            time.sleep(wait)

@@ -1,0 +1,83 @@
+"""Algorithm 1, steps 5–7: a new instruction → Q_t (eq. 15a) → LLM through the cache → λ̃_t (eq. 15b)
+→ guarded update (eqs. 16–19). Transport failures and unusable answers keep λ_{t−1}; a replay miss
+or a missing key is a configuration error and stops the run."""
+
+import logging
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from omegaconf import DictConfig
+
+from pipeline.adapt.cache import LlmCache
+from pipeline.adapt.clients import Client, LlmError, LlmRequest, complete, make_client, model_id, sampling_of
+from pipeline.adapt.gate import EditableSet, extract_edits, guarded_update, has_json_object
+from pipeline.adapt.prompt import TEMPLATE_VERSION, TerrainSummary, build_messages
+from pipeline.control.nmpc import NmpcParams
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Update:
+    """One pass through the regulator, as logged to ``adaptation.jsonl``, MLflow and the ``.rrd``."""
+
+    t: float
+    cycle: int
+    instruction: str
+    terrain: dict
+    key: str = ""
+    cached: bool = False
+    response: str = ""
+    edits: dict[str, float] = field(default_factory=dict)
+    dropped: list[tuple[str, str]] = field(default_factory=list)
+    gate: dict = field(default_factory=dict)
+    error: str | None = None
+    before: dict[str, float] = field(default_factory=dict)
+    after: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def changed(self) -> dict[str, float]:
+        return {k: v for k, v in self.after.items() if v != self.before[k]}
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+class LanguageRegulator:
+    def __init__(self, llm: DictConfig, adapt: DictConfig):
+        self.llm, self.editable = llm, EditableSet.from_config(adapt)
+        self.model, self.sampling = model_id(llm), sampling_of(llm)
+        self.cache = LlmCache(Path(llm.cache.dir), str(llm.cache.mode))
+        self._client: Client | None = None  # built on the first miss: replay needs no key and no SDK
+
+    def close(self) -> None:
+        self.cache.close()
+
+    def _call(self, request: LlmRequest):
+        if self._client is None:
+            self._client = make_client(self.llm)
+        return complete(self._client, request, self.llm)
+
+    def update(self, instruction: str, t: float, cycle: int, state: np.ndarray, u: np.ndarray, history: np.ndarray,
+               terrain: TerrainSummary, params: NmpcParams) -> tuple[NmpcParams, Update]:
+        before = dict(zip(self.editable.names, self.editable.vector(params).tolist(), strict=True))
+        record = Update(t, cycle, instruction, terrain.as_dict(), before=before, after=before)
+        messages = build_messages(instruction, state, u, history, terrain, params, self.editable)
+        request = LlmRequest(str(self.llm.provider), self.model, TEMPLATE_VERSION, messages, self.sampling)
+        try:
+            completion, record.key, record.cached = self.cache.complete(request, lambda: self._call(request),
+                                                                        has_json_object)
+        except LlmError as exc:
+            record.error = str(exc)
+            log.warning("LLM update at t=%.1f s failed, λ kept: %s", t, exc)
+            return params, record
+        record.response = completion.text
+        record.edits, record.dropped = extract_edits(completion.text, self.editable)
+        for key, why in record.dropped:
+            log.info("LLM edit %s dropped: %s", key, why)
+        new, record.gate = guarded_update(params, record.edits, self.editable)
+        record.after = dict(zip(self.editable.names, self.editable.vector(new).tolist(), strict=True))
+        if record.gate["rejected"]:
+            log.warning("guarded update at t=%.1f s rejected, λ kept: %s", t, record.gate["rejected"])
+        return new, record

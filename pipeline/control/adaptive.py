@@ -1,0 +1,65 @@
+"""The language-guided terrain-adaptive NMPC (Algorithm 1): the neural MPC of ``nmpc.py`` plus the
+regulator. Instructions come from the episode config (``controller.guidance``): one per terrain
+class ahead (flat / ascend / descend), issued at t = 0 and whenever the class changes and persists
+``hold_cycles`` cycles, plus optional timed instructions. On a new instruction the controller
+freezes actuation (zero command) for that cycle while the guarded update is applied — the request
+runs synchronously within ``llm.deadline_s``, so in simulated time a freeze lasts one cycle — and
+λ persists until the next instruction.
+"""
+
+import numpy as np
+from omegaconf import DictConfig
+
+from pipeline.adapt.prompt import terrain_summary
+from pipeline.adapt.regulator import LanguageRegulator, Update
+from pipeline.control.nmpc import NeuralMpc
+from pipeline.errors import ConfigError
+from pipeline.sim.episode import Observation
+
+CLASSES = ("flat", "ascend", "descend")
+
+
+class AdaptiveNmpc:
+    def __init__(self, mpc: NeuralMpc, regulator: LanguageRegulator, guidance: DictConfig, adapt: DictConfig,
+                 track_length: float):
+        missing = set(CLASSES) - set(guidance.on_class)
+        if missing:
+            raise ConfigError(f"controller.guidance.on_class: no instruction for {sorted(missing)}")
+        self.mpc, self.regulator = mpc, regulator
+        self.on_class = {c: str(guidance.on_class[c]) for c in CLASSES}
+        self.schedule = sorted((float(e.at_s), str(e.text)) for e in guidance.schedule)
+        self.hold_cycles = int(guidance.hold_cycles)
+        self.prompt_cfg, self.track_length = adapt.prompt, track_length
+        self.active_class: str | None = None
+        self._candidate, self._count, self.cycle = None, 0, 0
+        self.updates: list[Update] = []
+        self.frozen = False  # this cycle's command was the freeze
+
+    def _instruction(self, obs: Observation, terrain_class: str) -> str | None:
+        if self.schedule and obs.t >= self.schedule[0][0]:
+            return self.schedule.pop(0)[1]
+        if self.active_class is None:
+            self.active_class = terrain_class
+            return self.on_class[terrain_class]
+        if terrain_class == self.active_class:
+            self._candidate, self._count = None, 0
+            return None
+        self._count = self._count + 1 if terrain_class == self._candidate else 1
+        self._candidate = terrain_class
+        if self._count < self.hold_cycles:
+            return None
+        self.active_class, self._candidate, self._count = terrain_class, None, 0
+        return self.on_class[terrain_class]
+
+    def __call__(self, obs: Observation) -> np.ndarray:
+        terrain = terrain_summary(obs.height_sequence, self.mpc.d_m, self.track_length, self.prompt_cfg)
+        instruction = self._instruction(obs, terrain.terrain_class)
+        self.cycle += 1
+        self.frozen = instruction is not None
+        if not self.frozen:
+            return self.mpc(obs)
+        params, update = self.regulator.update(instruction, obs.t, self.cycle - 1, obs.state, self.mpc.u_prev,
+                                               obs.history, terrain, self.mpc.params)
+        self.mpc.set_params(params)
+        self.updates.append(update)
+        return self.mpc.hold()

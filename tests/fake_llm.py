@@ -1,0 +1,93 @@
+"""A fake LLM server on 127.0.0.1 speaking DashScope's and the OpenAI chat-completions protocols.
+
+Each request takes the next scripted behaviour (``script``), else ``default``:
+``("ok", content)``, ``("status", http, code, message)``, ``("sleep", seconds, content)``,
+``("raw", body)`` (a malformed body). ``content`` may be a callable of the request's messages.
+Every request is kept in ``requests`` (path, headers, body) for assertions.
+"""
+
+import json
+import threading
+import time
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+DASHSCOPE_PATH = "/api/v1/services/aigc/text-generation/generation"
+OPENAI_PATH = "/v1/chat/completions"
+
+
+class FakeLlm:
+    def __init__(self, default=("ok", '{"v_ref": 0.2}')):
+        self.script: list[tuple] = []
+        self.default = default
+        self.requests: list[dict] = []
+        self._lock = threading.Lock()
+        fake = self
+
+        class Handler(BaseHTTPRequestHandler):
+            def log_message(self, *args) -> None:
+                pass
+
+            def do_POST(self) -> None:
+                body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
+                with fake._lock:
+                    headers = {k.lower(): v for k, v in self.headers.items()}
+                    fake.requests.append({"path": self.path, "headers": headers, "body": body})
+                    behaviour = fake.script.pop(0) if fake.script else fake.default
+                fake._answer(self, behaviour, body)
+
+        self.server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.port = self.server.server_address[1]
+        self._thread = threading.Thread(target=self.server.serve_forever, daemon=True)
+
+    @property
+    def dashscope_url(self) -> str:
+        return f"http://127.0.0.1:{self.port}/api/v1"
+
+    @property
+    def openai_url(self) -> str:
+        return f"http://127.0.0.1:{self.port}/v1"
+
+    def __enter__(self) -> "FakeLlm":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.server.shutdown()
+        self.server.server_close()
+
+    def _answer(self, handler: BaseHTTPRequestHandler, behaviour: tuple, body: dict) -> None:
+        kind = behaviour[0]
+        openai = handler.path.endswith("/chat/completions")
+        messages = body["messages"] if openai else body["input"]["messages"]
+        if kind == "sleep":
+            time.sleep(behaviour[1])
+            kind, behaviour = "ok", ("ok", behaviour[2])
+        if kind == "raw":
+            return self._send(handler, 200, behaviour[1].encode())
+        if kind == "status":
+            _, status, code, message = behaviour
+            err = ({"error": {"message": message, "type": code, "code": code}} if openai
+                   else {"request_id": "fake-req", "code": code, "message": message})
+            return self._send(handler, status, json.dumps(err).encode())
+        content = behaviour[1](messages) if callable(behaviour[1]) else behaviour[1]
+        usage = {"input_tokens": 100, "output_tokens": 10, "total_tokens": 110}
+        if openai:
+            doc = {"id": "fake-1", "object": "chat.completion", "created": 0, "model": body["model"],
+                   "choices": [{"index": 0, "finish_reason": "stop",
+                                "message": {"role": "assistant", "content": content}}],
+                   "usage": {"prompt_tokens": 100, "completion_tokens": 10, "total_tokens": 110}}
+        else:
+            doc = {"request_id": "fake-req", "output": {"choices": [{"finish_reason": "stop", "message": {
+                "role": "assistant", "content": content}}]}, "usage": usage}
+        self._send(handler, 200, json.dumps(doc).encode())
+
+    @staticmethod
+    def _send(handler: BaseHTTPRequestHandler, status: int, payload: bytes) -> None:
+        try:
+            handler.send_response(status)
+            handler.send_header("Content-Type", "application/json")
+            handler.send_header("Content-Length", str(len(payload)))
+            handler.end_headers()
+            handler.wfile.write(payload)
+        except (BrokenPipeError, ConnectionResetError):  # the client timed out and left
+            pass

@@ -1,0 +1,109 @@
+"""The language-guided adaptive NMPC end to end (Algorithm 1): guidance triggers, closed loop through
+the real CLI, replay determinism offline, and no secret anywhere after a run with a key."""
+
+import json
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from pipeline.adapt.regulator import LanguageRegulator
+from pipeline.control.adaptive import AdaptiveNmpc
+from pipeline.control.nmpc import NeuralMpc, analytic_model
+from pipeline.tracking.rerun import entity_paths
+from tests.conftest import REPO, mlflow_runs, offline_env, run_cli
+from tests.fake_llm import FakeLlm
+from tests.test_sim import config
+
+ADAPTIVE = ("stage=control", "controller=nmpc_adaptive")
+
+
+def test_instructions_at_start_on_persistent_class_changes_and_on_schedule(tmp_path) -> None:
+    cfg = config("controller=nmpc_adaptive", f"llm.cache.dir={tmp_path}",
+                 "+controller.guidance.schedule=[{at_s: 0.35, text: 'stop at the red line'}]")
+    mpc = NeuralMpc(cfg.controller, cfg.robot, cfg.sim, analytic_model(32, 4, 0.1))
+    ctrl = AdaptiveNmpc(mpc, LanguageRegulator(cfg.llm, cfg.adapt), cfg.controller.guidance, cfg.adapt, 0.5)
+    classes = ["flat", "flat", "flat", "descend", "descend", "flat", "descend", "descend", "descend", "descend"]
+    issued = [ctrl._instruction(SimpleNamespace(t=0.1 * i), c) for i, c in enumerate(classes)]
+    on = cfg.controller.guidance.on_class
+    assert issued == [on.flat, None, None, None, "stop at the red line", None, None, None, on.descend, None]
+    ctrl.regulator.close()
+
+
+def _adaptive_run(out: Path, weights: Path, cache_dir: Path, mlflow_db: str, *extra: str, env=None):
+    proc = run_cli(*ADAPTIVE, f"controller.model={weights}", f"llm.cache.dir={cache_dir}", *extra,
+                   mlflow_uri=mlflow_db, out_dir=out, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    metrics = json.loads((out / "metrics.json").read_text())
+    updates = [json.loads(line) for line in (out / "adaptation.jsonl").read_text().splitlines()]
+    return metrics, updates
+
+
+def test_closed_loop_records_then_replays_offline_identically(tmp_path, trained_weights, mlflow_db) -> None:
+    cache_dir = tmp_path / "cache"
+    first, updates = _adaptive_run(tmp_path / "a", trained_weights, cache_dir, mlflow_db, "terrain=stairs_down")
+    second, replayed = _adaptive_run(tmp_path / "b", trained_weights, cache_dir, mlflow_db, "terrain=stairs_down",
+                                     "llm.cache.mode=replay", env=offline_env())
+    assert first["success"] and first["adapt_instructions"] >= 2 and first["adapt_applied"] >= 2
+    assert first["lambda_final.v_ref"] != pytest.approx(0.30)  # guidance changed λ
+    assert {k: v for k, v in first.items() if not k.startswith("wall_")} == \
+        {k: v for k, v in second.items() if not k.startswith("wall_")}
+    assert [(u["cycle"], u["after"]) for u in updates] == [(u["cycle"], u["after"]) for u in replayed]
+    assert not any(u["cached"] for u in updates) and all(u["cached"] for u in replayed)
+    assert {u["terrain"]["class"] for u in updates} >= {"flat", "descend"}
+    # every λ change went to MLflow (step = cycle) and to the .rrd
+    run = next(r for r in mlflow_runs(mlflow_db) if r.data.tags.get("hydra.output_dir") == str(tmp_path / "a"))
+    from mlflow.tracking import MlflowClient
+
+    history = MlflowClient(mlflow_db).get_metric_history(run.info.run_id, "lambda.v_ref")
+    assert [m.step for m in history] == [u["cycle"] for u in updates if u["after"]["v_ref"] != u["before"]["v_ref"]]
+    recorded = {"/adapt/lambda/v_ref", "/adapt/instruction", "/adapt/response", "/world/nmpc/predicted"}
+    assert recorded <= entity_paths(tmp_path / "a" / "episode.rrd")
+    assert recorded <= entity_paths(tmp_path / "b" / "episode.rrd")
+
+
+def test_the_committed_cache_replays_the_first_instruction_offline(tmp_path, trained_weights, mlflow_db) -> None:
+    """A fresh clone's committed entries: the t = 0 prompt (reset state) is replayed without network."""
+    cache_dir = tmp_path / "cache"
+    cache_dir.mkdir()
+    (cache_dir / "llm").symlink_to(REPO / "cache" / "llm")
+    _, updates = _adaptive_run(tmp_path / "run", trained_weights, cache_dir, mlflow_db, "terrain=stairs_down",
+                               "llm.cache.mode=replay", "sim.timeout_s=0.3", env=offline_env())
+    assert len(updates) == 1 and updates[0]["cached"] and updates[0]["after"] != updates[0]["before"]
+
+
+def test_a_replay_miss_stops_the_run_with_the_key(tmp_path, trained_weights, mlflow_db) -> None:
+    proc = run_cli(*ADAPTIVE, f"controller.model={trained_weights}", f"llm.cache.dir={tmp_path / 'empty'}",
+                   "llm=qwen_plus", "sim.timeout_s=0.3", mlflow_uri=mlflow_db, out_dir=tmp_path / "run",
+                   env=offline_env())
+    err = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+    assert proc.returncode == 2 and "no cached answer for key" in err[0] and "provider dashscope" in err[0]
+
+
+def test_no_trace_of_the_api_key_after_a_recorded_run(tmp_path, trained_weights) -> None:
+    secret = "sk-FAKE-never-store-me-7c1e2d3f4a5b"
+    mlflow_db = f"sqlite:///{tmp_path / 'mlflow' / 'mlflow.db'}"
+    edits = json.dumps({"v_ref": 0.2, "W_pitch": 22})
+    with FakeLlm(default=("ok", f"Here you go:\n```json\n{edits}\n```")) as fake:
+        _adaptive_run(tmp_path / "run", trained_weights, tmp_path / "cache", mlflow_db, "terrain=block",
+                      "llm=qwen_plus", "llm.cache.mode=record", f"llm.base_url={fake.dashscope_url}",
+                      "sim.timeout_s=3", env={"DASHSCOPE_API_KEY": secret})
+    assert fake.requests and all(r["headers"]["authorization"] == f"Bearer {secret}" for r in fake.requests)
+    files = [p for p in tmp_path.rglob("*") if p.is_file()]
+    assert any(p.suffix == ".rrd" for p in files) and any(p.name == "mlflow.db" for p in files)
+    assert any(p.suffix == ".log" for p in files) and any(".diskcache" in p.parts for p in files)
+    leaks = [str(p) for p in files if secret.encode() in p.read_bytes()]
+    assert not leaks, f"the key leaked into {leaks}"
+    assert not any(fake.dashscope_url.encode() in p.read_bytes() for p in (tmp_path / "cache").rglob("*")
+                   if p.is_file()), "a base URL in the cache"
+
+
+def test_guidance_needs_every_class_and_the_freeze_is_a_zero_command(tmp_path) -> None:
+    cfg = config("controller=nmpc_adaptive", f"llm.cache.dir={tmp_path}", "~controller.guidance.on_class.descend")
+    mpc = NeuralMpc(cfg.controller, cfg.robot, cfg.sim, analytic_model(32, 4, 0.1))
+    from pipeline.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="descend"):
+        AdaptiveNmpc(mpc, LanguageRegulator(cfg.llm, cfg.adapt), cfg.controller.guidance, cfg.adapt, 0.5)
+    assert np.all(mpc.hold() == 0) and mpc.plan is None
