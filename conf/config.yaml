@@ -14,10 +14,15 @@ defaults:
   - data: default
   - ablation: default
   - adapt: default
+  - compare: default
+  - ppo: default
   - _self_
 
 # The one seed: every RNG of a job is seeded from it (pipeline.seeding).
 seed: 0
+# An episode's repeat index: stage=control seeds its episode with seed + repeat, so repeats vary
+# sensor noise and start pose while the model and data (keyed by seed) stay the same.
+repeat: 0
 
 paths:
   root: ${repo_root:}

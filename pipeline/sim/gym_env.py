@@ -39,28 +39,40 @@ def compose_config(overrides: list[str]) -> DictConfig:
         return compose("config", overrides=list(overrides))
 
 
+class PolicyInterface:
+    """What a policy sees and how its action becomes u — shared by the env and ``controller=ppo``."""
+
+    def __init__(self, cfg: DictConfig):
+        g = cfg.sim.gym
+        self.full = g.action == "full"
+        self.speed = float(g.speed)
+        lim = cfg.robot.limits
+        self.scale = np.array([float(lim.speed), float(lim.flipper_rate), float(lim.flipper_rate)])
+        n = 2 * int(cfg.sim.sensing.n_m) + 1
+        self.action_space = spaces.Box(-1.0, 1.0, (3 if self.full else 2,), np.float32)
+        high = np.array([5.0] * n + [np.pi, np.pi, 50.0, 50.0, np.pi, np.pi, 5.0], np.float32)
+        self.observation_space = spaces.Box(-high, high, dtype=np.float32)
+
+    def observe(self, obs: Observation) -> np.ndarray:
+        r = obs.rates
+        proprio = [r[3], obs.state[2], r[4], r[5], obs.state[3], obs.state[4], r[0]]
+        o = np.concatenate([obs.height_sequence - obs.state[1], proprio]).astype(np.float32)
+        return np.clip(o, self.observation_space.low, self.observation_space.high)
+
+    def command(self, action) -> np.ndarray:
+        a = np.clip(np.asarray(action, float), -1.0, 1.0)
+        return a * self.scale if self.full else np.array([self.speed, *(a * self.scale[1:])])
+
+
 class TrackedRobotEnv(gym.Env):
     metadata: ClassVar[dict] = {"render_modes": []}
 
     def __init__(self, cfg: DictConfig | None = None, overrides: list[str] = ()):
         self.cfg = cfg if cfg is not None else compose_config(list(overrides))
-        g = self.cfg.sim.gym
-        self.full = g.action == "full"
-        self.speed = float(g.speed)
-        lim = self.cfg.robot.limits
-        self.scale = np.array([float(lim.speed), float(lim.flipper_rate), float(lim.flipper_rate)])
-        n = 2 * int(self.cfg.sim.sensing.n_m) + 1
-        self.action_space = spaces.Box(-1.0, 1.0, (3 if self.full else 2,), np.float32)
-        high = np.array([5.0] * n + [np.pi, np.pi, 50.0, 50.0, np.pi, np.pi, 5.0], np.float32)
-        self.observation_space = spaces.Box(-high, high, dtype=np.float32)
-        self.reward_weights = {k: float(v) for k, v in g.reward.items()}
+        self.policy = PolicyInterface(self.cfg)
+        self.action_space, self.observation_space = self.policy.action_space, self.policy.observation_space
+        self.reward_weights = {k: float(v) for k, v in self.cfg.sim.gym.reward.items()}
         self.episode: Episode | None = None
-
-    def _obs(self, obs: Observation) -> np.ndarray:
-        r = obs.rates
-        proprio = [r[3], obs.state[2], r[4], r[5], obs.state[3], obs.state[4], r[0]]
-        o = np.concatenate([obs.height_sequence - obs.state[1], proprio]).astype(np.float32)
-        return np.clip(o, self.observation_space.low, self.observation_space.high)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -70,11 +82,10 @@ class TrackedRobotEnv(gym.Env):
             self.episode.close()
         self.episode = Episode(self.cfg.sim, self.cfg.robot, terrain, episode_seed)
         self.last = self.episode.reset()
-        return self._obs(self.last), {}
+        return self.policy.observe(self.last), {}
 
     def step(self, action):
-        a = np.clip(np.asarray(action, float), -1.0, 1.0)
-        u = a * self.scale if self.full else np.array([self.speed, *(a * self.scale[1:])])
+        u = self.policy.command(action)
         x_before = self.last.state[0]
         self.last = obs = self.episode.step(u)
         w = self.reward_weights
@@ -89,7 +100,7 @@ class TrackedRobotEnv(gym.Env):
             reward -= w["rollover"]
         truncated = not terminated and self.episode.done
         info = {"success": bool(self.episode.success), "tipped": bool(self.episode.tipped), "x": float(obs.state[0])}
-        return self._obs(obs), float(reward), bool(terminated), bool(truncated), info
+        return self.policy.observe(obs), float(reward), bool(terminated), bool(truncated), info
 
     def close(self) -> None:
         if self.episode is not None:

@@ -16,6 +16,8 @@ STAGES: dict[str, str] = {
     "datagen": "pipeline.stages.datagen",
     "train": "pipeline.stages.train",
     "ablation": "pipeline.stages.ablation",
+    "compare": "pipeline.stages.compare",
+    "train_ppo": "pipeline.stages.train_ppo",
 }
 
 

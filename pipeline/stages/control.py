@@ -44,11 +44,15 @@ def make_controller(cfg: DictConfig):
         return GeometricController.from_config(cfg.controller, cfg.robot, float(cfg.sim.sensing.d_m))
     if name == "nmpc_fixed":
         return neural_mpc(cfg)
+    if name == "ppo":
+        from pipeline.baselines.ppo import PpoController
+
+        return PpoController(cfg.controller, cfg)
     if name == "nmpc_adaptive":
         return AdaptiveNmpc(neural_mpc(cfg), LanguageRegulator(cfg.llm, cfg.adapt), cfg.controller.guidance,
                             cfg.adapt, float(cfg.robot.track.wheel_base))
     raise ConfigError(f"controller={name!r} cannot run in stage=control yet; available: geometric, nmpc_fixed, "
-                      "nmpc_adaptive")
+                      "nmpc_adaptive, ppo")
 
 
 def adaptation_metrics(controller: AdaptiveNmpc, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
@@ -71,12 +75,12 @@ def adaptation_metrics(controller: AdaptiveNmpc, out_dir: Path, run: MlflowRun) 
 
 
 def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
-    rng = np.random.default_rng(int(cfg.seed))
-    terrain = build_terrain(cfg.terrain, float(cfg.sim.sensing.d_m), rng)
+    episode_seed = int(cfg.seed) + int(cfg.repeat)  # a repeat varies sensor noise and start pose, not the model
+    terrain = build_terrain(cfg.terrain, float(cfg.sim.sensing.d_m), np.random.default_rng(episode_seed))
     controller = make_controller(cfg)
     mpc = controller.mpc if isinstance(controller, AdaptiveNmpc) else controller
     steps = round(float(cfg.sim.timeout_s) / float(cfg.sim.control_dt))
-    with Episode(cfg.sim, cfg.robot, terrain, int(cfg.seed)) as episode, \
+    with Episode(cfg.sim, cfg.robot, terrain, episode_seed) as episode, \
             rerun_recording(out_dir, "episode", run, views=recording.views()) as rec:
         obs = episode.reset()
         recording.log_scene(rec, episode)
@@ -99,7 +103,9 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
         write_sim_log(out_dir / "imu.npz", log["imu_t"], log["imu"][:, :3], log["imu"][:, 3:], log["true_speed"])
         success, tipped, sim_t = episode.success, episode.tipped, episode.t
     metrics: dict[str, Scalar] = {
-        "controller": cfg.controller.name, "terrain": terrain.name, "success": success, "tipped": tipped,
+        "controller": cfg.controller.name, "terrain": terrain.name, "seed": int(cfg.seed), "repeat": int(cfg.repeat),
+        "success": success,
+        "tipped": tipped,
         "sim_time_s": sim_t,
         "final_x": float(log["state"][-1, 0]), "goal_x": terrain.goal_x,
         **{f"terrain_{k}": v for k, v in terrain.params.items()},

@@ -1,0 +1,4 @@
+# The PPO baseline's policy as a controller (pipeline/baselines/ppo.py); stage=train_ppo trains it.
+name: ppo
+checkpoint: null            # a ppo.zip; null: the policy store entry of this config (stage=train_ppo)
+deterministic: true         # the policy's mean action

@@ -1,0 +1,1 @@
+"""Baselines the paper compares against (Sec. V-D): PPO."""

@@ -1,0 +1,114 @@
+"""The PPO baseline (Sec. V-D) with stable-baselines3 on ``lgnmpc/TrackedRobot-v0``.
+
+Training: one env per terrain of ``ppo.terrains`` (geometry randomised as in data generation) in a
+``DummyVecEnv``; FTR-Bench's action (flipper-pair rates at a fixed speed), observation and reward
+(``sim.gym``); the learning curve (mean episode return, length, success) goes to MLflow at every
+rollout; checkpoints every ``ppo.checkpoint_every`` steps. The policy is stored by config hash so
+``controller=ppo`` finds it, like the kinematics model store.
+"""
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+from omegaconf import DictConfig, OmegaConf
+
+from pipeline.errors import InputError
+from pipeline.sim.episode import Observation
+from pipeline.sim.gym_env import PolicyInterface, TrackedRobotEnv
+from pipeline.tracking.mlflow import MlflowRun
+
+
+def policy_hash(cfg: DictConfig) -> str:
+    """What determines the policy: ppo, sim, robot and the seed."""
+    keys = {k: OmegaConf.to_container(cfg[k], resolve=True) for k in ("ppo", "sim", "robot")}
+    keys["seed"] = int(cfg.seed)
+    return hashlib.sha256(json.dumps(keys, sort_keys=True, separators=(",", ":")).encode()).hexdigest()[:12]
+
+
+def store_dir(cfg: DictConfig) -> Path:
+    return Path(cfg.ppo.store) / policy_hash(cfg)
+
+
+def make_envs(cfg: DictConfig):
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
+
+    def env_for(terrain: DictConfig):
+        def make() -> TrackedRobotEnv:
+            env_cfg = cfg.copy()
+            env_cfg.terrain = terrain
+            return TrackedRobotEnv(env_cfg)
+        return make
+
+    envs = DummyVecEnv([env_for(t) for t in cfg.ppo.terrains.values()])
+    envs.seed(int(cfg.seed))
+    return VecMonitor(envs, info_keywords=("success",))
+
+
+def train(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, float | int]:
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback
+
+    p = cfg.ppo
+    curve: list[dict[str, float]] = []
+
+    class LearningCurve(BaseCallback):
+        """Per rollout: mean return, length and success of the episodes finished so far (last 20)."""
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.episodes: list[tuple[float, int, float]] = []
+
+        def _on_step(self) -> bool:
+            for info in self.locals["infos"]:
+                if "episode" in info:
+                    self.episodes.append((info["episode"]["r"], info["episode"]["l"], float(info.get("success", 0))))
+            return True
+
+        def _on_rollout_end(self) -> None:
+            if self.episodes:
+                last = np.array(self.episodes[-20:])
+                point = {"ppo.ep_return_mean": float(last[:, 0].mean()), "ppo.ep_length_mean": float(last[:, 1].mean()),
+                         "ppo.success_rate": float(last[:, 2].mean()), "ppo.episodes": len(self.episodes)}
+                curve.append({"timesteps": self.num_timesteps, **point})
+                run.log_metrics(point, step=self.num_timesteps)
+
+    envs = make_envs(cfg)
+    model = PPO("MlpPolicy", envs, learning_rate=float(p.learning_rate), n_steps=int(p.n_steps),
+                batch_size=int(p.batch_size), n_epochs=int(p.n_epochs), gamma=float(p.gamma),
+                gae_lambda=float(p.gae_lambda), clip_range=float(p.clip_range), target_kl=float(p.target_kl),
+                ent_coef=float(p.ent_coef), policy_kwargs={"net_arch": list(p.net_arch)}, seed=int(cfg.seed),
+                device="cpu", verbose=0)
+    store = store_dir(cfg)
+    checkpoints = CheckpointCallback(max(int(p.checkpoint_every) // envs.num_envs, 1), str(store / "checkpoints"),
+                                     name_prefix="ppo")
+    model.learn(total_timesteps=int(p.total_steps), callback=CallbackList([LearningCurve(), checkpoints]),
+                progress_bar=True)
+    envs.close()
+    model.save(store / "ppo.zip")
+    (store / "curve.json").write_text(json.dumps(curve, indent=1))
+    return {"timesteps": int(model.num_timesteps), "rollouts": len(curve),
+            **({k: v for k, v in curve[-1].items() if k != "timesteps"} if curve else {}),
+            "store": str(store), "curve": curve}
+
+
+class PpoController:
+    """A trained policy as a controller: observation → action → u (``PolicyInterface``)."""
+
+    def __init__(self, ctrl: DictConfig, cfg: DictConfig):
+        from stable_baselines3 import PPO
+
+        path = Path(ctrl.checkpoint) if ctrl.checkpoint else store_dir(cfg) / "ppo.zip"
+        if not path.exists():
+            raise InputError(f"controller.checkpoint: {path} does not exist (run stage=train_ppo first)")
+        self.policy = PolicyInterface(cfg)
+        self.model = PPO.load(path, device="cpu")
+        if self.model.observation_space.shape != self.policy.observation_space.shape:
+            raise InputError(f"{path}: a policy for observations of shape {self.model.observation_space.shape}, "
+                             f"this config gives {self.policy.observation_space.shape}")
+        self.deterministic = bool(ctrl.deterministic)
+
+    def __call__(self, obs: Observation) -> np.ndarray:
+        action, _ = self.model.predict(self.policy.observe(obs), deterministic=self.deterministic)
+        return self.policy.command(action)

@@ -1,0 +1,39 @@
+"""Stage ``compare``: Table II (Sec. V-D) from a ``stage=control`` multirun.
+
+``python -m pipeline stage=compare compare.sweep_dir=multirun/control/<timestamp>``
+Read every job's raw indicators → mean over repeats per (terrain, method) → Stability, Swing,
+Shock and the aggregate under the paper's and the physical normalisation (eq. 20) → improvements
+of each method over each other → comparison.{csv,md,json}, figures.
+"""
+
+from pathlib import Path
+
+from omegaconf import DictConfig
+
+from pipeline.errors import InputError
+from pipeline.metrics.comparison import runs_of, write_comparison
+from pipeline.results import Scalar
+from pipeline.tracking.mlflow import MlflowRun
+
+
+def latest_sweep(root: Path) -> Path:
+    sweeps = sorted(p for p in (root / "multirun" / "control").glob("*") if p.is_dir())
+    if not sweeps:
+        raise InputError(f"compare.sweep_dir: no stage=control multirun under {root / 'multirun' / 'control'} "
+                         "(run python -m pipeline +experiment=compare)")
+    return sweeps[-1]
+
+
+def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
+    sweep_dir = Path(cfg.compare.sweep_dir) if cfg.compare.sweep_dir else latest_sweep(Path(cfg.paths.root))
+    summary, paths = write_comparison(runs_of(sweep_dir), dict(cfg.compare.scales), out_dir)
+    for path in paths:
+        run.log_artifact(path)
+    metrics: dict[str, Scalar] = {"sweep_dir": str(sweep_dir)}
+    metrics |= {f"aggregate.{m}": v for m, v in summary["aggregate"].items()}
+    metrics |= {f"aggregate_physical.{m}": v for m, v in summary["aggregate_physical"].items()}
+    metrics |= {f"improvement_pct.{a}_over_{b}": v for a, row in summary["improvement_pct"].items()
+                for b, v in row.items() if v is not None}
+    metrics |= {f"success_rate.{t}.{m}": r["success_rate"] for t, rows in summary["terrains"].items()
+                for m, r in rows.items()}
+    return metrics
