@@ -5,7 +5,12 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: run test test-slow lint bench
+.PHONY: run smoke report test test-slow lint bench
+
+# `make run EXP=smoke`: the same chain at CI scale (a few minutes).
+EXP ?=
+comma := ,
+XARG := $(if $(EXP),+experiment=$(EXP),)
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -13,8 +18,18 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q --disable-pip-version-check -e '.[dev]' --config-settings editable_mode=compat
 	@touch $(STAMP)
 
+# The main job: datagen → train → ablation → train_ppo → generalize → imu, the comparison multirun
+# (3 terrains × 4 controllers × 3 repeats), then the report in reports/.
 run: $(STAMP)
-	$(PY) -m pipeline stage=all
+	$(PY) -m pipeline stage=all $(XARG)
+	$(PY) -m pipeline +experiment=[compare$(if $(EXP),$(comma)$(EXP),)] hydra/launcher=local_parallel
+	$(PY) -m pipeline stage=report $(XARG)
+
+smoke:
+	$(MAKE) run EXP=smoke
+
+# Regenerates the committed reports/ (= make run).
+report: run
 
 test: $(STAMP)
 	$(PY) -m ruff check pipeline tests hydra_plugins

@@ -1,7 +1,6 @@
 # Primary config. Groups mirror pipeline/ modules; paper presets are `+experiment=<name>`
 # (experiments/experiment/, on Hydra's search path through hydra_plugins/pipeline_searchpath).
 defaults:
-  - stage: all
   - sim: default
   - robot: nubot
   - terrain: stairs_up
@@ -16,6 +15,9 @@ defaults:
   - adapt: default
   - compare: default
   - ppo: default
+  - report: default
+  - generalize: default
+  - stage: all              # last: a stage preset may override the groups above
   - _self_
 
 # The one seed: every RNG of a job is seeded from it (pipeline.seeding).
@@ -23,6 +25,8 @@ seed: 0
 # An episode's repeat index: stage=control seeds its episode with seed + repeat, so repeats vary
 # sensor noise and start pose while the model and data (keyed by seed) stay the same.
 repeat: 0
+# The metric the job returns to a sweeper (Optuna minimises it); null: none.
+objective: null
 
 paths:
   root: ${repo_root:}

@@ -18,10 +18,12 @@ from pipeline.errors import PipelineError
 
 
 @hydra.main(version_base="1.3", config_path=str(REPO_ROOT / "conf"), config_name="config")
-def _hydra_main(cfg: DictConfig) -> None:
+def _hydra_main(cfg: DictConfig) -> float | None:
+    """Returns the metric named by ``objective`` (what a sweeper such as Optuna minimises), if any."""
     from pipeline.app import run_job  # after composition: a bad override fails before heavy imports
 
-    run_job(cfg)
+    metrics = run_job(cfg)
+    return float(metrics[cfg.objective]) if cfg.get("objective") else None
 
 
 def one_line(exc: BaseException) -> str:

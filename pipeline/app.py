@@ -14,7 +14,7 @@ from pipeline import stages
 from pipeline.results import Scalar, validate_metrics, write_metrics
 from pipeline.seeding import seed_everything
 from pipeline.tracking.callbacks import sweep_dir_if_multirun
-from pipeline.tracking.mlflow import MlflowRun, job_run
+from pipeline.tracking.mlflow import MlflowRun, config_hash, job_run
 
 log = logging.getLogger(__name__)
 
@@ -42,7 +42,7 @@ def run_all(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]
         sub = out_dir / name
         sub.mkdir(parents=True, exist_ok=True)
         with run.child(name) as child:
-            child.set_tags({"hydra.output_dir": str(sub), "stage": name})
+            child.set_tags({"hydra.output_dir": str(sub), "stage": name, "config_hash": config_hash(cfg)})
             merged.update({f"{name}.{k}": v for k, v in run_stage(name, cfg, sub, child).items()})
     return merged
 

@@ -32,7 +32,7 @@ def test_instructions_at_start_on_persistent_class_changes_and_on_schedule(tmp_p
 
 
 def _adaptive_run(out: Path, weights: Path, cache_dir: Path, mlflow_db: str, *extra: str, env=None):
-    proc = run_cli(*ADAPTIVE, f"controller.model={weights}", f"llm.cache.dir={cache_dir}", *extra,
+    proc = run_cli(*ADAPTIVE, f"model.weights={weights}", f"llm.cache.dir={cache_dir}", *extra,
                    mlflow_uri=mlflow_db, out_dir=out, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
     metrics = json.loads((out / "metrics.json").read_text())
@@ -74,7 +74,7 @@ def test_the_committed_cache_replays_the_first_instruction_offline(tmp_path, tra
 
 
 def test_a_replay_miss_stops_the_run_with_the_key(tmp_path, trained_weights, mlflow_db) -> None:
-    proc = run_cli(*ADAPTIVE, f"controller.model={trained_weights}", f"llm.cache.dir={tmp_path / 'empty'}",
+    proc = run_cli(*ADAPTIVE, f"model.weights={trained_weights}", f"llm.cache.dir={tmp_path / 'empty'}",
                    "llm=qwen_plus", "sim.timeout_s=0.3", mlflow_uri=mlflow_db, out_dir=tmp_path / "run",
                    env=offline_env())
     err = [line for line in proc.stderr.splitlines() if line.startswith("error:")]

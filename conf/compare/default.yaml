@@ -8,3 +8,4 @@ scales:                     # the method-independent normalisation: each indicat
   max_abs_pitch_rate: 2.0   # rad/s
   max_abs_ax: 20.0          # m/s² (≈ 2 g)
   max_abs_az: 20.0          # m/s²
+failure_cost: 10.0          # added to a run's physical penalty when it fails (sweep_objective, λ sweeps)

@@ -5,7 +5,6 @@ defaults:
 
 name: nmpc_fixed
 horizon: 12                 # H
-model: null                 # weights.npz of f_θ; null: the model store entry of this config (stage=train)
 params:                     # λ: every entry is a run-time solver parameter (Table III)
   W_fwd: 3.0
   W_z: 0.5

@@ -19,3 +19,4 @@ train:
   anchor_lags: 12        # train on M_t frozen up to H−1 steps back (the MPC horizon)
   threads: 2             # torch CPU threads (1 in parallel multiruns)
 store: ${paths.root}/.models   # trained models by hash, found again by the controllers
+weights: null            # an explicit weights.npz for the NMPC controllers instead of the store entry

@@ -1,6 +1,6 @@
 # PPO baseline (stable-baselines3) on lgnmpc/TrackedRobot-v0 (sim.gym: FTR-Bench's action, observation
 # and reward). Hyper-parameters after FTR-Bench, the network and the step budget sized for 2 CPU cores.
-total_steps: 150000         # the step budget (FTR-Bench: millions, on a GPU simulator)
+total_steps: 100000         # the step budget (FTR-Bench: millions, on a GPU simulator); ~12 min on one core
 terrains: ${data.terrains}  # one env per terrain, geometry randomised as in data generation
 n_steps: 1024               # rollout length per env (3 envs → 3072 samples per update)
 batch_size: 256

@@ -11,7 +11,7 @@ hydra:
   sweeper:
     params:
       terrain: block,stairs_up,stairs_down
-      controller: nmpc_adaptive,nmpc_fixed,geometric
+      controller: nmpc_adaptive,nmpc_fixed,ppo,geometric
       repeat: 0,1,2
   callbacks:
     comparison:

@@ -11,3 +11,14 @@ model:
     patience: 60
 ablation:
   seeds: [0, 1, 2]
+ppo:
+  total_steps: 2048
+  n_steps: 256
+  batch_size: 128
+  checkpoint_every: 1024
+hydra:
+  sweeper:
+    params:
+      repeat: 0             # with +experiment=[compare,smoke]: one repeat
+report:
+  dir: ${paths.root}/outputs/report_smoke   # the committed reports/ come from the full chain only

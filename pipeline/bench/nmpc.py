@@ -19,7 +19,7 @@ from tqdm import tqdm
 
 from pipeline.control.nmpc import NeuralMpc, learned_model
 from pipeline.kinematics.features import n_inputs
-from pipeline.kinematics.model import ResidualMLP, export, store_dir
+from pipeline.kinematics.model import ResidualMLP, export, weights_path
 from pipeline.sim.episode import Episode
 from pipeline.sim.terrain import build_terrain
 
@@ -57,7 +57,7 @@ def replay(mpc: NeuralMpc, problems, iterations: int) -> tuple[np.ndarray, np.nd
 def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int | bool], list[Row]]:
     torch.set_num_threads(1)
     b = cfg.bench
-    f, jac, meta = learned_model(Path(cfg.controller.model) if cfg.controller.model else store_dir(cfg) / "weights.npz")
+    f, jac, meta = learned_model(weights_path(cfg))
     mpc = NeuralMpc(cfg.controller, cfg.robot, cfg.sim, f, jac)
     problems = record(cfg, mpc, int(b.cycles))
     rti_ms, rti_cost = replay(mpc, problems, 1)

@@ -102,7 +102,7 @@ def learned_model(weights_path: Path) -> tuple[ca.Function, ca.Function, dict]:
     import json
 
     if not Path(weights_path).exists():
-        raise InputError(f"controller.model: {weights_path} does not exist (run stage=train first)")
+        raise InputError(f"model.weights: {weights_path} does not exist (run stage=train first)")
     w = np.load(weights_path)
     meta = json.loads(str(w["meta"]))
     x = ca.MX.sym("x", meta["n_in"])

@@ -84,7 +84,8 @@ def model_hash(cfg: DictConfig) -> str:
     """What determines a trained model: the model config, the dataset it was trained on, the seed."""
     from pipeline.kinematics.dataset import dataset_hash
 
-    text = json.dumps({"model": OmegaConf.to_container(cfg.model, resolve=True), "dataset": dataset_hash(cfg),
+    model = {k: v for k, v in OmegaConf.to_container(cfg.model, resolve=True).items() if k != "weights"}
+    text = json.dumps({"model": model, "dataset": dataset_hash(cfg),
                        "seed": int(cfg.seed)}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:12]
 
@@ -92,6 +93,11 @@ def model_hash(cfg: DictConfig) -> str:
 def store_dir(cfg: DictConfig) -> Path:
     """Where ``stage=train`` puts the model this config describes (``model.store/<hash>``)."""
     return Path(cfg.model.store) / model_hash(cfg)
+
+
+def weights_path(cfg: DictConfig) -> Path:
+    """The f_θ the controllers use: ``model.weights`` when set, else this config's store entry."""
+    return Path(cfg.model.weights) if cfg.model.get("weights") else store_dir(cfg) / "weights.npz"
 
 
 def check_compatible(meta: dict, card: dict, where: str) -> None:

@@ -50,6 +50,11 @@ def penalties(runs: pd.DataFrame, scales: dict[str, float]) -> pd.DataFrame:
     return table.reset_index()
 
 
+def run_penalty(indicators: dict, scales: dict[str, float]) -> float:
+    """One run's aggregate penalty in the physical normalisation (what a λ sweep minimises)."""
+    return float(np.mean([(indicators[a] / scales[a] + indicators[b] / scales[b]) / 2 for a, b in PAIRS.values()]))
+
+
 def aggregate(table: pd.DataFrame, reading: str) -> dict[str, float]:
     """Mean aggregate penalty per method over terrains."""
     return {m: float(v) for m, v in table.groupby("method", sort=False)[f"aggregate_{reading}"].mean().items()}

@@ -18,6 +18,8 @@ STAGES: dict[str, str] = {
     "ablation": "pipeline.stages.ablation",
     "compare": "pipeline.stages.compare",
     "train_ppo": "pipeline.stages.train_ppo",
+    "generalize": "pipeline.stages.generalize",
+    "report": "pipeline.stages.report",
 }
 
 

@@ -1,0 +1,22 @@
+# stage=report: collects the latest finished ablation, compare, generalize, train_ppo and imu outputs
+# (found through MLflow) into `dir`. The paper's own numbers, shown beside ours where it gives them:
+dir: ${paths.root}/reports
+paper:
+  table_ii:                 # Table II (paper normalisation): [Stability, Swing, Shock]
+    block:
+      nmpc_adaptive: [0.39, 0.63, 1.40e-4]
+      nmpc_fixed: [0.50, 0.33, 3.04e-3]
+      ppo: [0.50, 0.50, 1.00]
+    stairs_up:
+      nmpc_adaptive: [0.37, 0.08, 2.96e-4]
+      nmpc_fixed: [0.66, 0.00, 0.00]
+      ppo: [0.50, 1.00, 1.00]
+    stairs_down:
+      nmpc_adaptive: [0.49, 0.12, 0.00]
+      nmpc_fixed: [0.56, 0.98, 0.57]
+      ppo: [0.50, 0.50, 0.76]
+  improvement_pct:          # Sec. V-D: adaptive NMPC's aggregate improvement over …
+    nmpc_fixed: 42
+    ppo: 67
+  ablation: "Type 3 (full loss) gives the most accurate and stable rollouts for every component"
+  generalize: "feasible configurations and bounded pitch at every height, no retraining"

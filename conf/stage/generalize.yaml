@@ -1,0 +1,2 @@
+# One episode on the generalisation course (generalize.course), per-height results and Fig. 7.
+name: generalize

@@ -1,0 +1,2 @@
+# The report: every paper figure and number we reproduce, with its MLflow run and config hash.
+name: report

@@ -1,0 +1,176 @@
+"""The report: the latest finished outputs of each experiment, found through MLflow, as one Markdown
+and one static HTML page with every figure, the paper's numbers beside ours, and for each section
+the MLflow run id and config hash that produced its numbers.
+
+A page is a list of ``Section``s of blocks (text, table, figure); ``markdown`` and ``html`` render
+the same blocks, so the two pages never disagree.
+"""
+
+import html
+import json
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+Block = tuple[str, Any]  # ("text", str) | ("table", (header, rows)) | ("figure", (path, caption))
+
+
+@dataclass
+class Section:
+    title: str
+    blocks: list[Block] = field(default_factory=list)
+
+    def text(self, s: str) -> None:
+        self.blocks.append(("text", s))
+
+    def table(self, header: list[str], rows: list[list[Any]]) -> None:
+        self.blocks.append(("table", (header, rows)))
+
+    def figure(self, path: Path, caption: str) -> None:
+        self.blocks.append(("figure", (path, caption)))
+
+
+@dataclass(frozen=True)
+class Source:
+    """Where a section's numbers come from."""
+
+    run_id: str
+    config_hash: str
+    directory: Path
+    started: int
+
+    def line(self) -> str:
+        return f"MLflow run `{self.run_id}`, config hash `{self.config_hash}`, output `{self.directory}`"
+
+
+def fmt(v: Any) -> str:
+    if isinstance(v, bool) or v is None:
+        return {True: "yes", False: "no", None: "–"}[v]
+    if isinstance(v, float):
+        return f"{v:.3g}"
+    return str(v)
+
+
+# ----------------------------------------------------------------------------------------- sources
+def latest_stage(client: Any, exp_id: str, stage: str, needs: str) -> Source | None:
+    """The newest FINISHED run of ``stage`` whose output folder still holds ``needs``."""
+    runs = client.search_runs([exp_id], filter_string=f"tags.stage = '{stage}' and attributes.status = 'FINISHED'",
+                              order_by=["attributes.start_time DESC"], max_results=50)
+    for r in runs:
+        out = Path(r.data.tags.get("hydra.output_dir", ""))
+        if (out / needs).exists():
+            return Source(r.info.run_id, r.data.tags.get("config_hash", "?"), out, r.info.start_time)
+    return None
+
+
+def latest_comparison(client: Any, exp_id: str) -> Source | None:
+    """The newest comparison: a ``+experiment=compare`` multirun parent or a ``stage=compare`` run."""
+    parents = client.search_runs([exp_id], filter_string="tags.`mlflow.runName` = 'multirun:control' and "
+                                                         "attributes.status = 'FINISHED'",
+                                 order_by=["attributes.start_time DESC"], max_results=50)
+    found = [Source(r.info.run_id, r.data.tags.get("config_hash", "?"), Path(r.data.tags["hydra.sweep_dir"]) /
+                    "comparison", r.info.start_time) for r in parents
+             if (Path(r.data.tags.get("hydra.sweep_dir", "")) / "comparison" / "comparison.json").exists()]
+    staged = latest_stage(client, exp_id, "compare", "comparison.json")
+    candidates = [s for s in [*found[:1], staged] if s is not None]
+    return max(candidates, key=lambda s: s.started) if candidates else None
+
+
+def sweeps(client: Any, exp_id: str) -> list[Source]:
+    """Finished λ sweeps (multiruns over ``controller.params``), newest first."""
+    import csv
+
+    parents = client.search_runs([exp_id], filter_string="tags.`mlflow.runName` = 'multirun:control' and "
+                                                         "attributes.status = 'FINISHED'",
+                                 order_by=["attributes.start_time DESC"], max_results=200)
+    found = []
+    for r in parents:
+        summary = Path(r.data.tags.get("hydra.sweep_dir", "")) / "summary.csv"
+        if summary.exists():
+            with summary.open() as f:
+                if any("controller.params." in row.get("overrides", "") for row in csv.DictReader(f)):
+                    found.append(Source(r.info.run_id, r.data.tags.get("config_hash", "?"), summary.parent,
+                                        r.info.start_time))
+    return found
+
+
+def child_runs(client: Any, exp_id: str, parent: str) -> dict[str, tuple[str, str]]:
+    """output folder → (run id, config hash) of a multirun's jobs."""
+    runs = client.search_runs([exp_id], filter_string=f"tags.mlflow.parentRunId = '{parent}'", max_results=10000)
+    return {r.data.tags.get("hydra.output_dir", ""): (r.info.run_id, r.data.tags.get("config_hash", "?"))
+            for r in runs}
+
+
+# ---------------------------------------------------------------------------------------- rendering
+def _cell(text: str) -> str:
+    return text.replace("|", "\\|")
+
+
+def markdown(title: str, sections: list[Section], figures: dict[Path, str]) -> str:
+    out = [f"# {title}\n"]
+    for s in sections:
+        out.append(f"\n## {s.title}\n")
+        for kind, value in s.blocks:
+            if kind == "text":
+                out.append(f"\n{value}\n")
+            elif kind == "table":
+                header, rows = value
+                out.append("\n| " + " | ".join(_cell(h) for h in header) + " |\n|" + "---|" * len(header) + "\n")
+                out += ["| " + " | ".join(_cell(fmt(c)) for c in row) + " |\n" for row in rows]
+            else:
+                path, caption = value
+                out.append(f"\n![{caption}]({figures[path]})\n\n*{caption}*\n")
+    return "".join(out)
+
+
+def _inline(text: str) -> str:
+    """`code` spans of the Markdown text as <code> in HTML."""
+    parts = html.escape(text).split("`")
+    return "".join(f"<code>{p}</code>" if i % 2 else p for i, p in enumerate(parts))
+
+
+def to_html(title: str, sections: list[Section], figures: dict[Path, str]) -> str:
+    body = [f"<h1>{html.escape(title)}</h1>"]
+    for s in sections:
+        body.append(f"<h2>{html.escape(s.title)}</h2>")
+        for kind, value in s.blocks:
+            if kind == "text":
+                body.append(f"<p>{_inline(value)}</p>")
+            elif kind == "table":
+                header, rows = value
+                head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
+                cells = "".join("<tr>" + "".join(f"<td>{_inline(fmt(c))}</td>" for c in row) + "</tr>" for row in rows)
+                body.append(f"<table><thead><tr>{head}</tr></thead><tbody>{cells}</tbody></table>")
+            else:
+                path, caption = value
+                body.append(f'<figure><img src="{html.escape(figures[path])}" alt="{html.escape(caption)}">'
+                            f"<figcaption>{html.escape(caption)}</figcaption></figure>")
+    style = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}"
+             "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:3px 8px;"
+             "font-size:90%}th{background:#f3f3f3}img{max-width:100%}figcaption{font-style:italic;"
+             "font-size:90%}code{background:#f3f3f3;padding:0 3px}")
+    return (f"<!DOCTYPE html>\n<html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
+            f"<style>{style}</style></head><body>\n" + "\n".join(body) + "\n</body></html>\n")
+
+
+def write(out_dir: Path, title: str, sections: list[Section], extra: dict[str, dict]) -> list[Path]:
+    """report.md, report.html, figures/ (copied) and the JSON files of ``extra`` into ``out_dir``."""
+    figdir = out_dir / "figures"
+    if figdir.exists():
+        shutil.rmtree(figdir)
+    figdir.mkdir(parents=True)
+    figures: dict[Path, str] = {}
+    for s in sections:
+        for kind, value in s.blocks:
+            if kind == "figure":
+                name = f"{len(figures):02d}_{value[0].name}"
+                shutil.copy(value[0], figdir / name)
+                figures[value[0]] = f"figures/{name}"
+    paths = [out_dir / "report.md", out_dir / "report.html"]
+    paths[0].write_text(markdown(title, sections, figures))
+    paths[1].write_text(to_html(title, sections, figures))
+    for name, doc in extra.items():
+        (out_dir / name).write_text(json.dumps(doc, indent=1, sort_keys=True) + "\n")
+        paths.append(out_dir / name)
+    return paths + sorted(figdir.iterdir())

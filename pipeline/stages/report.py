@@ -1,0 +1,200 @@
+"""Stage ``report``: ``reports/`` from the latest finished experiments (found through MLflow).
+
+``python -m pipeline stage=report`` (``make report`` runs every experiment first)
+→ ``reports/report.md``, ``reports/report.html``, ``reports/figures/``, ``reports/comparison.json``.
+Sections: the comparison (Table II, Sec. V-D), generalisation (Fig. 7), the loss ablation (Figs. 4–5),
+the PPO baseline's training, the real-log IMU analysis (Fig. 8); a missing experiment is named with
+the command that produces it.
+"""
+
+import datetime as dt
+import json
+import subprocess
+from pathlib import Path
+
+from omegaconf import DictConfig
+
+from pipeline.metrics.penalties import TERMS
+from pipeline.report import Section, Source, child_runs, latest_comparison, latest_stage, sweeps, write
+from pipeline.results import Scalar, read_metrics
+from pipeline.tracking.mlflow import MlflowRun, ensure_experiment
+
+COMPONENTS = ("x", "z", "pitch", "front_flipper", "rear_flipper")
+
+
+def _missing(section: Section, command: str) -> Section:
+    section.text(f"Not run yet: `{command}`.")
+    return section
+
+
+def comparison(src: Source | None, paper: DictConfig, client, exp_id: str) -> tuple[Section, dict]:
+    s = Section("Comparison across terrains (Sec. V-D, Table II, eq. 20)")
+    if src is None:
+        return _missing(s, "python -m pipeline +experiment=compare"), {}
+    summary = json.loads((src.directory / "comparison.json").read_text())
+    s.text(f"Source: {src.line()}. Penalties are means over repeats; lower is better. *paper*: each indicator "
+           "min–max normalised across the compared methods within a terrain (the paper's reading; a tie is 0); "
+           "*physical*: each indicator divided by a fixed reference scale (`compare.scales`), comparable when "
+           "methods change. The paper's Table II values stand beside ours (its PPO and NMPCs, its simulator).")
+    rows = []
+    for terrain, methods in summary["terrains"].items():
+        for method, r in methods.items():
+            theirs = paper.table_ii.get(terrain, {}).get(method)
+            rows.append([terrain, method, *[r[f"{t}_paper"] for t in TERMS],
+                         " / ".join(f"{v:.3g}" for v in theirs) if theirs is not None else "–",
+                         r["aggregate_physical"], r["success_rate"], r["repeats"]])
+    s.table(["terrain", "method", "Stability", "Swing", "Shock", "aggregate", "paper S / Sw / Sh",
+             "aggregate (physical)", "success", "repeats"], rows)
+    imp = summary["improvement_pct"].get("nmpc_adaptive", {})
+    s.table(["method", "mean aggregate (paper)", "mean aggregate (physical)", "adaptive's improvement over it",
+             "paper's improvement"],
+            [[m, v, summary["aggregate_physical"][m], f"{imp[m]:.0f} %" if imp.get(m) is not None else "–",
+              f"{paper.improvement_pct[m]} %" if m in paper.improvement_pct else "–"]
+             for m, v in summary["aggregate"].items()])
+    for name, caption in (("penalties_paper.png", "Penalties per terrain, paper normalisation"),
+                          ("penalties_physical.png", "Penalties per terrain, physical normalisation"),
+                          ("raw_indicators.png", "Raw indicators (means over repeats)")):
+        if (src.directory / name).exists():
+            s.figure(src.directory / name, caption)
+    jobs = child_runs(client, exp_id, src.run_id)
+    runs_csv = src.directory / "runs.csv"
+    provenance: dict = {"run_id": src.run_id, "config_hash": src.config_hash, "directory": str(src.directory)}
+    if jobs and runs_csv.exists():
+        import pandas as pd
+
+        per: dict = {}
+        for _, r in pd.read_csv(runs_csv).iterrows():
+            run_id, chash = jobs.get(str(src.directory.parent / str(r["job"])), ("?", "?"))
+            per.setdefault(r["terrain"], {}).setdefault(r["method"], []).append(
+                {"run_id": run_id, "config_hash": chash, "repeat": int(r["repeat"])})
+        provenance["runs"] = per
+    return s, {**summary, "provenance": provenance}
+
+
+def sweep(found: list[Source], compare_src: Source | None) -> Section:
+    s = Section("λ sweeps: the black-box upper bound for adaptation (grid and Optuna)")
+    if not found:
+        return _missing(s, "python -m pipeline +experiment=sweep_optuna terrain=stairs_down")
+    import pandas as pd
+
+    s.text("Each sweep holds one λ per run (the fixed NMPC) and minimises `sweep_objective` = the run's physical "
+           "penalty + `compare.failure_cost` if it fails. Beside the best λ: the language-guided controller's and "
+           "the paper-default fixed NMPC's mean objective on the same terrain (from the comparison).")
+    runs = pd.read_csv(compare_src.directory / "runs.csv") if compare_src else pd.DataFrame()
+    rows, seen = [], set()
+    for src in found:
+        jobs = pd.read_csv(src.directory / "summary.csv")
+        for terrain, group in jobs.groupby("terrain"):
+            if terrain in seen:
+                continue  # the newest sweep per terrain
+            seen.add(terrain)
+            best = group.loc[group.sweep_objective.idxmin()]
+            lam = ", ".join(f"{k}={float(v):.3g}" for k, v in (o.removeprefix("controller.params.").split("=")
+                                                               for o in str(best.overrides).split()
+                                                               if o.startswith("controller.params.")))
+            kind = "optuna" if (src.directory / "optimization_results.yaml").exists() else "grid"
+
+            def mean_of(method: str, terrain=terrain) -> float | None:
+                sel = runs[(runs.method == method) & (runs.terrain == terrain)] if len(runs) else runs
+                return float(sel.sweep_objective.mean()) if len(sel) and "sweep_objective" in sel else None
+
+            rows.append([terrain, kind, len(group), float(best.sweep_objective), lam, mean_of("nmpc_adaptive"),
+                         mean_of("nmpc_fixed"), f"`{src.run_id}` / `{src.config_hash}`"])
+    s.table(["terrain", "search", "runs", "best objective", "best λ", "adaptive (language)", "fixed (paper λ)",
+             "MLflow parent / config hash"], rows)
+    return s
+
+
+def generalization(src: Source | None, paper: DictConfig) -> Section:
+    s = Section("Generalisation: one course, several heights (Sec. V-E, Fig. 7)")
+    if src is None:
+        return _missing(s, "python -m pipeline stage=generalize")
+    rows = json.loads((src.directory / "per_height.json").read_text())
+    m = read_metrics(src.directory)
+    s.text(f"Source: {src.line()}. Controller `{m.get('controller')}`, success {m.get('success')}, "
+           f"{m.get('heights_passed')} of {len(rows)} heights passed. Paper: {paper.generalize}.")
+    s.table(["height (m)", "passed", "Stability", "Swing", "Shock", "aggregate", "max |pitch| (rad)",
+             "max |a_z| (m/s²)"],
+            [[r["height_m"], r["passed"], r["stability_physical"], r["swing_physical"], r["shock_physical"],
+              r["aggregate_physical"], r["max_abs_pitch"], r["max_abs_az"]] for r in rows])
+    s.figure(src.directory / "generalize.png", "Trajectory, flipper angles, pitch and λ per height (Fig. 7)")
+    return s
+
+
+def ablation(src: Source | None, paper: DictConfig) -> Section:
+    s = Section("Neural kinematics: loss ablation (Sec. V-C, Table I, Figs. 4–5)")
+    if src is None:
+        return _missing(s, "python -m pipeline stage=ablation")
+    m = read_metrics(src.directory)
+    s.text(f"Source: {src.line()}. RMSE at step 10 of open-loop windows (mean over seeds). Paper: {paper.ablation}.")
+    s.table(["component", "Type 1", "Type 2", "Type 3", "commanded kinematics"],
+            [[c, *[m.get(f"rmse_{c}_step10_type{t}") for t in (1, 2, 3)], m.get(f"rmse_{c}_step10_kinematic")]
+             for c in COMPONENTS])
+    for name, caption in (("rmse_per_step.png", "Per-step RMSE ± std by loss type (Fig. 5)"),
+                          ("trajectories_3x3.png", "Predicted vs. ground truth, three windows per type (Fig. 4)")):
+        if (src.directory / name).exists():
+            s.figure(src.directory / name, caption)
+    return s
+
+
+def ppo(src: Source | None) -> Section:
+    s = Section("PPO baseline training (stable-baselines3, FTR-Bench reward)")
+    if src is None:
+        return _missing(s, "python -m pipeline stage=train_ppo")
+    m = read_metrics(src.directory)
+    s.text(f"Source: {src.line()}. {m.get('timesteps')} environment steps; last 20 episodes: mean return "
+           f"{m.get('ppo.ep_return_mean', float('nan')):.3g}, success {m.get('ppo.success_rate', float('nan')):.2f}.")
+    if (src.directory / "learning_curve.png").exists():
+        s.figure(src.directory / "learning_curve.png", "PPO learning curve")
+    return s
+
+
+def imu(src: Source | None) -> Section:
+    s = Section("Real-log IMU analysis (Sec. V-F, Fig. 8)")
+    if src is None:
+        return _missing(s, "python -m pipeline stage=imu")
+    m = read_metrics(src.directory)
+    s.text(f"Source: {src.line()}. Log `{m.get('log')}`; the speed is a qualitative indicator, as in the paper.")
+    keys = ("duration_s", "impact_count", "residual_rms_g", "residual_smoothed_max_g", "speed_mean_ms",
+            "speed_rmse_vs_reference_ms")
+    s.table(["quantity", "value"], [[k, m.get(k)] for k in keys if k in m])
+    for png in sorted(src.directory.glob("*.png")):
+        s.figure(png, "Acceleration-magnitude residual and IMU-integrated speed (Fig. 8)")
+    return s
+
+
+def _commit(root: Path) -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True,
+                              timeout=10).stdout.strip() or "unknown"
+    except (OSError, subprocess.TimeoutExpired):
+        return "unknown"
+
+
+def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
+    client, exp_id = ensure_experiment(cfg)
+    sources = {"compare": latest_comparison(client, exp_id),
+               "generalize": latest_stage(client, exp_id, "generalize", "per_height.json"),
+               "ablation": latest_stage(client, exp_id, "ablation", "rmse_per_step.csv"),
+               "train_ppo": latest_stage(client, exp_id, "train_ppo", "metrics.json"),
+               "imu": latest_stage(client, exp_id, "imu", "metrics.json")}
+    paper = cfg.report.paper
+    compare_section, summary = comparison(sources["compare"], paper, client, exp_id)
+    sections = [compare_section, sweep(sweeps(client, exp_id), sources["compare"]),
+                generalization(sources["generalize"], paper), ablation(sources["ablation"], paper),
+                ppo(sources["train_ppo"]), imu(sources["imu"])]
+    now = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
+    intro = Section("About this report")
+    intro.text(f"Generated {now} from commit `{_commit(Path(cfg.paths.root))}` by `python -m pipeline stage=report` "
+               "(`make report` reruns every experiment first). Simulation: PyBullet; LLM: the configured "
+               "regulator through the replayable cache.")
+    report_dir = Path(cfg.report.dir)
+    report_dir.mkdir(parents=True, exist_ok=True)
+    paths = write(report_dir, "Language-guided terrain-adaptive neural MPC — reproduction report", [intro, *sections],
+                  {"comparison.json": summary} if summary else {})
+    for path in paths[:3]:
+        run.log_artifact(path)
+    metrics: dict[str, Scalar] = {"report_dir": str(report_dir), "figures": sum(p.suffix == ".png" for p in paths)}
+    metrics |= {f"source.{k}": v.run_id if v else "missing" for k, v in sources.items()}
+    metrics |= {f"aggregate.{k}": v for k, v in summary.get("aggregate", {}).items()}
+    return metrics

@@ -1,0 +1,96 @@
+"""Eq. 20 penalties on hand-computed cases, ties and a single method; a tiny comparison multirun;
+the PPO baseline trains, stores and drives."""
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from pipeline.metrics.penalties import INDICATORS, aggregate, improvements, penalties
+from pipeline.tracking.mlflow import parent_run_id_for
+from tests.conftest import mlflow_runs, run_cli
+
+SCALES = dict.fromkeys(INDICATORS, 2.0)
+
+
+def runs(rows: list[tuple[str, str, list[float]]]) -> pd.DataFrame:
+    return pd.DataFrame([{"terrain": t, "method": m, "repeat": i, "success": True, **dict(zip(INDICATORS, v,
+                                                                                              strict=True))}
+                         for i, (t, m, v) in enumerate(rows)])
+
+
+def test_penalties_by_hand() -> None:
+    # roll, pitch, roll rate, pitch rate, ax, az
+    table = penalties(runs([("stairs", "a", [0.1, 0.4, 1.0, 2.0, 10.0, 20.0]),
+                            ("stairs", "a", [0.3, 0.4, 1.0, 2.0, 10.0, 20.0]),   # a's mean roll: 0.2
+                            ("stairs", "b", [0.0, 0.8, 3.0, 2.0, 30.0, 20.0]),
+                            ("stairs", "c", [0.4, 0.6, 2.0, 2.0, 20.0, 20.0])]), SCALES).set_index("method")
+    assert table.loc["a", "repeats"] == 2 and table.loc["a", "max_abs_roll"] == pytest.approx(0.2)
+    # min–max within the terrain: roll a 0.5, b 0, c 1; pitch a 0, b 1, c 0.5
+    assert table.loc["a", "stability_paper"] == pytest.approx(0.25)
+    assert table.loc["b", "stability_paper"] == pytest.approx(0.5) and table.loc["c", "stability_paper"] == 0.75
+    assert table.loc["b", "swing_paper"] == pytest.approx(0.5)  # roll rate b 1, pitch rate tie → 0
+    assert table.loc["a", "shock_paper"] == 0 and table.loc["c", "shock_paper"] == pytest.approx(0.25)
+    assert table.loc["c", "aggregate_paper"] == pytest.approx((0.75 + 0.25 + 0.25) / 3)
+    assert table.loc["b", "stability_physical"] == pytest.approx((0.0 + 0.8 / 2) / 2)
+    assert table.loc["a", "shock_physical"] == pytest.approx((10 / 2 + 20 / 2) / 2)
+
+
+def test_ties_and_a_single_method_normalise_to_zero() -> None:
+    same = [0.2, 0.5, 1.0, 1.0, 5.0, 9.0]
+    tie = penalties(runs([("block", "a", same), ("block", "b", same)]), SCALES)
+    assert np.all(tie[[c for c in tie if c.endswith("_paper")]].to_numpy() == 0)
+    single = penalties(runs([("block", "a", same)]), SCALES)
+    assert single.aggregate_paper.iloc[0] == 0 and single.aggregate_physical.iloc[0] > 0
+    assert np.isfinite(tie.to_numpy()[:, 2:].astype(float)).all()
+
+
+def test_aggregate_and_improvement() -> None:
+    table = penalties(runs([("t1", "a", [0.0] * 6), ("t1", "b", [1.0] * 6), ("t2", "a", [1.0] * 6),
+                            ("t2", "b", [0.0] * 6), ("t3", "a", [0.0] * 6), ("t3", "b", [1.0] * 6)]), SCALES)
+    means = aggregate(table, "paper")
+    assert means == pytest.approx({"a": 1 / 3, "b": 2 / 3})
+    assert improvements(means)["a"]["b"] == pytest.approx(50.0)
+    assert improvements({"a": 0.0, "b": 0.0})["a"]["b"] != improvements({"a": 0.0, "b": 0.0})["a"]["b"]  # NaN
+
+
+def test_a_tiny_comparison_multirun_writes_the_table_and_json(tmp_path, mlflow_db, trained_weights) -> None:
+    proc = run_cli("+experiment=compare", "terrain=block", "controller=geometric,nmpc_fixed", "repeat=0,1",
+                   f"model.weights={trained_weights}", f"hydra.sweep.dir={tmp_path}", mlflow_uri=mlflow_db)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = tmp_path / "comparison"
+    summary = json.loads((out / "comparison.json").read_text())
+    assert set(summary["aggregate"]) == {"geometric", "nmpc_fixed"}
+    assert summary["terrains"]["block"]["geometric"]["repeats"] == 2
+    assert "| block | nmpc_fixed |" in (out / "comparison.md").read_text()
+    assert all((out / f).stat().st_size > 0 for f in ("penalties_paper.png", "penalties_physical.png",
+                                                       "raw_indicators.png", "comparison.csv"))
+    from mlflow.tracking import MlflowClient
+
+    parent = parent_run_id_for(tmp_path)
+    assert "comparison.json" in {f.path for f in MlflowClient(mlflow_db).list_artifacts(parent)}
+    assert len([r for r in mlflow_runs(mlflow_db) if r.data.tags.get("mlflow.parentRunId") == parent]) == 4
+    # the same table again from the finished sweep with stage=compare
+    proc = run_cli("stage=compare", f"compare.sweep_dir={tmp_path}", mlflow_uri=mlflow_db, out_dir=tmp_path / "c")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    metrics = json.loads((tmp_path / "c" / "metrics.json").read_text())
+    assert metrics["aggregate.geometric"] == pytest.approx(summary["aggregate"]["geometric"])
+
+
+def test_ppo_trains_stores_and_drives(tmp_path, mlflow_db) -> None:
+    store = tmp_path / "ppo"
+    common = [f"ppo.store={store}", "ppo.total_steps=600", "ppo.n_steps=128", "ppo.batch_size=64",
+              "ppo.checkpoint_every=300", "+ppo.terrains={block: ${data.terrains.block}}"]
+    proc = run_cli("stage=train_ppo", *common, mlflow_uri=mlflow_db, out_dir=tmp_path / "train")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    metrics = json.loads((tmp_path / "train" / "metrics.json").read_text())
+    assert metrics["timesteps"] >= 600 and (store / metrics["store"].split("/")[-1] / "ppo.zip").exists()
+    assert list((store / metrics["store"].split("/")[-1] / "checkpoints").glob("ppo_*_steps.zip"))
+    proc = run_cli("stage=control", "controller=ppo", "terrain=block", *common,
+                   mlflow_uri=mlflow_db, out_dir=tmp_path / "drive")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert json.loads((tmp_path / "drive" / "metrics.json").read_text())["controller"] == "ppo"
+    proc = run_cli("stage=control", "controller=ppo", f"ppo.store={tmp_path / 'none'}", "sim.timeout_s=1",
+                   mlflow_uri=mlflow_db, out_dir=tmp_path / "missing")
+    assert proc.returncode == 2 and "run stage=train_ppo first" in proc.stderr
