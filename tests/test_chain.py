@@ -1,0 +1,79 @@
+"""The whole chain at CI scale (`make run EXP=smoke`): stage=all → the comparison multirun → the
+report; plus the λ sweeps and the generalisation course's segmentation."""
+
+import itertools
+import json
+
+import numpy as np
+import pytest
+import yaml
+
+from pipeline.sim.terrain import build_terrain
+from pipeline.stages.generalize import segments
+from tests.conftest import mlflow_runs, run_cli
+from tests.test_sim import config
+
+
+def test_the_smoke_chain_end_to_end(tmp_path) -> None:
+    db = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    proc = run_cli("stage=all", "+experiment=smoke", mlflow_uri=db, out_dir=tmp_path / "all")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    proc = run_cli("+experiment=[compare,smoke]", "hydra/launcher=local_parallel",
+                   f"hydra.sweep.dir={tmp_path / 'cmp'}", mlflow_uri=db)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    proc = run_cli("stage=report", "+experiment=smoke", f"report.dir={tmp_path / 'report'}", mlflow_uri=db,
+                   out_dir=tmp_path / "rep")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+
+    summary = json.loads((tmp_path / "report" / "comparison.json").read_text())
+    assert set(summary["aggregate"]) == {"nmpc_adaptive", "nmpc_fixed", "ppo", "geometric"}
+    assert set(summary["terrains"]) == {"block", "stairs_up", "stairs_down"}
+    for rows in summary["terrains"].values():
+        for r in rows.values():
+            assert {"stability_paper", "swing_physical", "shock_paper", "max_abs_az", "success_rate"} <= set(r)
+    known = {r.info.run_id for r in mlflow_runs(db)}
+    runs = [e["run_id"] for t in summary["provenance"]["runs"].values() for m in t.values() for e in m]
+    assert len(runs) == 12 and set(runs) <= known and summary["provenance"]["run_id"] in known
+    page = (tmp_path / "report" / "report.md").read_text()
+    for title in ("Comparison across terrains", "Generalisation", "loss ablation", "PPO baseline", "IMU"):
+        assert title in page
+    assert "Not run yet" in page  # no λ sweep in this database: said, not hidden
+    figures = sorted(p.name for p in (tmp_path / "report" / "figures").iterdir())
+    assert len(figures) >= 8 and all(f"](figures/{f})" in page for f in figures)
+    html = (tmp_path / "report" / "report.html").read_text()
+    assert html.count("<img ") == len(figures) and "<table>" in html
+    generalize = json.loads((tmp_path / "all" / "generalize" / "per_height.json").read_text())
+    assert [round(r["height_m"], 2) for r in generalize] == [0.10, 0.15, 0.20]
+
+
+def test_course_segments_split_at_the_gaps() -> None:
+    cfg = config()
+    terrain = build_terrain(cfg.generalize.course, 0.0625)
+    segs = segments(terrain)
+    assert [round(h, 2) for h, *_ in segs] == [0.10, 0.15, 0.20]
+    assert segs[0][2] == -np.inf and segs[-1][3] == np.inf
+    for (_, end, _, hi), (_, _, lo, _) in itertools.pairwise(segs):
+        assert hi == lo and end < hi
+
+
+def test_optuna_sweep_finds_the_best_trial_and_the_report_shows_it(tmp_path, trained_weights, mlflow_db) -> None:
+    proc = run_cli("+experiment=sweep_optuna", "terrain=block", "hydra.sweeper.n_trials=2",
+                   f"model.weights={trained_weights}", f"hydra.sweep.dir={tmp_path}", mlflow_uri=mlflow_db)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    best = yaml.safe_load((tmp_path / "optimization_results.yaml").read_text())
+    jobs = [json.loads((tmp_path / str(i) / "metrics.json").read_text()) for i in range(2)]
+    assert best["best_value"] == pytest.approx(min(j["sweep_objective"] for j in jobs))
+    assert set(best["best_params"]) >= {"controller.params.v_ref", "controller.params.W_pitch"}
+    proc = run_cli("stage=report", f"report.dir={tmp_path / 'report'}", mlflow_uri=mlflow_db, out_dir=tmp_path / "r")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    page = (tmp_path / "report" / "report.md").read_text()
+    assert f"| block | optuna | 2 | {best['best_value']:.3g} |" in page
+
+
+def test_grid_sweep_runs_every_point(tmp_path, trained_weights, mlflow_db) -> None:
+    proc = run_cli("+experiment=sweep_grid", "terrain=block", "controller.params.v_ref=0.2,0.3",
+                   "controller.params.W_pitch=15.0", "controller.params.du_max=0.18",
+                   f"model.weights={trained_weights}", f"hydra.sweep.dir={tmp_path}", mlflow_uri=mlflow_db)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = (tmp_path / "summary.csv").read_text().splitlines()
+    assert len(rows) == 3 and "sweep_objective" in rows[0]
