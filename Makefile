@@ -11,6 +11,10 @@ STAMP := $(VENV)/.installed
 EXP ?=
 comma := ,
 XARG := $(if $(EXP),+experiment=$(EXP),)
+PLUS := $(if $(EXP),$(comma)$(EXP),)
+REPEATS := $(if $(EXP),repeat=0,)
+TRIALS := $(if $(EXP),2,20)
+SWEEP_TERRAINS := $(if $(EXP),stairs_down,block stairs_up stairs_down)
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -19,10 +23,12 @@ $(STAMP): pyproject.toml
 	@touch $(STAMP)
 
 # The main job: datagen → train → ablation → train_ppo → generalize → imu, the comparison multirun
-# (3 terrains × 4 controllers × 3 repeats), then the report in reports/.
+# (3 terrains × 4 controllers × 3 repeats), an Optuna λ search per terrain, then the report in reports/.
 run: $(STAMP)
 	$(PY) -m pipeline stage=all $(XARG)
-	$(PY) -m pipeline +experiment=[compare$(if $(EXP),$(comma)$(EXP),)] hydra/launcher=local_parallel
+	$(PY) -m pipeline +experiment=[compare$(PLUS)] hydra/launcher=local_parallel $(REPEATS)
+	for t in $(SWEEP_TERRAINS); do \
+	  $(PY) -m pipeline +experiment=[sweep_optuna$(PLUS)] terrain=$$t hydra.sweeper.n_trials=$(TRIALS) || exit 1; done
 	$(PY) -m pipeline stage=report $(XARG)
 
 smoke:

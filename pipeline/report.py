@@ -41,7 +41,10 @@ class Source:
     started: int
 
     def line(self) -> str:
-        return f"MLflow run `{self.run_id}`, config hash `{self.config_hash}`, output `{self.directory}`"
+        from pipeline import REPO_ROOT
+
+        where = self.directory.relative_to(REPO_ROOT) if self.directory.is_relative_to(REPO_ROOT) else self.directory
+        return f"MLflow run `{self.run_id}`, config hash `{self.config_hash}`, output `{where}`"
 
 
 def fmt(v: Any) -> str:

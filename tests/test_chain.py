@@ -1,5 +1,5 @@
-"""The whole chain at CI scale (`make run EXP=smoke`): stage=all → the comparison multirun → the
-report; plus the λ sweeps and the generalisation course's segmentation."""
+"""The whole chain at CI scale (`make run EXP=smoke`): stage=all → the comparison multirun → a λ
+search → the report; plus the λ sweeps and the generalisation course's segmentation."""
 
 import itertools
 import json
@@ -18,8 +18,11 @@ def test_the_smoke_chain_end_to_end(tmp_path) -> None:
     db = f"sqlite:///{tmp_path / 'mlflow.db'}"
     proc = run_cli("stage=all", "+experiment=smoke", mlflow_uri=db, out_dir=tmp_path / "all")
     assert proc.returncode == 0, proc.stderr[-3000:]
-    proc = run_cli("+experiment=[compare,smoke]", "hydra/launcher=local_parallel",
+    proc = run_cli("+experiment=[compare,smoke]", "hydra/launcher=local_parallel", "repeat=0",
                    f"hydra.sweep.dir={tmp_path / 'cmp'}", mlflow_uri=db)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    proc = run_cli("+experiment=[sweep_optuna,smoke]", "terrain=stairs_down", "hydra.sweeper.n_trials=2",
+                   f"hydra.sweep.dir={tmp_path / 'sweep'}", mlflow_uri=db)
     assert proc.returncode == 0, proc.stderr[-3000:]
     proc = run_cli("stage=report", "+experiment=smoke", f"report.dir={tmp_path / 'report'}", mlflow_uri=db,
                    out_dir=tmp_path / "rep")
@@ -37,7 +40,7 @@ def test_the_smoke_chain_end_to_end(tmp_path) -> None:
     page = (tmp_path / "report" / "report.md").read_text()
     for title in ("Comparison across terrains", "Generalisation", "loss ablation", "PPO baseline", "IMU"):
         assert title in page
-    assert "Not run yet" in page  # no λ sweep in this database: said, not hidden
+    assert "| stairs_down | optuna | 2 |" in page and "Not run yet" not in page
     figures = sorted(p.name for p in (tmp_path / "report" / "figures").iterdir())
     assert len(figures) >= 8 and all(f"](figures/{f})" in page for f in figures)
     html = (tmp_path / "report" / "report.html").read_text()

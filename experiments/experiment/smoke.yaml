@@ -16,9 +16,5 @@ ppo:
   n_steps: 256
   batch_size: 128
   checkpoint_every: 1024
-hydra:
-  sweeper:
-    params:
-      repeat: 0             # with +experiment=[compare,smoke]: one repeat
 report:
   dir: ${paths.root}/outputs/report_smoke   # the committed reports/ come from the full chain only

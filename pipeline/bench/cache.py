@@ -59,7 +59,8 @@ def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int], list[Ro
             t1 = time.perf_counter()
             _, _, cached = cache.complete(req, lambda: None, has_json_object)
             t2 = time.perf_counter()
-            assert cached
+            if not cached:
+                raise RuntimeError(f"bench=cache: a recorded prompt missed the cache ({request_key(req)})")
             key_t.append(t1 - t0)
             hit.append(t2 - t1)
     for c in contexts:

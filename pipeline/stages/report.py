@@ -46,6 +46,11 @@ def comparison(src: Source | None, paper: DictConfig, client, exp_id: str) -> tu
     s.table(["terrain", "method", "Stability", "Swing", "Shock", "aggregate", "paper S / Sw / Sh",
              "aggregate (physical)", "success", "repeats"], rows)
     imp = summary["improvement_pct"].get("nmpc_adaptive", {})
+    if imp:
+        claims = [f"{imp[m]:+.0f} % over {m} (paper: {paper.improvement_pct[m]:+d} %)" if m in paper.improvement_pct
+                  else f"{imp[m]:+.0f} % over {m}" for m in imp if imp[m] is not None]
+        s.text("The adaptive NMPC's mean aggregate penalty (paper normalisation) changes by " + "; ".join(claims)
+               + " — positive is an improvement.")
     s.table(["method", "mean aggregate (paper)", "mean aggregate (physical)", "adaptive's improvement over it",
              "paper's improvement"],
             [[m, v, summary["aggregate_physical"][m], f"{imp[m]:.0f} %" if imp.get(m) is not None else "–",
@@ -190,6 +195,8 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
                "regulator through the replayable cache.")
     report_dir = Path(cfg.report.dir)
     report_dir.mkdir(parents=True, exist_ok=True)
+    if not summary:
+        (report_dir / "comparison.json").unlink(missing_ok=True)  # never leave an older comparison behind
     paths = write(report_dir, "Language-guided terrain-adaptive neural MPC — reproduction report", [intro, *sections],
                   {"comparison.json": summary} if summary else {})
     for path in paths[:3]:
