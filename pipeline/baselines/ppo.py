@@ -46,7 +46,7 @@ def make_envs(cfg: DictConfig):
     return VecMonitor(envs, info_keywords=("success",))
 
 
-def train(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, float | int]:
+def train(cfg: DictConfig, run: MlflowRun) -> dict[str, float | int]:
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback
 

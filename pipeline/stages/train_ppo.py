@@ -34,7 +34,7 @@ def plot_curve(curve: list[dict[str, float]], path: Path) -> None:
 def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     torch.set_num_threads(1)
     t0 = time.perf_counter()
-    result = train(cfg, out_dir, run)
+    result = train(cfg, run)
     wall = time.perf_counter() - t0
     curve = result.pop("curve")
     if curve:
