@@ -30,6 +30,12 @@ class Section:
     def figure(self, path: Path, caption: str) -> None:
         self.blocks.append(("figure", (path, caption)))
 
+    def figures_present(self, directory: Path, named: tuple[tuple[str, str], ...]) -> None:
+        """The (file name, caption) figures that ``directory`` holds; an experiment may not draw them all."""
+        for name, caption in named:
+            if (directory / name).exists():
+                self.figure(directory / name, caption)
+
 
 @dataclass(frozen=True)
 class Source:
@@ -67,11 +73,16 @@ def latest_stage(client: Any, exp_id: str, stage: str, needs: str) -> Source | N
     return None
 
 
+def control_multiruns(client: Any, exp_id: str) -> list:
+    """Finished ``stage=control`` multirun parents, newest first (comparisons and λ sweeps)."""
+    return client.search_runs([exp_id], filter_string="tags.`mlflow.runName` = 'multirun:control' and "
+                                                      "attributes.status = 'FINISHED'",
+                              order_by=["attributes.start_time DESC"], max_results=200)
+
+
 def latest_comparison(client: Any, exp_id: str) -> Source | None:
     """The newest comparison: a ``+experiment=compare`` multirun parent or a ``stage=compare`` run."""
-    parents = client.search_runs([exp_id], filter_string="tags.`mlflow.runName` = 'multirun:control' and "
-                                                         "attributes.status = 'FINISHED'",
-                                 order_by=["attributes.start_time DESC"], max_results=50)
+    parents = control_multiruns(client, exp_id)
     found = [Source(r.info.run_id, r.data.tags.get("config_hash", "?"), Path(r.data.tags["hydra.sweep_dir"]) /
                     "comparison", r.info.start_time) for r in parents
              if (Path(r.data.tags.get("hydra.sweep_dir", "")) / "comparison" / "comparison.json").exists()]
@@ -84,9 +95,7 @@ def sweeps(client: Any, exp_id: str) -> list[Source]:
     """Finished λ sweeps (multiruns over ``controller.params``), newest first."""
     import csv
 
-    parents = client.search_runs([exp_id], filter_string="tags.`mlflow.runName` = 'multirun:control' and "
-                                                         "attributes.status = 'FINISHED'",
-                                 order_by=["attributes.start_time DESC"], max_results=200)
+    parents = control_multiruns(client, exp_id)
     found = []
     for r in parents:
         summary = Path(r.data.tags.get("hydra.sweep_dir", "")) / "summary.csv"

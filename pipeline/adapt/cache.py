@@ -44,6 +44,11 @@ class CacheMiss(PipelineError):
     """Replay mode and no entry for the request."""
 
 
+def instruction_line(messages: list[dict[str, str]]) -> str:
+    """The prompt's instruction line (for listings and miss messages), or ''."""
+    return next((ln.strip() for ln in messages[-1]["content"].splitlines() if '"instruction"' in ln), "")
+
+
 def canonical(value: Any, where: str = "request") -> Any:
     """JSON-ready value with one spelling per meaning: 0 == 0.0, numpy scalars as Python numbers."""
     if hasattr(value, "item") and not isinstance(value, str | bytes):  # numpy scalar
@@ -211,9 +216,8 @@ class LlmCache:
         return completion, key, False
 
     def _miss_message(self, key: str, request: LlmRequest) -> str:
-        lines = request.messages[-1]["content"].splitlines()
-        instruction = next((ln.strip() for ln in lines if '"instruction"' in ln), "")
-        head = " | ".join(ln.strip() for ln in lines[:3])
+        head = " | ".join(ln.strip() for ln in request.messages[-1]["content"].splitlines()[:3])
+        instruction = instruction_line(request.messages)
         return (f"llm.cache.mode=replay: no cached answer for key {key} (provider {request.provider}, model "
                 f"{request.model}, template {request.template_version}); prompt starts: {head[:160]} … "
                 f"{instruction[:160]}. Record it with llm.cache.mode=record (the provider must be reachable) "
@@ -257,8 +261,7 @@ def main(argv: list[str] | None = None) -> int:
             if args.command == "list":
                 for key in cache.stored_keys():
                     e = cache.get(key)
-                    ctx = e["request"]["messages"][-1]["content"]
-                    instruction = next((ln.strip() for ln in ctx.splitlines() if '"instruction"' in ln), "")
+                    instruction = instruction_line(e["request"]["messages"])
                     print(f"{key[:16]}  {e['request']['provider']:9s} {e['request']['model']:22s} "
                           f"{e['meta']['created']}  {instruction[:70]}")
             elif args.command == "show":

@@ -49,6 +49,9 @@ class EditableSet:
     def vector(self, params: NmpcParams) -> np.ndarray:
         return np.array([getattr(params, n) for n in self.names])
 
+    def values(self, params: NmpcParams) -> dict[str, float]:
+        return {n: float(getattr(params, n)) for n in self.names}
+
 
 def _json_objects(text: str) -> list[str]:
     """Candidate JSON objects: fenced blocks first, then every balanced {...} span in the text."""

@@ -61,7 +61,7 @@ class LanguageRegulator:
 
     def update(self, instruction: str, t: float, cycle: int, state: np.ndarray, u: np.ndarray, history: np.ndarray,
                terrain: TerrainSummary, params: NmpcParams) -> tuple[NmpcParams, Update]:
-        before = dict(zip(self.editable.names, self.editable.vector(params).tolist(), strict=True))
+        before = self.editable.values(params)
         record = Update(t, cycle, instruction, terrain.as_dict(), before=before, after=before)
         messages = build_messages(instruction, state, u, history, terrain, params, self.editable)
         request = LlmRequest(str(self.llm.provider), self.model, TEMPLATE_VERSION, messages, self.sampling)
@@ -77,7 +77,7 @@ class LanguageRegulator:
         for key, why in record.dropped:
             log.info("LLM edit %s dropped: %s", key, why)
         new, record.gate = guarded_update(params, record.edits, self.editable)
-        record.after = dict(zip(self.editable.names, self.editable.vector(new).tolist(), strict=True))
+        record.after = self.editable.values(new)
         if record.gate["rejected"]:
             log.warning("guarded update at t=%.1f s rejected, λ kept: %s", t, record.gate["rejected"])
         return new, record

@@ -65,12 +65,12 @@ def adaptation_metrics(controller: AdaptiveNmpc, out_dir: Path, run: MlflowRun) 
             run.log_metrics({f"lambda.{k}": v for k, v in u.changed.items()}, step=u.cycle)
     # how many answers came from the cache is bookkeeping, not a result: a first run records, a second replays
     run.set_tags({"llm.cache_hits": sum(u.cached for u in updates), "llm.model": controller.regulator.model})
-    final = controller.mpc.params
+    final = controller.regulator.editable.values(controller.mpc.params)
     return {"adapt_instructions": len(updates), "adapt_applied": sum(bool(u.changed) for u in updates),
             "adapt_rejected": sum(bool(u.gate.get("rejected")) for u in updates),
             "adapt_errors": sum(u.error is not None for u in updates),
             "adapt_dropped_keys": sum(len(u.dropped) for u in updates),
-            **{f"lambda_final.{n}": getattr(final, n) for n in controller.regulator.editable.names}}
+            **{f"lambda_final.{n}": v for n, v in final.items()}}
 
 
 def run_episode(cfg: DictConfig, out_dir: Path, run: MlflowRun,

@@ -11,20 +11,19 @@ import numpy as np
 from pipeline.sim.episode import EpisodeLog
 
 
+def indicator_signals(a: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """|φ|, |θ_p|, |φ̇|, |θ̇_p|, |a_x|, |a_z| at IMU rate from an episode log's arrays, named by their maxima."""
+    roll, pitch = a["imu_roll_pitch"].T
+    imu, lin = a["imu"], a["linear_acceleration"]
+    return {"max_abs_roll": np.abs(roll), "max_abs_pitch": np.abs(pitch), "max_abs_roll_rate": np.abs(imu[:, 3]),
+            "max_abs_pitch_rate": np.abs(imu[:, 4]), "max_abs_ax": np.abs(lin[:, 0]), "max_abs_az": np.abs(lin[:, 2])}
+
+
 def raw_indicators(log: EpisodeLog, impact_impulse: float) -> dict[str, float | int]:
     a = log.arrays()
     if len(a["imu"]) == 0:
         raise ValueError("episode has no IMU samples: step() was never called")
-    roll, pitch = a["imu_roll_pitch"].T
-    imu, lin = a["imu"], a["linear_acceleration"]
     impulses = a["chassis_impulse"]
-    return {
-        "max_abs_roll": float(np.abs(roll).max()),
-        "max_abs_pitch": float(np.abs(pitch).max()),
-        "max_abs_roll_rate": float(np.abs(imu[:, 3]).max()),
-        "max_abs_pitch_rate": float(np.abs(imu[:, 4]).max()),
-        "max_abs_ax": float(np.abs(lin[:, 0]).max()),
-        "max_abs_az": float(np.abs(lin[:, 2]).max()),
-        "impact_count": int((impulses > impact_impulse).sum()),
-        "max_chassis_impulse": float(impulses.max()),
-    }
+    return {**{k: float(v.max()) for k, v in indicator_signals(a).items()},
+            "impact_count": int((impulses > impact_impulse).sum()),
+            "max_chassis_impulse": float(impulses.max())}

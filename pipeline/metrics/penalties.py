@@ -50,9 +50,16 @@ def penalties(runs: pd.DataFrame, scales: dict[str, float]) -> pd.DataFrame:
     return table.reset_index()
 
 
+def physical_terms(indicators: dict, scales: dict[str, float]) -> dict[str, float]:
+    """One run's (or segment's) ``<term>_physical`` for Stability, Swing, Shock and the aggregate."""
+    terms = {f"{t}_physical": (indicators[a] / scales[a] + indicators[b] / scales[b]) / 2
+             for t, (a, b) in PAIRS.items()}
+    return {**terms, "aggregate_physical": float(np.mean(list(terms.values())))}
+
+
 def run_penalty(indicators: dict, scales: dict[str, float]) -> float:
     """One run's aggregate penalty in the physical normalisation (what a λ sweep minimises)."""
-    return float(np.mean([(indicators[a] / scales[a] + indicators[b] / scales[b]) / 2 for a, b in PAIRS.values()]))
+    return physical_terms(indicators, scales)["aggregate_physical"]
 
 
 def aggregate(table: pd.DataFrame, reading: str) -> dict[str, float]:

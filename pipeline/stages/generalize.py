@@ -21,7 +21,8 @@ import numpy as np
 from omegaconf import DictConfig
 
 from pipeline.control.runner import run_episode
-from pipeline.metrics.penalties import PAIRS
+from pipeline.metrics.indicators import indicator_signals
+from pipeline.metrics.penalties import physical_terms
 from pipeline.results import Scalar
 from pipeline.sim.terrain import Terrain
 from pipeline.tracking.mlflow import MlflowRun
@@ -36,19 +37,13 @@ def segments(terrain: Terrain) -> list[tuple[float, float, float, float]]:
 
 def per_height(log: dict, terrain: Terrain, margin: float, scales: dict[str, float]) -> list[dict[str, float]]:
     x_imu = np.interp(log["imu_t"], log["t"], log["state"][:, 0])
-    roll, pitch = log["imu_roll_pitch"].T
-    raw = {"max_abs_roll": np.abs(roll), "max_abs_pitch": np.abs(pitch), "max_abs_roll_rate": np.abs(log["imu"][:, 3]),
-           "max_abs_pitch_rate": np.abs(log["imu"][:, 4]), "max_abs_ax": np.abs(log["linear_acceleration"][:, 0]),
-           "max_abs_az": np.abs(log["linear_acceleration"][:, 2])}
+    raw = indicator_signals(log)
     rows = []
     for h, end, lo, hi in segments(terrain):
         inside = (x_imu >= lo) & (x_imu < hi)
         row = {"height_m": h, "passed": bool(log["state"][:, 0].max() > end + margin), "samples": int(inside.sum())}
         row |= {k: float(v[inside].max()) if inside.any() else float("nan") for k, v in raw.items()}
-        for term, (a, b) in PAIRS.items():
-            row[f"{term}_physical"] = (row[a] / scales[a] + row[b] / scales[b]) / 2
-        row["aggregate_physical"] = float(np.mean([row[f"{t}_physical"] for t in PAIRS]))
-        rows.append(row)
+        rows.append(row | physical_terms(row, scales))
     return rows
 
 

@@ -56,11 +56,9 @@ def comparison(src: Source | None, paper: DictConfig, client, exp_id: str) -> tu
             [[m, v, summary["aggregate_physical"][m], f"{imp[m]:.0f} %" if imp.get(m) is not None else "–",
               f"{paper.improvement_pct[m]} %" if m in paper.improvement_pct else "–"]
              for m, v in summary["aggregate"].items()])
-    for name, caption in (("penalties_paper.png", "Penalties per terrain, paper normalisation"),
-                          ("penalties_physical.png", "Penalties per terrain, physical normalisation"),
-                          ("raw_indicators.png", "Raw indicators (means over repeats)")):
-        if (src.directory / name).exists():
-            s.figure(src.directory / name, caption)
+    s.figures_present(src.directory, (("penalties_paper.png", "Penalties per terrain, paper normalisation"),
+                                      ("penalties_physical.png", "Penalties per terrain, physical normalisation"),
+                                      ("raw_indicators.png", "Raw indicators (means over repeats)")))
     jobs = child_runs(client, exp_id, src.run_id)
     runs_csv = src.directory / "runs.csv"
     provenance: dict = {"run_id": src.run_id, "config_hash": src.config_hash, "directory": str(src.directory)}
@@ -135,10 +133,9 @@ def ablation(src: Source | None, paper: DictConfig) -> Section:
     s.table(["component", "Type 1", "Type 2", "Type 3", "commanded kinematics"],
             [[c, *[m.get(f"rmse_{c}_step10_type{t}") for t in (1, 2, 3)], m.get(f"rmse_{c}_step10_kinematic")]
              for c in COMPONENTS])
-    for name, caption in (("rmse_per_step.png", "Per-step RMSE ± std by loss type (Fig. 5)"),
-                          ("trajectories_3x3.png", "Predicted vs. ground truth, three windows per type (Fig. 4)")):
-        if (src.directory / name).exists():
-            s.figure(src.directory / name, caption)
+    s.figures_present(src.directory, (("rmse_per_step.png", "Per-step RMSE ± std by loss type (Fig. 5)"),
+                                      ("trajectories_3x3.png", "Predicted vs. ground truth, three windows per type "
+                                                               "(Fig. 4)")))
     return s
 
 
@@ -149,8 +146,7 @@ def ppo(src: Source | None) -> Section:
     m = read_metrics(src.directory)
     s.text(f"Source: {src.line()}. {m.get('timesteps')} environment steps; last 20 episodes: mean return "
            f"{m.get('ppo.ep_return_mean', float('nan')):.3g}, success {m.get('ppo.success_rate', float('nan')):.2f}.")
-    if (src.directory / "learning_curve.png").exists():
-        s.figure(src.directory / "learning_curve.png", "PPO learning curve")
+    s.figures_present(src.directory, (("learning_curve.png", "PPO learning curve"),))
     return s
 
 
