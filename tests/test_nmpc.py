@@ -1,10 +1,21 @@
-"""Constrained neural MPC: tracking and bounds, run-time λ, buffer recursion, fallback, closed loop."""
+"""Constrained neural MPC: tracking and bounds, run-time λ, buffer recursion, the compiled model,
+fallback, closed loop."""
 
+import casadi as ca
 import numpy as np
 import pytest
 import torch
 
-from pipeline.control.nmpc import NeuralMpc, NmpcParams, Problem, analytic_model, learned_model
+from pipeline.control import compiled_model
+from pipeline.control.nmpc import (
+    NeuralMpc,
+    NmpcParams,
+    Problem,
+    analytic_model,
+    learned_model,
+    linearisation,
+    vm_linearisation,
+)
 from pipeline.errors import ConfigError, InputError
 from pipeline.kinematics.features import absolute_history, make_inputs, n_inputs, push_history
 from pipeline.kinematics.model import ResidualMLP, export
@@ -41,12 +52,12 @@ def test_tracks_the_speed_reference_within_every_bound() -> None:
 def test_a_lambda_change_takes_effect_without_a_rebuild() -> None:
     cfg = config("controller=nmpc_fixed", "terrain=flat")
     mpc = NeuralMpc(cfg.controller, cfg.robot, cfg.sim, analytic_model(32, 4, 0.1))
-    built = (mpc.problem, mpc.problem.f_map, mpc.problem.jac_map, mpc.qp)
+    built = (mpc.problem, mpc.iteration)
     run_closed_loop(cfg, mpc, steps=30)
     fast = mpc.plan[-1, 0]
     mpc.set_params(mpc.params.edited(v_ref=0.15, v_max=0.2))
     _, u, _ = run_closed_loop(cfg, mpc, steps=30)
-    assert (mpc.problem, mpc.problem.f_map, mpc.problem.jac_map, mpc.qp) == built
+    assert (mpc.problem, mpc.iteration) == built
     assert fast == pytest.approx(0.30, abs=0.03) and u[-1, 0] == pytest.approx(0.15, abs=0.02)
     assert u[:, 0].max() <= 0.2 + 1e-9
 
@@ -65,7 +76,8 @@ def random_model(tmp_path_factory):
 def test_buffer_recursion_matches_a_hand_unrolled_prediction(random_model) -> None:
     model, weights = random_model
     f, jac, _ = learned_model(weights)
-    problem = Problem.build(f, 12, 32, 4, jac)
+    problem = Problem.build(f, 12, 32, 4)
+    gaps = problem.gaps(vm_linearisation(f, jac, 12, problem.columns))
     rng = np.random.default_rng(1)
     s0 = np.array([0.5, 0.12, 0.1, 0.2, -0.1])
     hist = absolute_history(rng.normal(size=(1, 4, 8)) * 0.05, s0[None])[0]
@@ -77,27 +89,42 @@ def test_buffer_recursion_matches_a_hand_unrolled_prediction(random_model) -> No
         state = state + model.predict(make_inputs(heights[None], s0[None, :2], h, U[j][None]))
         h = push_history(h, state, U[j][None])
         np.testing.assert_allclose(S[j], state[0], rtol=1e-4, atol=1e-6)
+    # the stage inputs are affine in w: T w + the measured part
+    C = problem.measured_part(s0, hist, heights)
+    w = np.concatenate([S.ravel(), U.ravel()])
+    np.testing.assert_allclose(problem.stage_inputs(w, s0, hist, heights).T,
+                               (np.einsum("hiw,w->hi", problem.T, w)).T + C, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(gaps(w, C, s0)[0]).ravel(), 0.0, atol=1e-9)  # a rollout closes every gap
     # the gap Jacobian against central finite differences
-    w = np.concatenate([S.ravel(), U.ravel()]) + rng.normal(size=96) * 0.01
-    _, D = problem.gaps(w, s0, problem.stage_inputs(w, s0, hist, heights))
+    w = w + rng.normal(size=96) * 0.01
+    D = np.asarray(ca.densify(gaps(w, C, s0)[1]))
     eps = 1e-6
     for i in rng.choice(96, 12, replace=False):
         e = np.zeros(96)
         e[i] = eps
-        dp, _ = problem.gaps(w + e, s0, problem.stage_inputs(w + e, s0, hist, heights))
-        dm, _ = problem.gaps(w - e, s0, problem.stage_inputs(w - e, s0, hist, heights))
-        np.testing.assert_allclose(D[:, i], (dp - dm) / (2 * eps), atol=1e-5)
-    np.testing.assert_allclose(problem.gaps(np.concatenate([S.ravel(), U.ravel()]), s0,
-                                            problem.stage_inputs(np.concatenate([S.ravel(), U.ravel()]), s0, hist,
-                                                                 heights))[0], 0.0, atol=1e-9)
+        fd = (np.asarray(gaps(w + e, C, s0)[0]) - np.asarray(gaps(w - e, C, s0)[0])).ravel() / (2 * eps)
+        np.testing.assert_allclose(D[:, i], fd, atol=1e-5)
 
 
-class FailingQp:
-    def __call__(self, **_):
-        return {"x": np.full(96, np.nan)}
-
-    def stats(self):
-        return {"success": False}
+def test_the_compiled_model_matches_casadi(random_model, tmp_path) -> None:
+    """The generated C (the fast path) against CasADi's VM: values, Jacobian blocks, saturated tanh, NaN."""
+    _, weights = random_model
+    f, jac, _ = learned_model(weights)
+    columns = Problem.build(f, 12, 32, 4).columns
+    compiled = compiled_model.build(weights, 12, columns, tmp_path)
+    reference = vm_linearisation(f, jac, 12, columns)
+    rng = np.random.default_rng(2)
+    for scale in (0.1, 1.0, 100.0):  # 100: deep in tanh's saturation
+        X = rng.normal(size=(n_inputs(32, 4), 12)) * scale
+        (F, J), (F_ref, J_ref) = compiled(X), reference(X)
+        assert J.sparsity() == J_ref.sparsity()
+        np.testing.assert_allclose(np.asarray(F), np.asarray(F_ref), rtol=1e-6, atol=1e-9)
+        np.testing.assert_allclose(np.asarray(ca.densify(J)), np.asarray(ca.densify(J_ref)), rtol=1e-5, atol=1e-7)
+    X[70, 3] = np.nan
+    F, _ = compiled(X)
+    assert np.isnan(np.asarray(F)[:, 3]).all() and np.isfinite(np.delete(np.asarray(F), 3, axis=1)).all()
+    assert compiled_model.build(weights, 12, columns, tmp_path).name() == "f_theta_lin"  # built once, loaded again
+    assert len(list(tmp_path.glob("*.so"))) == 1
 
 
 def test_an_injected_solver_failure_takes_the_fallback_path() -> None:
@@ -105,7 +132,11 @@ def test_an_injected_solver_failure_takes_the_fallback_path() -> None:
     mpc = NeuralMpc(cfg.controller, cfg.robot, cfg.sim, analytic_model(32, 4, 0.1))
     run_closed_loop(cfg, mpc, steps=20)
     plan = mpc.plan.copy()
-    mpc.qp = FailingQp()
+
+    def failing_qp(*_):  # what CasADi raises when the QP plugin reports a failure
+        raise RuntimeError("Error in Function::call for 'sqp_iteration': conic process failed")
+
+    mpc.iteration = failing_qp
     _, u, _ = run_closed_loop(cfg, mpc, steps=14)
     assert mpc.stats.failures == 14 and mpc.stats.safe_stops == 14 - 11
     assert np.all(np.isfinite(u))
@@ -114,10 +145,21 @@ def test_an_injected_solver_failure_takes_the_fallback_path() -> None:
     assert set(mpc.stats.status[-14:]) == {"qp_failed"}
 
 
+def test_an_infeasible_qp_is_a_failure_and_a_safe_stop() -> None:
+    """The real QP: a front-flipper floor of 1.0 rad is out of reach at ŝ_1 within the rate bound;
+    a pitch floor of 1.1 rad no input can move (the analytic model never pitches)."""
+    for lower in ("[-1e6,-1e6,-1.2,1.0,-1.0472]", "[-1e6,-1e6,1.1,-1.0472,-1.0472]"):
+        cfg = config("controller=nmpc_fixed", "terrain=flat", f"controller.state_bounds.lower={lower}")
+        mpc = NeuralMpc(cfg.controller, cfg.robot, cfg.sim, analytic_model(32, 4, 0.1))
+        _, u, _ = run_closed_loop(cfg, mpc, steps=3)
+        assert mpc.stats.status == ["qp_failed"] * 3 and mpc.stats.safe_stops == 3, lower
+        np.testing.assert_allclose(u, 0.0)
+
+
 def test_closed_loop_on_a_block_with_the_learned_model(trained_weights) -> None:
     cfg = config("controller=nmpc_fixed", "terrain=block")
-    f, jac, _ = learned_model(trained_weights)
-    mpc = NeuralMpc(cfg.controller, cfg.robot, cfg.sim, f, jac)
+    f, _, _ = learned_model(trained_weights)
+    mpc = NeuralMpc(cfg.controller, cfg.robot, cfg.sim, f, linearisation(cfg.controller, trained_weights, 32, 4))
     ep, _, log = run_closed_loop(cfg, mpc)
     assert ep.success, f"x={log['state'][-1, 0]:.2f}, failures={mpc.stats.failures}"
     climbed = log["state"][:, 1].max() - log["state"][0, 1]

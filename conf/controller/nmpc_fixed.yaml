@@ -30,5 +30,8 @@ state_bounds:               # s_lb ≤ ŝ ≤ s_ub on [x, z, θ_p, θ_f, θ_r] (
   upper: [1.0e6, 1.0e6, 1.2, 1.0472, 1.0472]
 solver:
   rti_iterations: 1         # SQP iterations per cycle (1: real-time iteration)
-  qp: daqp                  # CasADi conic plugin: daqp (0.9 ms here) | qrqp (4 ms) | qpoases | osqp
+  step_tol: 0.0             # stop iterating once max |Δw| ≤ this (0: always rti_iterations; bench: converged SQP)
+  qp: daqp                  # CasADi conic plugin for the condensed QP: daqp | qrqp | qpoases | osqp
+  model: compiled           # f_θ's linearisation: compiled (generated C, gcc) | casadi (CasADi's VM, ~10× slower)
+  build_dir: ${paths.root}/.build/nmpc  # compiled models, one shared library per weights/horizon/CPU
   deadline_ms: 50.0         # a slower solve counts as failed: shifted plan, then safe stop

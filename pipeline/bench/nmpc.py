@@ -1,89 +1,198 @@
 """bench=nmpc: the NMPC's control cycle on recorded problems (target: median ≤ 1 ms, p99 ≤ 3 ms).
 
-Problems are recorded from a closed loop of the RTI controller on ``stairs_up`` with the trained
-model (model store). Then, on the same observations and warm starts:
-- ``rti``: the fast path, a full cycle (references, feedforward, one SQP iteration, post-processing);
-- ``sqp_converged``: the same problem iterated to convergence — the open-loop cost gap of the RTI
-  solution against it, per problem;
-- the cycle time of the fast path for hidden widths 64/128/256 (random weights: timing only).
+Problems are recorded from a closed loop of the fast path (compiled model, one SQP iteration per
+cycle) on ``stairs_up`` with the trained model (model store). Then, on the same observations and
+controller states (warm starts), per backend:
+- ``rti_compiled``: the fast path, a full cycle (references, feedforward, solve, post-processing);
+- ``rti_casadi``: the same cycle with the model linearised in CasADi's virtual machine;
+- ``sqp_converged``: the compiled SQP iterated until max |Δw| ≤ ``bench.converged_tol``;
+- ``ipopt``: the same NLP (multiple shooting, the model as CasADi MX, limited-memory Hessian),
+  the naive reference, on every ``bench.ipopt_every``-th problem (it takes ~0.1–1 s a solve);
+- L4CasADi: not a dependency of this project (reported as not installed when it is missing).
+Costs are the objective (eq. 7a) of each backend's input plan with its states rolled out through
+f_θ, so a plan whose dynamics gaps are still open is scored by what it would really do. The cost
+gap of the fast path against the converged SQP is reported per problem (open loop) and for two
+whole closed loops (the realised stage costs summed over the episode).
+Finally the fast path's cycle time for hidden widths 64/128/256 (random weights: timing only).
 """
 
 import copy
 import time
 from pathlib import Path
 
+import casadi as ca
 import numpy as np
 import torch
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
-from pipeline.control.nmpc import NeuralMpc, learned_model
-from pipeline.kinematics.features import n_inputs
+from pipeline.control.nmpc import NeuralMpc, learned_model, linearisation
+from pipeline.kinematics.features import absolute_history, n_inputs
 from pipeline.kinematics.model import ResidualMLP, export, weights_path
-from pipeline.sim.episode import Episode
+from pipeline.sim.episode import Episode, Observation
 from pipeline.sim.terrain import build_terrain
 
 Row = tuple[str, float | int | str, str]
+Problem = tuple[Observation, tuple]
 
 
-def record(cfg: DictConfig, mpc: NeuralMpc, cycles: int) -> list[tuple[object, NeuralMpc]]:
-    """(observation, controller state before its cycle) for the first ``cycles`` cycles."""
-    out = []
+def fast_path(cfg: DictConfig, weights: Path, backend: str = "compiled", **solver: float) -> NeuralMpc:
+    f, _, _ = learned_model(weights)
+    n_m, k = int(cfg.sim.sensing.n_m), int(cfg.sim.sensing.history)
+    ctrl = OmegaConf.create(OmegaConf.to_container(cfg.controller, resolve=True))
+    ctrl.solver.model = backend
+    for key, value in solver.items():
+        ctrl.solver[key] = value
+    return NeuralMpc(ctrl, cfg.robot, cfg.sim, f, linearisation(ctrl, weights, n_m, k))
+
+
+def closed_loop(cfg: DictConfig, mpc: NeuralMpc, cycles: int, desc: str) -> tuple[list[Problem], float]:
+    """Run ``cycles`` cycles: the (observation, controller state) before each, and the realised cost
+    Σ_t ‖s_{t+1} − s_ref,1(t)‖²_W + ‖u_t − u_ff,0(t)‖²_R with the references of cycle t."""
+    problems, cost = [], 0.0
     terrain = build_terrain(cfg.terrain, float(cfg.sim.sensing.d_m))
     with Episode(cfg.sim, cfg.robot, terrain, int(cfg.seed)) as ep:
         obs = ep.reset()
-        for _ in tqdm(range(cycles), desc="record problems"):
+        for _ in tqdm(range(cycles), desc=desc):
             if ep.done:
                 break
-            out.append((obs, copy.deepcopy((mpc.u_prev, mpc.plan, mpc.predicted))))
-            obs = ep.step(mpc(obs))
-    return out
+            problems.append((obs, copy.deepcopy((mpc.u_prev, mpc.plan, mpc.predicted))))
+            s_ref, u_ff = mpc.references(obs)
+            u = mpc(obs)
+            obs = ep.step(u)
+            p = mpc.params
+            cost += float(np.sum(p.W * (obs.state - s_ref[1]) ** 2) + np.sum(p.R * (u - u_ff[0]) ** 2))
+    return problems, cost
 
 
-def replay(mpc: NeuralMpc, problems, iterations: int) -> tuple[np.ndarray, np.ndarray]:
-    """Cycle times (ms) and optimal costs of ``mpc`` on the recorded problems, each from its own state."""
-    mpc.rti_iterations, mpc.deadline_ms = iterations, np.inf
+def restore(mpc: NeuralMpc, state: tuple) -> None:
+    u_prev, plan, predicted = state
+    mpc.u_prev = u_prev.copy()
+    mpc.plan = None if plan is None else plan.copy()
+    mpc.predicted = None if predicted is None else predicted.copy()
+
+
+def plan_cost(mpc: NeuralMpc, obs: Observation, s_ref: np.ndarray, u_ff: np.ndarray, U: np.ndarray) -> float:
+    """Eq. 7a for the input plan U, its states rolled out through f_θ with the buffer recursion."""
+    history_abs = absolute_history(obs.history[None], obs.state[None])[0]
+    S = mpc.problem.rollout(U, obs.state, history_abs, obs.height_sequence)
+    weights, _, _ = mpc.solver_vectors()
+    w_ref = np.concatenate([s_ref[1:].ravel(), u_ff.ravel()])
+    return float(np.sum(weights * (np.concatenate([S.ravel(), U.ravel()]) - w_ref) ** 2))
+
+
+def replay(mpc: NeuralMpc, problems: list[Problem], desc: str) -> tuple[np.ndarray, np.ndarray]:
+    """Cycle times (ms) and plan costs of ``mpc`` on the recorded problems, each from its own state."""
+    mpc.deadline_ms = np.inf
     times, costs = [], []
-    for obs, (u_prev, plan, predicted) in problems:
-        mpc.u_prev, mpc.plan, mpc.predicted = u_prev.copy(), None if plan is None else plan.copy(), \
-            None if predicted is None else predicted.copy()
+    for obs, state in tqdm(problems, desc=desc):
+        restore(mpc, state)
+        s_ref, u_ff = mpc.references(obs)
         t0 = time.perf_counter()
         mpc(obs)
         times.append((time.perf_counter() - t0) * 1e3)
-        costs.append(mpc.stats.cost[-1])
+        ok = mpc.stats.status[-1] == "success"
+        costs.append(plan_cost(mpc, obs, s_ref, u_ff, mpc.plan) if ok else np.nan)
     return np.array(times), np.array(costs)
+
+
+def ipopt_solver(mpc: NeuralMpc) -> ca.Function:
+    """The naive reference: the same multiple-shooting NLP handed to ipopt as it stands."""
+    problem, H = mpc.problem, mpc.H
+    w = ca.MX.sym("w", problem.n_w)
+    C, s0 = ca.MX.sym("C", problem.T.shape[1], H), ca.MX.sym("s0", 5)
+    w_ref, weights = ca.MX.sym("w_ref", problem.n_w), ca.MX.sym("weights", problem.n_w)
+    X = ca.reshape(ca.mtimes(ca.sparsify(ca.DM(problem.T.reshape(-1, problem.n_w))), w), -1, H) + C
+    S = ca.reshape(w[: 5 * H], 5, H)
+    gaps = ca.vec(S - ca.horzcat(s0, S[:, :-1]) - problem.f.map(H)(X))
+    nlp = {"x": w, "p": ca.vertcat(ca.vec(C), s0, w_ref, weights), "f": ca.sum1(weights * (w - w_ref) ** 2),
+           "g": gaps}
+    return ca.nlpsol("ipopt_reference", "ipopt", nlp, {
+        "print_time": False, "ipopt": {"print_level": 0, "hessian_approximation": "limited-memory",
+                                       "tol": 1e-8, "max_iter": 500, "sb": "yes"}})
+
+
+def run_ipopt(mpc: NeuralMpc, problems: list[Problem], every: int) -> tuple[np.ndarray, np.ndarray]:
+    solver = ipopt_solver(mpc)
+    times, costs = [], []
+    for obs, state in tqdm(problems[::every], desc="ipopt"):
+        restore(mpc, state)
+        s_ref, u_ff = mpc.references(obs)
+        history_abs = absolute_history(obs.history[None], obs.state[None])[0]
+        args = (obs.state, history_abs, obs.height_sequence)
+        weights, lbw, ubw = mpc.solver_vectors()
+        w_ref = np.concatenate([s_ref[1:].ravel(), u_ff.ravel()])
+        p = np.concatenate([mpc.problem.measured_part(*args).ravel(order="F"), obs.state, w_ref, weights])
+        t0 = time.perf_counter()
+        sol = solver(x0=np.clip(mpc.warm_start(*args), lbw, ubw), p=p, lbx=lbw, ubx=ubw, lbg=0, ubg=0)
+        times.append((time.perf_counter() - t0) * 1e3)
+        ok = solver.stats()["success"]
+        U = np.asarray(sol["x"]).ravel()[5 * mpc.H:].reshape(mpc.H, 3)
+        costs.append(plan_cost(mpc, obs, s_ref, u_ff, U) if ok else np.nan)
+    return np.array(times), np.array(costs)
+
+
+def gap(costs: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    ok = np.isfinite(costs) & np.isfinite(reference) & (reference > 0)
+    return (costs[ok] - reference[ok]) / reference[ok]
+
+
+def timing(metrics: dict, rows: list[Row], name: str, label: str, times: np.ndarray, unit: str = "ms") -> None:
+    metrics[f"wall_{name}_ms_median"] = float(np.median(times))
+    metrics[f"wall_{name}_ms_p99"] = float(np.percentile(times, 99))
+    rows.append((f"{label} (median / p99)", f"{np.median(times):.3f} / {np.percentile(times, 99):.3f}", unit))
 
 
 def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int | bool], list[Row]]:
     torch.set_num_threads(1)
     b = cfg.bench
-    f, jac, meta = learned_model(weights_path(cfg))
-    mpc = NeuralMpc(cfg.controller, cfg.robot, cfg.sim, f, jac)
-    problems = record(cfg, mpc, int(b.cycles))
-    rti_ms, rti_cost = replay(mpc, problems, 1)
-    _, conv_cost = replay(mpc, problems, int(b.converged_iterations))
-    ok = np.isfinite(rti_cost) & np.isfinite(conv_cost) & (conv_cost > 0)
-    gap = (rti_cost[ok] - conv_cost[ok]) / conv_cost[ok]
-    metrics: dict[str, float | int | bool] = {
-        "problems": len(problems), "hidden": int(meta["hidden"]),
-        "wall_cycle_ms_median": float(np.median(rti_ms)), "wall_cycle_ms_p99": float(np.percentile(rti_ms, 99)),
-        "rti_cost_gap_mean": float(gap.mean()), "rti_cost_gap_p95": float(np.percentile(gap, 95)),
-    }
-    rows: list[Row] = [("recorded problems", len(problems), ""),
-                       (f"rti cycle, hidden {meta['hidden']} (median / p99)",
-                        f"{np.median(rti_ms):.2f} / {np.percentile(rti_ms, 99):.2f}", "ms (target ≤ 1 / ≤ 3)"),
-                       ("open-loop cost gap rti vs converged SQP (mean / p95)",
-                        f"{100 * gap.mean():.2f} / {100 * np.percentile(gap, 95):.2f}", "% (target ≤ 1)")]
+    weights = weights_path(cfg)
+    _, _, meta = learned_model(weights)
+    mpc = fast_path(cfg, weights)
+    problems, loop_cost = closed_loop(cfg, mpc, int(b.cycles), "closed loop, fast path")
+    converged = fast_path(cfg, weights, rti_iterations=int(b.converged_iterations), step_tol=float(b.converged_tol))
+    _, loop_cost_converged = closed_loop(cfg, converged, int(b.cycles), "closed loop, converged SQP")
+
+    metrics: dict[str, float | int | bool] = {"problems": len(problems), "hidden": int(meta["hidden"])}
+    rows: list[Row] = [("recorded problems", len(problems), "")]
+    rti_ms, rti_cost = replay(mpc, problems, "rti_compiled")
+    metrics["wall_cycle_ms_median"], metrics["wall_cycle_ms_p99"] = float(np.median(rti_ms)), \
+        float(np.percentile(rti_ms, 99))
+    metrics["rti_failures"] = int(np.sum(~np.isfinite(rti_cost)))
+    rows.append((f"rti_compiled: full cycle, hidden {meta['hidden']} (median / p99)",
+                 f"{np.median(rti_ms):.3f} / {np.percentile(rti_ms, 99):.3f}", "ms (target ≤ 1 / ≤ 3)"))
+    vm_ms, _ = replay(fast_path(cfg, weights, "casadi"), problems, "rti_casadi")
+    timing(metrics, rows, "cycle_casadi", "rti_casadi: full cycle, model in CasADi's VM", vm_ms)
+    conv_ms, conv_cost = replay(converged, problems, "sqp_converged")
+    timing(metrics, rows, "cycle_converged", "sqp_converged: full cycle", conv_ms)
+    ip_ms, ip_cost = run_ipopt(mpc, problems, int(b.ipopt_every))
+    timing(metrics, rows, "solve_ipopt", f"ipopt (every {b.ipopt_every}th problem): solve", ip_ms)
+    try:
+        import l4casadi  # noqa: F401
+        rows.append(("l4casadi", "installed, no backend wired", ""))
+    except ImportError:
+        rows.append(("l4casadi", "not installed", ""))
+
+    open_gap = gap(rti_cost, conv_cost)
+    loop_gap = (loop_cost - loop_cost_converged) / loop_cost_converged
+    ip_gap = gap(ip_cost, conv_cost[:: int(b.ipopt_every)])
+    metrics.update({"rti_cost_gap_mean": float(open_gap.mean()), "rti_cost_gap_p95": float(np.percentile(open_gap, 95)),
+                    "closed_loop_cost_rti": loop_cost, "closed_loop_cost_converged": loop_cost_converged,
+                    "closed_loop_cost_gap": float(loop_gap),
+                    "ipopt_vs_converged_gap_median": float(np.median(ip_gap)) if len(ip_gap) else float("nan"),
+                    "ipopt_failures": int(np.sum(~np.isfinite(ip_cost)))})
+    rows += [("closed-loop cost gap, rti vs converged SQP", f"{100 * loop_gap:.2f}", "% (target ≤ 1)"),
+             ("open-loop plan cost gap, rti vs converged SQP (mean / p95)",
+              f"{100 * open_gap.mean():.2f} / {100 * np.percentile(open_gap, 95):.2f}", "%"),
+             ("ipopt vs converged SQP plan cost (median)",
+              f"{100 * metrics['ipopt_vs_converged_gap_median']:.2f}", "%")]
+
     n_in = n_inputs(int(cfg.sim.sensing.n_m), int(cfg.sim.sensing.history))
     for width in b.widths:
         model = ResidualMLP(n_in, int(width), int(meta["blocks"]))
         rng = np.random.default_rng(0)
         model.set_normalisation(rng.normal(size=(64, n_in)), rng.normal(size=(64, 5)) * 0.02)
         export(model, {**meta, "hidden": int(width)}, out_dir / f"width_{width}")
-        fw, jw, _ = learned_model(out_dir / f"width_{width}" / "weights.npz")
-        times, _ = replay(NeuralMpc(cfg.controller, cfg.robot, cfg.sim, fw, jw), problems, 1)
-        metrics[f"wall_cycle_ms_median_hidden{width}"] = float(np.median(times))
-        metrics[f"wall_cycle_ms_p99_hidden{width}"] = float(np.percentile(times, 99))
-        rows.append((f"rti cycle, random hidden {width} (median / p99)",
-                     f"{np.median(times):.2f} / {np.percentile(times, 99):.2f}", "ms"))
+        times, _ = replay(fast_path(cfg, out_dir / f"width_{width}" / "weights.npz"), problems, f"width {width}")
+        timing(metrics, rows, f"cycle_hidden{width}", f"rti_compiled: full cycle, random hidden {width}", times)
     return metrics, rows

@@ -9,11 +9,13 @@ Problem (kept apart from the solver, acados-style):
 Multiple shooting over w = [ŝ_1..ŝ_H, u_0..u_{H−1}]. Every entry of λ (weights, bounds, gains,
 Δu_max, α_sm, v_ref) is a run-time parameter: changing it never rebuilds a CasADi function.
 
-Solver: SQP. The cost is quadratic in w (its Hessian is the constant weights); each iteration
-linearises only the dynamics gaps — f_θ and its Jacobian at the H stage inputs, one mapped CasADi
-call — and solves the QP
-  min ½ Δᵀ diag(W, R) Δ + ∇ᵀ Δ   s.t. d + D Δ = 0,  bounds on w + Δ   (dense; DAQP by default)
-from a warm start that shifts the previous plan. One iteration per cycle is the RTI scheme.
+Solver: Gauss–Newton SQP, one iteration per cycle (the RTI scheme) from a warm start that shifts
+the previous plan. The cost is quadratic in w (its Hessian is the constant weights); each iteration
+linearises only the dynamics gaps — f_θ and its Jacobian at the H stage inputs, one call of the
+model's linearisation (generated C by default, ``compiled_model``) — condenses the QP
+  min ½ Δᵀ diag(W, R) Δ + ∇ᵀ Δ   s.t. d + D Δ = 0,  bounds on w + Δ
+onto the 3H input steps and solves it with DAQP. The whole iteration is one CasADi function
+(``sqp_iteration``): no Python between the model, the condensing and the QP.
 
 References (GenerateReference(M)): x from the ramped speed (eq. 14), the ramp reaching v_ref at
 the last stage and starting from the last command, never below v_0 (the paper's initial command) —
@@ -37,7 +39,7 @@ from omegaconf import DictConfig
 
 from pipeline.control.geometric import GeometricController
 from pipeline.errors import ConfigError, InputError
-from pipeline.kinematics.features import HISTORY_WIDTH, absolute_history, make_inputs, n_inputs
+from pipeline.kinematics.features import HISTORY_WIDTH, absolute_history, make_inputs, n_inputs, plan_columns
 from pipeline.sim.episode import Observation
 
 
@@ -127,35 +129,53 @@ def analytic_model(n_m: int, k: int, dt: float) -> ca.Function:
     return ca.Function("f_kinematic", [x], [ca.vertcat(u[0] * dt, 0, 0, u[1] * dt, u[2] * dt)])
 
 
+def vm_linearisation(f: ca.Function, jac: ca.Function, horizon: int, columns: np.ndarray) -> ca.Function:
+    """f_θ and its Jacobian at the H stage inputs in CasADi's virtual machine, with the signature of the
+    compiled one (``pipeline.control.compiled_model``): X (n_in × H) → (F 5 × H, J block diagonal
+    5H × n_v·H, stage j's Jacobian in the plan-dependent input ``columns``)."""
+    X = ca.MX.sym("X", f.size1_in(0), horizon)
+    J = ca.diagcat(*[jac(X[:, j])[:, list(columns)] for j in range(horizon)])
+    return ca.Function("f_theta_lin_vm", [X], [f.map(horizon)(X), J], ["X"], ["F", "J"])
+
+
+def linearisation(ctrl: DictConfig, weights_path: Path, n_m: int, k: int) -> ca.Function:
+    """The learned model's linearisation by the backend ``controller.solver.model``."""
+    horizon, columns, backend = int(ctrl.horizon), plan_columns(n_m, k), str(ctrl.solver.model)
+    if backend == "compiled":
+        from pipeline.control import compiled_model
+
+        return compiled_model.build(weights_path, horizon, columns, Path(ctrl.solver.build_dir))
+    if backend == "casadi":
+        f, jac, _ = learned_model(weights_path)
+        return vm_linearisation(f, jac, horizon, columns)
+    raise ConfigError(f"controller.solver.model={backend!r}: expected compiled or casadi")
+
+
 # ---------------------------------------------------------------------------------------- the problem
 @dataclass
 class Problem:
     """Multiple shooting over w = [ŝ_1..ŝ_H, u_0..u_{H−1}] with the buffer recursion as state augmentation.
 
-    Stage j's model input x_j is linear in w: the buffer B̂_j is the last k rows of the sequence
-    [B_t, (ŝ_1, u_0), …, (ŝ_j, u_{j−1})], relative to the fixed anchor; so ∂x_j/∂w is a constant
-    selection ``T[j]`` and the dynamics gaps d_j = ŝ_{j+1} − ŝ_j − f_θ(x_j) linearise with the model
-    Jacobian at H points, evaluated in one mapped CasADi call.
+    Stage j's model input is affine in w: x_j = T[j] w + c_j, the buffer B̂_j being the last k rows of
+    the sequence [B_t, (ŝ_1, u_0), …, (ŝ_j, u_{j−1})] relative to the fixed anchor and c_j the part
+    from the measurement (M_t, B_t, the anchor). T touches only the plan-dependent ``columns`` of x
+    (the buffer and the input), so the dynamics gaps d_j = ŝ_{j+1} − ŝ_j − f_θ(x_j) linearise with the
+    model Jacobian in those columns at H points: one call of the linearisation per SQP iteration.
     """
 
     horizon: int
     n_m: int
     k: int
     f: ca.Function       # n_in → 5
-    f_map: ca.Function   # (n_in × H) → (5 × H)
-    jac_map: ca.Function  # (n_in × H) → (5 × n_in·H), stage Jacobians side by side
     T: np.ndarray        # (H, n_in, n_w) selection: x_j = T[j] w + c_j
+    columns: np.ndarray  # the inputs T touches
 
     @classmethod
-    def build(cls, f: ca.Function, horizon: int, n_m: int, k: int, jac: ca.Function | None = None) -> "Problem":
-        """``jac``: the model's Jacobian n_in → 5 × n_in (default: CasADi's AD of ``f``)."""
+    def build(cls, f: ca.Function, horizon: int, n_m: int, k: int) -> "Problem":
         n_in = n_inputs(n_m, k)
         if f.size1_in(0) != n_in:
             raise InputError(f"model input size {f.size1_in(0)} does not match n_m={n_m}, k={k} "
                              f"(expects {n_in} = 2·n_m+1 + 8·k + 3)")
-        if jac is None:
-            x = ca.MX.sym("x", n_in)
-            jac = ca.Function("f_jacobian", [x], [ca.jacobian(f(x), x)])
         H, nh = horizon, 2 * n_m + 1
         T = np.zeros((H, n_in, 8 * H))
         for j in range(H):
@@ -167,7 +187,11 @@ class Problem:
                     T[j, base: base + 5, 5 * i: 5 * i + 5] = np.eye(5)
                     T[j, base + 5: base + 8, 5 * H + 3 * i: 5 * H + 3 * i + 3] = np.eye(3)
             T[j, n_in - 3:, 5 * H + 3 * j: 5 * H + 3 * j + 3] = np.eye(3)
-        return cls(H, n_m, k, f, f.map(H), jac.map(H), T)
+        return cls(H, n_m, k, f, T, plan_columns(n_m, k))
+
+    @property
+    def n_w(self) -> int:
+        return self.T.shape[2]
 
     def stage_inputs(self, w: np.ndarray, s0: np.ndarray, history_abs: np.ndarray, heights: np.ndarray) -> np.ndarray:
         """x_j for j = 0..H−1 (H × n_in), from w and the measured s_t, B_t (absolute x), M_t."""
@@ -176,6 +200,10 @@ class Problem:
         seq = np.vstack([history_abs, np.hstack([S, U])])
         rows = np.stack([seq[j: j + k] for j in range(H)])
         return make_inputs(np.tile(heights, (H, 1)), np.tile(s0[:2], (H, 1)), rows, U)
+
+    def measured_part(self, s0: np.ndarray, history_abs: np.ndarray, heights: np.ndarray) -> np.ndarray:
+        """c_j for j = 0..H−1 as columns (n_in × H): the stage inputs at w = 0."""
+        return self.stage_inputs(np.zeros(self.n_w), s0, history_abs, heights).T
 
     def rollout(self, U: np.ndarray, s0: np.ndarray, history_abs: np.ndarray, heights: np.ndarray) -> np.ndarray:
         """ŝ_1..ŝ_H (H × 5) by forward simulation of f_θ with the buffer recursion (a consistent w)."""
@@ -187,21 +215,70 @@ class Problem:
             w[5 * j: 5 * j + 5] = prev + np.asarray(self.f(x_j)).ravel()
         return w[: 5 * H].reshape(H, 5)
 
-    def gaps(self, w: np.ndarray, s0: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Dynamics gaps d (5H) and their Jacobian D (5H × 8H) at w."""
-        H, n_in = self.horizon, self.T.shape[1]
-        S = w[: 5 * H].reshape(H, 5)
-        F = np.asarray(self.f_map(X.T)).T                            # (H, 5)
-        J = np.asarray(self.jac_map(X.T)).reshape(5, H, n_in).transpose(1, 0, 2)  # (H, 5, n_in)
-        prev = np.vstack([s0, S[:-1]])
-        d = (S - prev - F).ravel()
-        D = -np.einsum("hoi,hiw->how", J, self.T).reshape(5 * H, -1)
-        D[:, : 5 * H] += np.eye(5 * H)
-        D[5:, : 5 * (H - 1)] -= np.eye(5 * (H - 1))
-        return d, D
+    def gaps(self, linearisation: ca.Function) -> ca.Function:
+        """(w, C, s_0) → (d, D): the dynamics gaps (5H) and their Jacobian (5H × 8H, sparse) at w."""
+        H, n_in, n_w = self.horizon, self.T.shape[1], self.n_w
+        w, C, s0 = ca.MX.sym("w", n_w), ca.MX.sym("C", n_in, H), ca.MX.sym("s0", 5)
+        select_all = ca.sparsify(ca.DM(self.T.reshape(H * n_in, n_w)))  # vec(X) = select_all · w + vec(C)
+        select_plan = ca.sparsify(ca.DM(self.T[:, self.columns, :].reshape(H * len(self.columns), n_w)))
+        shift = np.zeros((5 * H, n_w))  # ∂(ŝ_{j+1} − ŝ_j)/∂w
+        shift[:, : 5 * H] = np.eye(5 * H)
+        shift[5:, : 5 * (H - 1)] -= np.eye(5 * (H - 1))
+        F, J = linearisation(ca.reshape(ca.mtimes(select_all, w), n_in, H) + C)
+        S = ca.reshape(w[: 5 * H], 5, H)
+        d = ca.vec(S - ca.horzcat(s0, S[:, :-1]) - F)
+        D = ca.sparsify(ca.DM(shift)) - ca.mtimes(J, select_plan)
+        return ca.Function("gaps", [w, C, s0], [d, D], ["w", "C", "s0"], ["d", "D"])
+
+
+# ----------------------------------------------------------------------------------------- the solver
+def sqp_iteration(problem: Problem, linearisation: ca.Function, qp: str) -> ca.Function:
+    """One Gauss–Newton SQP iteration as one CasADi function, the model's linearisation compiled in:
+
+        (w, C, s_0, w_ref, weights, lbw, ubw) → (w⁺, cost(w⁺), max bound violation of w⁺)
+
+    The cost Σ weights·(w − w_ref)² is quadratic in w. The linearised gaps d + D Δ = 0 are condensed
+    onto the inputs: D = [D_s D_u] with D_s unit block-lower-triangular, so Δŝ = G Δu + g with
+    [G g] = −D_s⁻¹ [D_u d]; the QP in Δu (3H variables: Hessian GᵀW_sG + W_u, the state bounds as 5H
+    general rows, the input box as bounds) goes to the ``qp`` conic plugin, which raises on failure.
+    """
+    H, n_w = problem.horizon, problem.n_w
+    ns, nu = 5 * H, 3 * H
+    w, C, s0 = ca.MX.sym("w", n_w), ca.MX.sym("C", problem.T.shape[1], H), ca.MX.sym("s0", 5)
+    w_ref, weights, lbw, ubw = (ca.MX.sym(name, n_w) for name in ("w_ref", "weights", "lbw", "ubw"))
+    d, D = problem.gaps(linearisation)(w, C, s0)
+    Gg = -ca.solve(D[:, :ns], ca.horzcat(D[:, ns:], d), "qr")
+    G, g = ca.densify(Gg[:, :nu]), Gg[:, nu]
+    Ws, Wu = weights[:ns], weights[ns:]
+    hessian = ca.mtimes(G.T, G * ca.repmat(Ws, 1, nu)) + ca.diag(Wu)
+    gradient = ca.mtimes(G.T, Ws * (w[:ns] + g - w_ref[:ns])) + Wu * (w[ns:] - w_ref[ns:])
+    quiet = {"qrqp": {"print_iter": False, "print_header": False, "print_info": False},
+             "qpoases": {"printLevel": "none"}, "osqp": {"osqp": {"verbose": False}}}
+    solver = ca.conic("nmpc_qp", qp, {"h": ca.Sparsity.dense(nu, nu), "a": ca.Sparsity.dense(ns, nu)},
+                      {**quiet.get(qp, {}), "error_on_fail": True})
+    sol = solver(h=hessian, g=gradient, a=G, lba=lbw[:ns] - w[:ns] - g, uba=ubw[:ns] - w[:ns] - g,
+                 lbx=lbw[ns:] - w[ns:], ubx=ubw[ns:] - w[ns:])
+    w_next = w + ca.vertcat(ca.mtimes(G, sol["x"]) + g, sol["x"])
+    cost = ca.sum1(weights * (w_next - w_ref) ** 2)
+    # DAQP reports success on a bound no input can move (a zero row of G): the violation says so
+    violation = ca.mmax(ca.fmax(ca.fmax(lbw - w_next, w_next - ubw), 0))
+    return ca.Function("sqp_iteration", [w, C, s0, w_ref, weights, lbw, ubw], [w_next, cost, violation],
+                       ["w", "C", "s0", "w_ref", "weights", "lbw", "ubw"], ["w_next", "cost", "violation"])
 
 
 # --------------------------------------------------------------------------------------- controller
+BOUND_TOLERANCE = 1e-6  # a QP solution further outside a bound is a failed solve
+
+
+class QpFailure(RuntimeError):
+    """The QP of an SQP iteration failed (the plugin said so, or its solution breaks a bound)."""
+def _limited(u: float, prev: float, lo: float, hi: float, du_max: float, alpha: float) -> float:
+    """One channel: clip to [lo, hi], change by at most Δu_max, smooth with α_sm (Python floats: this
+    runs 3(H + 1) times a cycle, where NumPy's per-call overhead would cost a tenth of the cycle)."""
+    step = min(max(min(max(u, lo), hi) - prev, -du_max), du_max)
+    return min(max(prev + alpha * step, lo), hi)
+
+
 @dataclass
 class SolveStats:
     solve_ms: list[float] = field(default_factory=list)
@@ -215,29 +292,32 @@ class NeuralMpc:
     """Algorithm 1's loop body: references and feedforward → SQP-RTI solve → post-processing."""
 
     def __init__(self, ctrl: DictConfig, robot: DictConfig, sim: DictConfig, f: ca.Function,
-                 jac: ca.Function | None = None):
+                 linearisation: ca.Function | None = None):
+        """``linearisation``: X → (F, J) for this horizon (``vm_linearisation``, ``compiled_model.build``);
+        default: CasADi's AD of ``f`` in its virtual machine."""
         self.params = NmpcParams.from_config(ctrl.params)
         self.H, self.dt = int(ctrl.horizon), float(sim.control_dt)
         n_m, k = int(sim.sensing.n_m), int(sim.sensing.history)
         self.d_m = float(sim.sensing.d_m)
-        self.problem = Problem.build(f, self.H, n_m, k, jac)
+        self.problem = Problem.build(f, self.H, n_m, k)
+        if linearisation is None:
+            x = ca.MX.sym("x", f.size1_in(0))
+            jac = ca.Function("f_jacobian", [x], [ca.jacobian(f(x), x)])
+            linearisation = vm_linearisation(f, jac, self.H, self.problem.columns)
+        self.iteration = sqp_iteration(self.problem, linearisation, str(ctrl.solver.qp))
         self.terminal_scale = float(ctrl.terminal_scale)
         self.s_lb, self.s_ub = np.asarray(ctrl.state_bounds.lower, float), np.asarray(ctrl.state_bounds.upper, float)
         self.rate_limit = float(robot.limits.flipper_rate)
         self.flipper_reference = GeometricController.from_config(ctrl.flipper_reference, robot, self.d_m)
         self.track_length = float(robot.track.wheel_base)
-        self.rti_iterations, self.deadline_ms = int(ctrl.solver.rti_iterations), float(ctrl.solver.deadline_ms)
-        n_w, n_g = 8 * self.H, 5 * self.H
-        quiet = {"qrqp": {"print_iter": False, "print_header": False, "print_info": False},
-                 "qpoases": {"printLevel": "none"}, "osqp": {"osqp": {"verbose": False}}}
-        qp = str(ctrl.solver.qp)
-        self.qp = ca.conic("nmpc_qp", qp, {"h": ca.Sparsity.dense(n_w, n_w), "a": ca.Sparsity.dense(n_g, n_w)},
-                           {**quiet.get(qp, {}), "error_on_fail": False})
+        self.rti_iterations, self.step_tol = int(ctrl.solver.rti_iterations), float(ctrl.solver.step_tol)
+        self.deadline_ms = float(ctrl.solver.deadline_ms)
         self.v0 = float(ctrl.v0)
         self.u_prev = np.array([self.v0, 0.0, 0.0])
         self.plan: np.ndarray | None = None       # U of the last good solve (H × 3)
         self.predicted: np.ndarray | None = None  # ŝ_1..H of the last good solve
         self.stats = SolveStats()
+        self._vectors_for: NmpcParams | None = None  # the λ that solver_vectors() last built for
 
     def set_params(self, params: NmpcParams) -> None:
         """A guarded update of λ takes effect at the next cycle; nothing is rebuilt."""
@@ -250,58 +330,64 @@ class NeuralMpc:
 
     def rate_limited(self, u: np.ndarray, prev: np.ndarray) -> np.ndarray:
         """Clip to the box, limit the change to Δu_max, smooth with α_sm (applied control and u_ff)."""
-        lo, hi = self.box()
-        p = self.params
-        u = prev + np.clip(np.clip(u, lo, hi) - prev, -p.du_max, p.du_max)
-        return np.clip(p.alpha_sm * u + (1 - p.alpha_sm) * prev, lo, hi)
+        (lo, hi), p = (b.tolist() for b in self.box()), self.params
+        return np.array([_limited(float(u[i]), float(prev[i]), lo[i], hi[i], p.du_max, p.alpha_sm) for i in range(3)])
 
     def references(self, obs: Observation) -> tuple[np.ndarray, np.ndarray]:
         """(s_ref for j = 0..H, u_ff for j = 0..H−1)."""
         p, H, s = self.params, self.H, obs.state
         n_m = (len(obs.height_sequence) - 1) // 2
-        offsets = np.arange(-n_m, n_m + 1) * self.d_m
-
-        def ground(x: np.ndarray) -> np.ndarray:
-            return np.interp(x - s[0], offsets, obs.height_sequence)
-
         # eq. 14 from the last command, reaching v_ref at the last stage (see the module docstring)
         v0 = float(np.clip(max(self.u_prev[0], self.v0), p.v_min, p.v_max))
         v_ramp = v0 + np.arange(1, H + 1) / H * (p.v_ref - v0)
-        x_ref = s[0] + np.concatenate([[0.0], np.cumsum(v_ramp * self.dt)])
-        clearance = s[1] - ground(np.array([s[0]]))[0]
+        x_ref = np.concatenate([[0.0], np.cumsum(v_ramp * self.dt)])  # relative to s_t's x
         half = self.track_length / 2
-        pitch_ref = np.arctan2(ground(x_ref + half) - ground(x_ref - half), 2 * half)
+        # the ground under s_t, under x_ref and under both track ends, from M_t in one interpolation
+        ground = np.interp(np.concatenate([[0.0], x_ref, x_ref + half, x_ref - half]),
+                           np.arange(-n_m, n_m + 1) * self.d_m, obs.height_sequence)
+        under, front, rear = ground[1: H + 2], ground[H + 2: 2 * H + 3], ground[2 * H + 3:]
         tf, tr = self.flipper_reference.targets(obs)
-        s_ref = np.column_stack([x_ref, ground(x_ref) + clearance, pitch_ref, np.full(H + 1, tf), np.full(H + 1, tr)])
-        u_ff, prev = np.zeros((H, 3)), self.u_prev
-        for j in range(H):  # eq. 13 with zero reference rates, then the same box/rate limit as u
-            raw = np.array([v_ramp[j], p.Kp_front * (tf - s[3]) - p.Kd_front * obs.rates[1],
-                            p.Kp_rear * (tr - s[4]) - p.Kd_rear * obs.rates[2]])
-            prev = u_ff[j] = self.rate_limited(raw, prev)
+        s_ref = np.column_stack([s[0] + x_ref, under + (s[1] - ground[0]), np.arctan2(front - rear, 2 * half),
+                                 np.full(H + 1, tf), np.full(H + 1, tr)])
+        # eq. 13 with zero reference rates, then the same box/rate limit as the applied u, per channel
+        raw = (p.Kp_front * (tf - s[3]) - p.Kd_front * obs.rates[1], p.Kp_rear * (tr - s[4]) - p.Kd_rear * obs.rates[2])
+        lo, hi = (b.tolist() for b in self.box())
+        u_ff = np.empty((H, 3))
+        for i, channel in enumerate((v_ramp, (raw[0],) * H, (raw[1],) * H)):
+            prev = float(self.u_prev[i])
+            for j in range(H):
+                prev = u_ff[j, i] = _limited(float(channel[j]), prev, lo[i], hi[i], p.du_max, p.alpha_sm)
         return s_ref, u_ff
 
-    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        lo, hi = self.box()
-        return (np.concatenate([np.tile(self.s_lb, self.H), np.tile(lo, self.H)]),
-                np.concatenate([np.tile(self.s_ub, self.H), np.tile(hi, self.H)]))
+    def solver_vectors(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(cost weights, lower, upper bounds) on w for the current λ; rebuilt only when λ changes."""
+        if self._vectors_for is not self.params:
+            H, p = self.H, self.params
+            weights = np.concatenate([np.tile(p.W, H), np.tile(p.R, H)])
+            weights[5 * (H - 1): 5 * H] = p.W * self.terminal_scale  # W_e on ŝ_H
+            lo, hi = self.box()
+            self._vectors = (weights, np.concatenate([np.tile(self.s_lb, H), np.tile(lo, H)]),
+                             np.concatenate([np.tile(self.s_ub, H), np.tile(hi, H)]))
+            self._vectors_for = self.params
+        return self._vectors
 
     def solve(self, w0: np.ndarray, s0: np.ndarray, history_abs: np.ndarray, heights: np.ndarray,
-              s_ref: np.ndarray, u_ff: np.ndarray, iterations: int) -> tuple[np.ndarray, float, str]:
-        """Gauss–Newton SQP from w0; the cost is quadratic in w, so its Hessian is the constant weights."""
-        H, p = self.H, self.params
-        weights = np.concatenate([np.tile(p.W, H), np.tile(p.R, H)])
-        weights[5 * (H - 1): 5 * H] = p.W * self.terminal_scale  # W_e on ŝ_H
+              s_ref: np.ndarray, u_ff: np.ndarray, iterations: int, tol: float = 0.0) -> tuple[np.ndarray, float]:
+        """SQP from w0, ``iterations`` at most (stopping once max |Δw| ≤ ``tol``): (w, cost). Raises
+        QpFailure when the QP fails or its solution breaks a bound, RuntimeError on other CasADi errors."""
+        weights, lbw, ubw = self.solver_vectors()
         w_ref = np.concatenate([s_ref[1:].ravel(), u_ff.ravel()])
-        lbx, ubx = self.bounds()
-        w = np.clip(w0, lbx, ubx)
+        C = self.problem.measured_part(s0, history_abs, heights)
+        w, cost = np.clip(w0, lbw, ubw), float("nan")
         for _ in range(iterations):
-            d, D = self.problem.gaps(w, s0, self.problem.stage_inputs(w, s0, history_abs, heights))
-            sol = self.qp(h=np.diag(weights), g=weights * (w - w_ref), a=D, lbx=lbx - w, ubx=ubx - w, lba=-d, uba=-d)
-            if not self.qp.stats()["success"]:
-                return w, float("nan"), "qp_failed"
-            w = w + np.asarray(sol["x"]).ravel()
-        cost = float(np.sum(weights * (w - w_ref) ** 2))
-        return w, cost, "success"
+            w_next, cost, violation = self.iteration(w, C, s0, w_ref, weights, lbw, ubw)
+            if float(violation) > BOUND_TOLERANCE:
+                raise QpFailure(f"the QP's solution violates a bound by {float(violation):.3g}")
+            w_next = np.asarray(w_next).ravel()
+            step, w = np.max(np.abs(w_next - w)), w_next
+            if step <= tol:
+                break
+        return w, float(cost)
 
     def warm_start(self, s0: np.ndarray, history_abs: np.ndarray, heights: np.ndarray) -> np.ndarray:
         """The previous solution shifted by one stage (last stage repeated); else a rollout holding u_{t−1}."""
@@ -319,9 +405,12 @@ class NeuralMpc:
         history_abs = absolute_history(obs.history[None], obs.state[None])[0]
         args = (obs.state, history_abs, obs.height_sequence)
         try:
-            w, cost, status = self.solve(self.warm_start(*args), *args, s_ref, u_ff, self.rti_iterations)
-        except RuntimeError as exc:  # a CasADi evaluation error
-            w, cost, status = None, float("nan"), f"error: {exc}"[:200]
+            w, cost = self.solve(self.warm_start(*args), *args, s_ref, u_ff, self.rti_iterations, self.step_tol)
+            status = "success"
+        except RuntimeError as exc:  # the QP failed, or another CasADi evaluation error
+            w, cost = None, float("nan")
+            failed_qp = isinstance(exc, QpFailure) or "conic process failed" in str(exc)
+            status = "qp_failed" if failed_qp else f"error: {exc}"[:200]
         elapsed = (time.perf_counter() - t0) * 1e3
         if status == "success" and elapsed > self.deadline_ms:
             status = "deadline"

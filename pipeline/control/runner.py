@@ -15,7 +15,7 @@ from tqdm import tqdm
 from pipeline.adapt.regulator import LanguageRegulator
 from pipeline.control.adaptive import AdaptiveNmpc
 from pipeline.control.geometric import GeometricController
-from pipeline.control.nmpc import NeuralMpc, learned_model
+from pipeline.control.nmpc import NeuralMpc, learned_model, linearisation
 from pipeline.errors import ConfigError
 from pipeline.imu.readers import write_sim_log
 from pipeline.kinematics.model import check_compatible, weights_path
@@ -30,11 +30,13 @@ from pipeline.tracking.rerun import recording as rerun_recording
 
 
 def neural_mpc(cfg: DictConfig) -> NeuralMpc:
-    """The NMPC with f_θ from ``model.weights`` or the model store entry of this config."""
+    """The NMPC with f_θ from ``model.weights`` or the model store entry of this config, linearised by
+    the backend ``controller.solver.model`` (compiled | casadi)."""
     path = weights_path(cfg)
-    f, jac, meta = learned_model(path)
-    check_compatible(meta, {"n_m": int(cfg.sim.sensing.n_m), "k": int(cfg.sim.sensing.history)}, str(path))
-    return NeuralMpc(cfg.controller, cfg.robot, cfg.sim, f, jac)
+    f, _, meta = learned_model(path)
+    n_m, k = int(cfg.sim.sensing.n_m), int(cfg.sim.sensing.history)
+    check_compatible(meta, {"n_m": n_m, "k": k}, str(path))
+    return NeuralMpc(cfg.controller, cfg.robot, cfg.sim, f, linearisation(cfg.controller, path, n_m, k))
 
 
 def make_controller(cfg: DictConfig):

@@ -17,6 +17,11 @@ def n_inputs(n_m: int, k: int) -> int:
     return 2 * n_m + 1 + HISTORY_WIDTH * k + 3
 
 
+def plan_columns(n_m: int, k: int) -> np.ndarray:
+    """The inputs that vary with an MPC plan — the history buffer and u; the heights are fixed (eq. 5b)."""
+    return np.arange(2 * n_m + 1, n_inputs(n_m, k))
+
+
 def make_inputs(heights: np.ndarray, anchor_xz: np.ndarray, history_abs: np.ndarray, u: np.ndarray) -> np.ndarray:
     """Batch version: heights (N, 2n_m+1), anchor_xz (N, 2), history_abs (N, k, 8) absolute, u (N, 3)."""
     hist = history_abs.copy()

@@ -1,0 +1,248 @@
+"""f_θ and its plan Jacobian as generated C, loaded into CasADi as an external function.
+
+The NMPC linearises the model at the H stage inputs of every cycle: 12 forward passes and 12
+Jacobians of a 100 → 3 × 128 → 5 residual MLP, ~4 M multiply-adds — 90 % of a cycle. CasADi's own
+generated code (and its virtual machine) runs dense layers as scalar sparse loops, ~1 GFLOP/s
+here. This module writes the network as batched, register-blocked matrix products over the H stages
+(GCC vector extensions, ``-O3 -march=native``: AVX-512/AVX2 where the CPU has them), with the
+weights compiled in, and hands CasADi one function
+
+    f_theta_lin(X) → (F, J)    X: n_in × H stage inputs;  F: 5 × H increments f_θ(x_j);
+                               J: block diagonal (5H × n_v·H), stage j's ∂f_θ/∂x_v
+
+where x_v are the n_v inputs that vary with the plan (history buffer and input: the heights and the
+anchor are constants of the horizon, eq. 5b) — only those columns are ever needed. Gradients of the
+tanh layers run in reverse mode from the 5 outputs, all stages in one product per layer.
+
+The shared library is built once per (weights, source, compiler, CPU) and kept in ``build_dir``.
+"""
+
+import hashlib
+import os
+import platform
+import subprocess
+import tempfile
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from pipeline.errors import InputError
+
+SOURCE_VERSION = "f_theta_lin-v1"
+CFLAGS = ["-O3", "-march=native", "-fPIC", "-shared", "-fno-math-errno"]
+
+_KERNELS = r"""
+#include <math.h>
+#include <string.h>
+#define casadi_real double
+#define casadi_int long long int
+#define EXPORT __attribute__((visibility("default")))
+
+/* Vector width and register block from the target (-march=native): AVX-512 8 doubles × 4 per row,
+   AVX/AVX2 4 × 2, else SSE2 2 × 2 — GCC lowers a vector type the target lacks to scalar code. */
+#if defined(__AVX512F__)
+#define VW 8
+#define NQ 4
+#elif defined(__AVX__)
+#define VW 4
+#define NQ 2
+#else
+#define VW 2
+#define NQ 2
+#endif
+typedef double vd __attribute__((vector_size(8 * VW), aligned(8)));
+
+/* C (M × N) += A (M × K) · B (K × N), row-major; M a multiple of 4, N a multiple of 8. */
+static void gemm_acc(int M, int N, int K, const double *A, int lda, const double *B, int ldb, double *C, int ldc) {
+  for (int m = 0; m < M; m += 4) {
+    const double *a = A + m * lda;
+    int n = 0;
+    for (; n + NQ * VW <= N; n += NQ * VW) {
+      vd c[4][NQ] = {{0}};
+      for (int k = 0; k < K; ++k) {
+        vd b[NQ];
+        for (int q = 0; q < NQ; ++q) b[q] = *(const vd *)(B + k * ldb + n + q * VW);
+        for (int i = 0; i < 4; ++i) {
+          double s = a[i * lda + k];
+          for (int q = 0; q < NQ; ++q) c[i][q] += s * b[q];
+        }
+      }
+      for (int i = 0; i < 4; ++i)
+        for (int q = 0; q < NQ; ++q) *(vd *)(C + (m + i) * ldc + n + q * VW) += c[i][q];
+    }
+    for (; n < N; n += VW) {
+      vd c[4] = {0};
+      for (int k = 0; k < K; ++k) {
+        vd b = *(const vd *)(B + k * ldb + n);
+        for (int i = 0; i < 4; ++i) c[i] += a[i * lda + k] * b;
+      }
+      for (int i = 0; i < 4; ++i) *(vd *)(C + (m + i) * ldc + n) += c[i];
+    }
+  }
+}
+
+/* tanh on a vector: sign(x)·(1 − 2/(e^{2|x|} + 1)), e^y = 2^n e^r with |r| ≤ ln2/2 and a degree-13
+   Taylor polynomial; absolute error a few 1e-16 (libm's scalar tanh costs a third of the model). */
+typedef long long vi __attribute__((vector_size(8 * VW)));
+#define VD(c) ((vd){0} + (c))
+#define VI(c) ((vi){0} + (c))
+static inline vd vtanh(vd x) {
+  const vi sign_bit = VI((long long)0x8000000000000000ULL), sign = (vi)x & sign_bit;
+  vd a = (vd)((vi)x & ~sign_bit);
+  vi keep = ~(a >= 20.0);  /* tanh(20) = 1 in double; a NaN stays a NaN */
+  a = (vd)(((vi)a & keep) | ((vi)VD(20.0) & ~keep));
+  vd y = 2.0 * a;
+  vd k = y * 0x1.71547652b82fep0 + 0x1.8p52;  /* round(y / ln 2) in the low mantissa bits */
+  vd n = k - 0x1.8p52;
+  vd r = (y - n * 0x1.62e42fee00000p-1) - n * 0x1.a39ef35793c76p-33;
+  vd p = VD(1.0 / 6227020800.0);
+  static const double c[13] = {1.0 / 479001600.0, 1.0 / 39916800.0, 1.0 / 3628800.0, 1.0 / 362880.0,
+                               1.0 / 40320.0, 1.0 / 5040.0, 1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0,
+                               1.0 / 6.0, 0.5, 1.0, 1.0};
+  for (int i = 0; i < 13; ++i) p = p * r + c[i];
+  vd e = p * (vd)((((vi)k - (vi)VD(0x1.8p52)) + 1023) << 52);
+  vd t = 1.0 - 2.0 / (e + 1.0);
+  return (vd)((vi)t | sign);
+}
+
+/* h = tanh(z + b) row by row; slope = 1 − h² (tanh'), kept for the reverse pass. */
+static void tanh_layer(int rows, const double *z, const double *b, double *h, double *slope) {
+  for (int r = 0; r < rows; ++r)
+    for (int i = 0; i < NH; i += VW) {
+      vd t = vtanh(*(const vd *)(z + r * NH + i) + *(const vd *)(b + i));
+      *(vd *)(h + r * NH + i) = t;
+      *(vd *)(slope + r * NH + i) = 1.0 - t * t;
+    }
+}
+
+/* Work: X HP×NIN | h HP×NH | z HP×NH | t HP×NH | slopes (NB+1)×HP×NH | J MP×NH | A MP×NH | Jv MP×NVP */
+#define WORK (HP * NIN + 3 * HP * NH + (NB + 1) * HP * NH + 2 * MP * NH + MP * NVP)
+
+EXPORT int f_theta_lin(const casadi_real **arg, casadi_real **res, casadi_int *iw, casadi_real *w, int mem) {
+  (void)iw; (void)mem;
+  double *X = w, *h = X + HP * NIN, *z = h + HP * NH, *t = z + HP * NH, *S = t + HP * NH;
+  double *J = S + (NB + 1) * HP * NH, *A = J + MP * NH, *Jv = A + MP * NH;
+  memset(w, 0, sizeof(double) * WORK);
+  for (int j = 0; j < H; ++j) memcpy(X + j * NIN, arg[0] + j * NIN, sizeof(double) * NIN);
+  /* forward: input layer (normalisation folded in), residual tanh blocks, linear head */
+  gemm_acc(HP, NH, NIN, X, NIN, W0T, NH, z, NH);
+  tanh_layer(HP, z, B0, h, S);
+  for (int l = 0; l < NB; ++l) {
+    memset(z, 0, sizeof(double) * HP * NH);
+    gemm_acc(HP, NH, NH, h, NH, WT[l], NH, z, NH);
+    tanh_layer(HP, z, BB[l], t, S + (l + 1) * HP * NH);
+    for (int r = 0; r < HP * NH; ++r) h[r] += t[r];
+  }
+  if (res[0])
+    for (int j = 0; j < H; ++j)
+      for (int o = 0; o < NO; ++o) {
+        double y = BH[o];
+        for (int i = 0; i < NH; ++i) y += WH[o * NH + i] * h[j * NH + i];
+        res[0][j * NO + o] = y;
+      }
+  if (!res[1]) return 0;
+  /* reverse: J = ∂y/∂h for rows r = NO·j + o, back through h ← h + tanh(W h + b), then the input layer */
+  for (int j = 0; j < H; ++j) memcpy(J + j * NO * NH, WH, sizeof(double) * NO * NH);
+  for (int l = NB; l >= 0; --l) {
+    const double *s = S + l * HP * NH;
+    for (int r = 0; r < NO * H; ++r)
+      for (int i = 0; i < NH; ++i) A[r * NH + i] = J[r * NH + i] * s[(r / NO) * NH + i];
+    if (l > 0) gemm_acc(MP, NH, NH, A, NH, W[l - 1], NH, J, NH);
+  }
+  gemm_acc(MP, NVP, NH, A, NH, W0V, NVP, Jv, NVP);
+  for (int j = 0; j < H; ++j)
+    for (int v = 0; v < NV; ++v)
+      for (int o = 0; o < NO; ++o) res[1][NO * (j * NV + v) + o] = Jv[(NO * j + o) * NVP + v];
+  return 0;
+}
+
+EXPORT casadi_int f_theta_lin_n_in(void) { return 1; }
+EXPORT casadi_int f_theta_lin_n_out(void) { return 2; }
+EXPORT const char *f_theta_lin_name_in(casadi_int i) { return i == 0 ? "X" : 0; }
+EXPORT const char *f_theta_lin_name_out(casadi_int i) { return i == 0 ? "F" : i == 1 ? "J" : 0; }
+static const casadi_int SP_X[3] = {NIN, H, 1}, SP_F[3] = {NO, H, 1};
+EXPORT const casadi_int *f_theta_lin_sparsity_in(casadi_int i) { return i == 0 ? SP_X : 0; }
+EXPORT const casadi_int *f_theta_lin_sparsity_out(casadi_int i) { return i == 0 ? SP_F : i == 1 ? SP_J : 0; }
+EXPORT int f_theta_lin_work(casadi_int *sz_arg, casadi_int *sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 1;
+  if (sz_res) *sz_res = 2;
+  if (sz_iw) *sz_iw = 0;
+  if (sz_w) *sz_w = WORK;
+  return 0;
+}
+"""
+
+
+def _array(name: str, a: np.ndarray) -> str:
+    """A static C array, exact (hexadecimal floating point)."""
+    values = ",".join(float(v).hex() for v in np.ravel(a))
+    return f"static const double {name}[{a.size}] = {{{values}}};\n"
+
+
+def _array2(name: str, stack: list[np.ndarray]) -> str:
+    rows = ",\n".join("{" + ",".join(float(v).hex() for v in np.ravel(a)) + "}" for a in stack)
+    return f"static const double {name}[{len(stack)}][{stack[0].size}] = {{{rows}}};\n"
+
+
+def source(weights: dict[str, np.ndarray], meta: dict, horizon: int, varying: np.ndarray) -> str:
+    """The C source of ``f_theta_lin`` for these weights, horizon and plan-dependent input columns."""
+    n_in, hidden, blocks = int(meta["n_in"]), int(meta["hidden"]), int(meta["blocks"])
+    if hidden % 8:
+        raise InputError(f"compiled model: hidden width {hidden} must be a multiple of 8")
+    n_v = len(varying)
+    n_v_pad, h_pad, m_pad = -(-n_v // 8) * 8, -(-horizon // 4) * 4, -(-5 * horizon // 4) * 4
+    W0 = weights["W0"].astype(float) / weights["in_std"].astype(float)[None, :]  # x ↦ W0 (x − μ)/σ + b0
+    b0 = weights["b0"] - W0 @ weights["in_mean"]
+    W0V = np.zeros((hidden, n_v_pad))
+    W0V[:, :n_v] = W0[:, varying]
+    out_std = weights["out_std"].astype(float)
+    ncol = n_v * horizon  # block-diagonal CCS pattern of J: column j·n_v + v holds rows 5j..5j+4
+    colind = 5 * np.arange(ncol + 1)
+    rows = (5 * (np.arange(ncol) // n_v))[:, None] + np.arange(5)[None, :]
+    pattern = np.concatenate([[5 * horizon, ncol], colind, rows.ravel()]).astype(int)
+    head = "\n".join(f"#define {k} {v}" for k, v in {
+        "NIN": n_in, "NH": hidden, "NB": blocks, "NO": 5, "NV": n_v, "NVP": n_v_pad, "H": horizon,
+        "HP": h_pad, "MP": m_pad}.items())
+    return "".join([
+        f"/* {SOURCE_VERSION}: generated by pipeline/control/compiled_model.py — do not edit */\n", head, "\n",
+        _array("W0T", W0.T), _array("B0", b0), _array("W0V", W0V),
+        _array2("WT", [weights[f"W{i}"].T for i in range(1, blocks + 1)]),
+        _array2("W", [weights[f"W{i}"] for i in range(1, blocks + 1)]),
+        _array2("BB", [weights[f"b{i}"] for i in range(1, blocks + 1)]),
+        _array("WH", out_std[:, None] * weights["W_head"]),
+        _array("BH", out_std * weights["b_head"] + weights["out_mean"]),
+        f"static const long long int SP_J[{pattern.size}] = {{{','.join(map(str, pattern))}}};\n",
+        _KERNELS])
+
+
+def _cpu_key() -> str:
+    """The compiled code is specific to the CPU it was built on (-march=native)."""
+    try:
+        flags = next(line for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("flags"))
+    except (OSError, StopIteration):
+        flags = ""
+    return f"{platform.machine()} {flags}"
+
+
+def build(weights_path: Path, horizon: int, varying: np.ndarray, build_dir: Path) -> ca.Function:
+    """Generate, compile (once) and load ``f_theta_lin`` for the model in ``weights_path``."""
+    import json
+
+    w = dict(np.load(weights_path))
+    meta = json.loads(str(w.pop("meta")))
+    src = source(w, meta, horizon, np.asarray(varying, int))
+    cc = os.environ.get("CC", "gcc")
+    key = hashlib.sha256("\n".join([src, cc, *CFLAGS, _cpu_key()]).encode()).hexdigest()[:16]
+    lib = Path(build_dir) / f"f_theta_lin_{key}.so"
+    if not lib.exists():
+        lib.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:
+            c_file, tmp_lib = Path(tmp) / "f_theta_lin.c", Path(tmp) / lib.name
+            c_file.write_text(src)
+            proc = subprocess.run([cc, *CFLAGS, str(c_file), "-o", str(tmp_lib), "-lm"],
+                                  capture_output=True, text=True)
+            if proc.returncode != 0:
+                raise InputError(f"compiled model: {cc} failed on {c_file.name}:\n{proc.stderr[-2000:]}")
+            os.replace(tmp_lib, lib)  # atomic: parallel workers never load a half-written library
+    return ca.external("f_theta_lin", str(lib))
