@@ -89,20 +89,21 @@ def test_buffer_recursion_matches_a_hand_unrolled_prediction(random_model) -> No
         state = state + model.predict(make_inputs(heights[None], s0[None, :2], h, U[j][None]))
         h = push_history(h, state, U[j][None])
         np.testing.assert_allclose(S[j], state[0], rtol=1e-4, atol=1e-6)
-    # the stage inputs are affine in w: T w + the measured part
-    C = problem.measured_part(s0, hist, heights)
+    # the stage inputs, symbolic (T w + L m, the solver's) and in NumPy, agree
+    m = problem.measurement(s0, hist, heights)
     w = np.concatenate([S.ravel(), U.ravel()])
-    np.testing.assert_allclose(problem.stage_inputs(w, s0, hist, heights).T,
-                               (np.einsum("hiw,w->hi", problem.T, w)).T + C, atol=1e-12)
-    np.testing.assert_allclose(np.asarray(gaps(w, C, s0)[0]).ravel(), 0.0, atol=1e-9)  # a rollout closes every gap
+    X = ca.Function("X", [wx := ca.MX.sym("w", 96), mx := ca.MX.sym("m", len(m))],
+                    [problem.stage_input_matrix(wx, mx)])
+    np.testing.assert_allclose(np.asarray(X(w, m)).T, problem.stage_inputs(w, s0, hist, heights), atol=1e-12)
+    np.testing.assert_allclose(np.asarray(gaps(w, m)[0]).ravel(), 0.0, atol=1e-9)  # a rollout closes every gap
     # the gap Jacobian against central finite differences
     w = w + rng.normal(size=96) * 0.01
-    D = np.asarray(ca.densify(gaps(w, C, s0)[1]))
+    D = np.asarray(ca.densify(gaps(w, m)[1]))
     eps = 1e-6
     for i in rng.choice(96, 12, replace=False):
         e = np.zeros(96)
         e[i] = eps
-        fd = (np.asarray(gaps(w + e, C, s0)[0]) - np.asarray(gaps(w - e, C, s0)[0])).ravel() / (2 * eps)
+        fd = (np.asarray(gaps(w + e, m)[0]) - np.asarray(gaps(w - e, m)[0])).ravel() / (2 * eps)
         np.testing.assert_allclose(D[:, i], fd, atol=1e-5)
 
 
@@ -119,7 +120,8 @@ def test_the_compiled_model_matches_casadi(random_model, tmp_path) -> None:
         (F, J), (F_ref, J_ref) = compiled(X), reference(X)
         assert J.sparsity() == J_ref.sparsity()
         np.testing.assert_allclose(np.asarray(F), np.asarray(F_ref), rtol=1e-6, atol=1e-9)
-        np.testing.assert_allclose(np.asarray(ca.densify(J)), np.asarray(ca.densify(J_ref)), rtol=1e-5, atol=1e-7)
+        J, J_ref = np.asarray(ca.densify(J)), np.asarray(ca.densify(J_ref))  # J in single precision
+        np.testing.assert_allclose(J, J_ref, rtol=1e-5, atol=1e-6 * np.abs(J_ref).max())
     X[70, 3] = np.nan
     F, _ = compiled(X)
     assert np.isnan(np.asarray(F)[:, 3]).all() and np.isfinite(np.delete(np.asarray(F), 3, axis=1)).all()

@@ -7,7 +7,7 @@ defaults:
 bench:
   name: nmpc
   cycles: 150
-  converged_iterations: 30     # sqp_converged: at most this many SQP iterations,
-  converged_tol: 1.0e-8        # stopping once max |Δw| ≤ this
-  ipopt_every: 10              # the ipopt reference solves every 10th problem (~0.1–1 s a solve)
+  converged_iterations: 50     # sqp_converged (line search): at most this many SQP iterations,
+  converged_tol: 1.0e-9        # stopping once max |Δw| ≤ this
+  ipopt_every: 25              # the ipopt reference solves every 25th problem (~1–10 s a solve)
   widths: [64, 128, 256]

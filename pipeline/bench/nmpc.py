@@ -5,7 +5,8 @@ cycle) on ``stairs_up`` with the trained model (model store). Then, on the same 
 controller states (warm starts), per backend:
 - ``rti_compiled``: the fast path, a full cycle (references, feedforward, solve, post-processing);
 - ``rti_casadi``: the same cycle with the model linearised in CasADi's virtual machine;
-- ``sqp_converged``: the compiled SQP iterated until max |Δw| ≤ ``bench.converged_tol``;
+- ``sqp_converged``: the compiled SQP with a line search on the ℓ1 merit, iterated until
+  max |Δw| ≤ ``bench.converged_tol`` (full Gauss–Newton steps cycle on this model);
 - ``ipopt``: the same NLP (multiple shooting, the model as CasADi MX, limited-memory Hessian),
   the naive reference, on every ``bench.ipopt_every``-th problem (it takes ~0.1–1 s a solve);
 - L4CasADi: not a dependency of this project (reported as not installed when it is missing).
@@ -36,7 +37,7 @@ Row = tuple[str, float | int | str, str]
 Problem = tuple[Observation, tuple]
 
 
-def fast_path(cfg: DictConfig, weights: Path, backend: str = "compiled", **solver: float) -> NeuralMpc:
+def fast_path(cfg: DictConfig, weights: Path, backend: str = "compiled", **solver: float | bool) -> NeuralMpc:
     f, _, _ = learned_model(weights)
     n_m, k = int(cfg.sim.sensing.n_m), int(cfg.sim.sensing.history)
     ctrl = OmegaConf.create(OmegaConf.to_container(cfg.controller, resolve=True))
@@ -99,14 +100,11 @@ def replay(mpc: NeuralMpc, problems: list[Problem], desc: str) -> tuple[np.ndarr
 def ipopt_solver(mpc: NeuralMpc) -> ca.Function:
     """The naive reference: the same multiple-shooting NLP handed to ipopt as it stands."""
     problem, H = mpc.problem, mpc.H
-    w = ca.MX.sym("w", problem.n_w)
-    C, s0 = ca.MX.sym("C", problem.T.shape[1], H), ca.MX.sym("s0", 5)
+    w, m = ca.MX.sym("w", problem.n_w), ca.MX.sym("m", problem.L.shape[1])
     w_ref, weights = ca.MX.sym("w_ref", problem.n_w), ca.MX.sym("weights", problem.n_w)
-    X = ca.reshape(ca.mtimes(ca.sparsify(ca.DM(problem.T.reshape(-1, problem.n_w))), w), -1, H) + C
     S = ca.reshape(w[: 5 * H], 5, H)
-    gaps = ca.vec(S - ca.horzcat(s0, S[:, :-1]) - problem.f.map(H)(X))
-    nlp = {"x": w, "p": ca.vertcat(ca.vec(C), s0, w_ref, weights), "f": ca.sum1(weights * (w - w_ref) ** 2),
-           "g": gaps}
+    gaps = ca.vec(S - ca.horzcat(m[:5], S[:, :-1]) - problem.f.map(H)(problem.stage_input_matrix(w, m)))
+    nlp = {"x": w, "p": ca.vertcat(m, w_ref, weights), "f": ca.sum1(weights * (w - w_ref) ** 2), "g": gaps}
     return ca.nlpsol("ipopt_reference", "ipopt", nlp, {
         "print_time": False, "ipopt": {"print_level": 0, "hessian_approximation": "limited-memory",
                                        "tol": 1e-8, "max_iter": 500, "sb": "yes"}})
@@ -122,7 +120,7 @@ def run_ipopt(mpc: NeuralMpc, problems: list[Problem], every: int) -> tuple[np.n
         args = (obs.state, history_abs, obs.height_sequence)
         weights, lbw, ubw = mpc.solver_vectors()
         w_ref = np.concatenate([s_ref[1:].ravel(), u_ff.ravel()])
-        p = np.concatenate([mpc.problem.measured_part(*args).ravel(order="F"), obs.state, w_ref, weights])
+        p = np.concatenate([mpc.problem.measurement(*args), w_ref, weights])
         t0 = time.perf_counter()
         sol = solver(x0=np.clip(mpc.warm_start(*args), lbw, ubw), p=p, lbx=lbw, ubx=ubw, lbg=0, ubg=0)
         times.append((time.perf_counter() - t0) * 1e3)
@@ -150,7 +148,8 @@ def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int | bool], 
     _, _, meta = learned_model(weights)
     mpc = fast_path(cfg, weights)
     problems, loop_cost = closed_loop(cfg, mpc, int(b.cycles), "closed loop, fast path")
-    converged = fast_path(cfg, weights, rti_iterations=int(b.converged_iterations), step_tol=float(b.converged_tol))
+    converged = fast_path(cfg, weights, rti_iterations=int(b.converged_iterations), step_tol=float(b.converged_tol),
+                          line_search=True, deadline_ms=float("inf"))  # the reference is never cut short
     _, loop_cost_converged = closed_loop(cfg, converged, int(b.cycles), "closed loop, converged SQP")
 
     metrics: dict[str, float | int | bool] = {"problems": len(problems), "hidden": int(meta["hidden"])}

@@ -29,8 +29,44 @@ import numpy as np
 
 from pipeline.errors import InputError
 
-SOURCE_VERSION = "f_theta_lin-v1"
-CFLAGS = ["-O3", "-march=native", "-fPIC", "-shared", "-fno-math-errno"]
+SOURCE_VERSION = "f_theta_lin-v2"
+CFLAGS = ["-O3", "-march=native", "-fPIC", "-shared", "-fno-math-errno", "-fno-strict-aliasing"]
+
+_GEMM = r"""
+/* C (M × N) += A (M × K) · B (K × N), row-major; M a multiple of 4, N a multiple of 16. */
+static void GEMM(int M, int N, int K, const REAL *A, int lda, const REAL *B, int ldb, REAL *C, int ldc) {
+  for (int m = 0; m < M; m += 4) {
+    const REAL *a = A + m * lda;
+    int n = 0;
+    for (; n + NQ * WIDTH <= N; n += NQ * WIDTH) {
+      VEC c[4][NQ] = {{0}};
+      for (int k = 0; k < K; ++k) {
+        VEC b[NQ];
+        for (int q = 0; q < NQ; ++q) b[q] = *(const VEC *)(B + k * ldb + n + q * WIDTH);
+        for (int i = 0; i < 4; ++i) {
+          REAL s = a[i * lda + k];
+          for (int q = 0; q < NQ; ++q) c[i][q] += s * b[q];
+        }
+      }
+      for (int i = 0; i < 4; ++i)
+        for (int q = 0; q < NQ; ++q) *(VEC *)(C + (m + i) * ldc + n + q * WIDTH) += c[i][q];
+    }
+    for (; n < N; n += WIDTH) {
+      VEC c[4] = {0};
+      for (int k = 0; k < K; ++k) {
+        VEC b = *(const VEC *)(B + k * ldb + n);
+        for (int i = 0; i < 4; ++i) c[i] += a[i * lda + k] * b;
+      }
+      for (int i = 0; i < 4; ++i) *(VEC *)(C + (m + i) * ldc + n) += c[i];
+    }
+  }
+}
+"""
+
+
+def _gemm(name: str, real: str, vec: str, width: str) -> str:
+    return _GEMM.replace("GEMM", name).replace("REAL", real).replace("VEC", vec).replace("WIDTH", width)
+
 
 _KERNELS = r"""
 #include <math.h>
@@ -39,8 +75,9 @@ _KERNELS = r"""
 #define casadi_int long long int
 #define EXPORT __attribute__((visibility("default")))
 
-/* Vector width and register block from the target (-march=native): AVX-512 8 doubles × 4 per row,
-   AVX/AVX2 4 × 2, else SSE2 2 × 2 — GCC lowers a vector type the target lacks to scalar code. */
+/* Vector widths and register blocks from the target (-march=native): AVX-512 8 doubles/16 floats
+   × 4 vectors a row, AVX/AVX2 4/8 × 2, else SSE2 2/4 × 2 — GCC lowers a vector type the target lacks
+   to scalar code. The forward pass runs in double (F exact to CasADi's), the Jacobian in float. */
 #if defined(__AVX512F__)
 #define VW 8
 #define NQ 4
@@ -52,36 +89,11 @@ _KERNELS = r"""
 #define NQ 2
 #endif
 typedef double vd __attribute__((vector_size(8 * VW), aligned(8)));
+typedef float vf __attribute__((vector_size(8 * VW), aligned(4)));
+#define VWF (2 * VW)
 
-/* C (M × N) += A (M × K) · B (K × N), row-major; M a multiple of 4, N a multiple of 8. */
-static void gemm_acc(int M, int N, int K, const double *A, int lda, const double *B, int ldb, double *C, int ldc) {
-  for (int m = 0; m < M; m += 4) {
-    const double *a = A + m * lda;
-    int n = 0;
-    for (; n + NQ * VW <= N; n += NQ * VW) {
-      vd c[4][NQ] = {{0}};
-      for (int k = 0; k < K; ++k) {
-        vd b[NQ];
-        for (int q = 0; q < NQ; ++q) b[q] = *(const vd *)(B + k * ldb + n + q * VW);
-        for (int i = 0; i < 4; ++i) {
-          double s = a[i * lda + k];
-          for (int q = 0; q < NQ; ++q) c[i][q] += s * b[q];
-        }
-      }
-      for (int i = 0; i < 4; ++i)
-        for (int q = 0; q < NQ; ++q) *(vd *)(C + (m + i) * ldc + n + q * VW) += c[i][q];
-    }
-    for (; n < N; n += VW) {
-      vd c[4] = {0};
-      for (int k = 0; k < K; ++k) {
-        vd b = *(const vd *)(B + k * ldb + n);
-        for (int i = 0; i < 4; ++i) c[i] += a[i * lda + k] * b;
-      }
-      for (int i = 0; i < 4; ++i) *(vd *)(C + (m + i) * ldc + n) += c[i];
-    }
-  }
-}
-
+@GEMM_DOUBLE@
+@GEMM_FLOAT@
 /* tanh on a vector: sign(x)·(1 − 2/(e^{2|x|} + 1)), e^y = 2^n e^r with |r| ≤ ln2/2 and a degree-13
    Taylor polynomial; absolute error a few 1e-16 (libm's scalar tanh costs a third of the model). */
 typedef long long vi __attribute__((vector_size(8 * VW)));
@@ -116,21 +128,23 @@ static void tanh_layer(int rows, const double *z, const double *b, double *h, do
     }
 }
 
-/* Work: X HP×NIN | h HP×NH | z HP×NH | t HP×NH | slopes (NB+1)×HP×NH | J MP×NH | A MP×NH | Jv MP×NVP */
-#define WORK (HP * NIN + 3 * HP * NH + (NB + 1) * HP * NH + 2 * MP * NH + MP * NVP)
+/* Work (doubles): X HP×NIN | h HP×NH | z HP×NH | t HP×NH | slopes (NB+1)×HP×NH, then (floats)
+   J MP×NH | A MP×NH | Jv MP×NVP */
+#define WORK_D (HP * NIN + 3 * HP * NH + (NB + 1) * HP * NH)
+#define WORK (WORK_D + (2 * MP * NH + MP * NVP + 1) / 2)
 
 EXPORT int f_theta_lin(const casadi_real **arg, casadi_real **res, casadi_int *iw, casadi_real *w, int mem) {
   (void)iw; (void)mem;
   double *X = w, *h = X + HP * NIN, *z = h + HP * NH, *t = z + HP * NH, *S = t + HP * NH;
-  double *J = S + (NB + 1) * HP * NH, *A = J + MP * NH, *Jv = A + MP * NH;
+  float *J = (float *)(w + WORK_D), *A = J + MP * NH, *Jv = A + MP * NH;
   memset(w, 0, sizeof(double) * WORK);
   for (int j = 0; j < H; ++j) memcpy(X + j * NIN, arg[0] + j * NIN, sizeof(double) * NIN);
   /* forward: input layer (normalisation folded in), residual tanh blocks, linear head */
-  gemm_acc(HP, NH, NIN, X, NIN, W0T, NH, z, NH);
+  gemm_d(HP, NH, NIN, X, NIN, W0T, NH, z, NH);
   tanh_layer(HP, z, B0, h, S);
   for (int l = 0; l < NB; ++l) {
     memset(z, 0, sizeof(double) * HP * NH);
-    gemm_acc(HP, NH, NH, h, NH, WT[l], NH, z, NH);
+    gemm_d(HP, NH, NH, h, NH, WT[l], NH, z, NH);
     tanh_layer(HP, z, BB[l], t, S + (l + 1) * HP * NH);
     for (int r = 0; r < HP * NH; ++r) h[r] += t[r];
   }
@@ -143,14 +157,14 @@ EXPORT int f_theta_lin(const casadi_real **arg, casadi_real **res, casadi_int *i
       }
   if (!res[1]) return 0;
   /* reverse: J = ∂y/∂h for rows r = NO·j + o, back through h ← h + tanh(W h + b), then the input layer */
-  for (int j = 0; j < H; ++j) memcpy(J + j * NO * NH, WH, sizeof(double) * NO * NH);
+  for (int j = 0; j < H; ++j) memcpy(J + j * NO * NH, WHF, sizeof(float) * NO * NH);
   for (int l = NB; l >= 0; --l) {
     const double *s = S + l * HP * NH;
     for (int r = 0; r < NO * H; ++r)
-      for (int i = 0; i < NH; ++i) A[r * NH + i] = J[r * NH + i] * s[(r / NO) * NH + i];
-    if (l > 0) gemm_acc(MP, NH, NH, A, NH, W[l - 1], NH, J, NH);
+      for (int i = 0; i < NH; ++i) A[r * NH + i] = J[r * NH + i] * (float)s[(r / NO) * NH + i];
+    if (l > 0) gemm_f(MP, NH, NH, A, NH, WF[l - 1], NH, J, NH);
   }
-  gemm_acc(MP, NVP, NH, A, NH, W0V, NVP, Jv, NVP);
+  gemm_f(MP, NVP, NH, A, NH, W0VF, NVP, Jv, NVP);
   for (int j = 0; j < H; ++j)
     for (int v = 0; v < NV; ++v)
       for (int o = 0; o < NO; ++o) res[1][NO * (j * NV + v) + o] = Jv[(NO * j + o) * NVP + v];
@@ -174,29 +188,29 @@ EXPORT int f_theta_lin_work(casadi_int *sz_arg, casadi_int *sz_res, casadi_int *
 """
 
 
-def _array(name: str, a: np.ndarray) -> str:
-    """A static C array, exact (hexadecimal floating point)."""
-    values = ",".join(float(v).hex() for v in np.ravel(a))
-    return f"static const double {name}[{a.size}] = {{{values}}};\n"
-
-
-def _array2(name: str, stack: list[np.ndarray]) -> str:
-    rows = ",\n".join("{" + ",".join(float(v).hex() for v in np.ravel(a)) + "}" for a in stack)
-    return f"static const double {name}[{len(stack)}][{stack[0].size}] = {{{rows}}};\n"
+def _array(name: str, stack: list[np.ndarray], ctype: str = "double") -> str:
+    """A static C array (one row per array in ``stack``), exact: hexadecimal floating point (a float
+    array holds the values rounded to single precision)."""
+    cast = np.float32 if ctype == "float" else np.float64
+    rows = ["{" + ",".join(float(v).hex() for v in np.ravel(a).astype(cast)) + "}" for a in stack]
+    if len(rows) == 1:
+        return f"static const {ctype} {name}[{stack[0].size}] = {rows[0]};\n"
+    return f"static const {ctype} {name}[{len(stack)}][{stack[0].size}] = {{{','.join(rows)}}};\n"
 
 
 def source(weights: dict[str, np.ndarray], meta: dict, horizon: int, varying: np.ndarray) -> str:
     """The C source of ``f_theta_lin`` for these weights, horizon and plan-dependent input columns."""
     n_in, hidden, blocks = int(meta["n_in"]), int(meta["hidden"]), int(meta["blocks"])
-    if hidden % 8:
-        raise InputError(f"compiled model: hidden width {hidden} must be a multiple of 8")
+    if hidden % 16:
+        raise InputError(f"compiled model: hidden width {hidden} must be a multiple of 16")
     n_v = len(varying)
-    n_v_pad, h_pad, m_pad = -(-n_v // 8) * 8, -(-horizon // 4) * 4, -(-5 * horizon // 4) * 4
+    n_v_pad, h_pad, m_pad = -(-n_v // 16) * 16, -(-horizon // 4) * 4, -(-5 * horizon // 4) * 4
     W0 = weights["W0"].astype(float) / weights["in_std"].astype(float)[None, :]  # x ↦ W0 (x − μ)/σ + b0
     b0 = weights["b0"] - W0 @ weights["in_mean"]
     W0V = np.zeros((hidden, n_v_pad))
     W0V[:, :n_v] = W0[:, varying]
     out_std = weights["out_std"].astype(float)
+    head_weights = out_std[:, None] * weights["W_head"]
     ncol = n_v * horizon  # block-diagonal CCS pattern of J: column j·n_v + v holds rows 5j..5j+4
     colind = 5 * np.arange(ncol + 1)
     rows = (5 * (np.arange(ncol) // n_v))[:, None] + np.arange(5)[None, :]
@@ -204,16 +218,20 @@ def source(weights: dict[str, np.ndarray], meta: dict, horizon: int, varying: np
     head = "\n".join(f"#define {k} {v}" for k, v in {
         "NIN": n_in, "NH": hidden, "NB": blocks, "NO": 5, "NV": n_v, "NVP": n_v_pad, "H": horizon,
         "HP": h_pad, "MP": m_pad}.items())
+    kernels = _KERNELS.replace("@GEMM_DOUBLE@", _gemm("gemm_d", "double", "vd", "VW")).replace(
+        "@GEMM_FLOAT@", _gemm("gemm_f", "float", "vf", "VWF"))
+    blocks_range = range(1, blocks + 1)
     return "".join([
         f"/* {SOURCE_VERSION}: generated by pipeline/control/compiled_model.py — do not edit */\n", head, "\n",
-        _array("W0T", W0.T), _array("B0", b0), _array("W0V", W0V),
-        _array2("WT", [weights[f"W{i}"].T for i in range(1, blocks + 1)]),
-        _array2("W", [weights[f"W{i}"] for i in range(1, blocks + 1)]),
-        _array2("BB", [weights[f"b{i}"] for i in range(1, blocks + 1)]),
-        _array("WH", out_std[:, None] * weights["W_head"]),
-        _array("BH", out_std * weights["b_head"] + weights["out_mean"]),
+        # forward pass (double): input layer transposed, block weights transposed, biases, head
+        _array("W0T", [W0.T]), _array("B0", [b0]), _array("WT", [weights[f"W{i}"].T for i in blocks_range]),
+        _array("BB", [weights[f"b{i}"] for i in blocks_range]), _array("WH", [head_weights]),
+        _array("BH", [out_std * weights["b_head"] + weights["out_mean"]]),
+        # reverse pass (float): head, block weights, the input layer's plan-dependent columns
+        _array("WHF", [head_weights], "float"), _array("WF", [weights[f"W{i}"] for i in blocks_range], "float"),
+        _array("W0VF", [W0V], "float"),
         f"static const long long int SP_J[{pattern.size}] = {{{','.join(map(str, pattern))}}};\n",
-        _KERNELS])
+        kernels])
 
 
 def _cpu_key() -> str:

@@ -168,6 +168,7 @@ class Problem:
     k: int
     f: ca.Function       # n_in → 5
     T: np.ndarray        # (H, n_in, n_w) selection: x_j = T[j] w + c_j
+    L: np.ndarray        # (H·n_in, n_meas): [c_0; …; c_{H−1}] = L m, m the measurement vector
     columns: np.ndarray  # the inputs T touches
 
     @classmethod
@@ -187,11 +188,24 @@ class Problem:
                     T[j, base: base + 5, 5 * i: 5 * i + 5] = np.eye(5)
                     T[j, base + 5: base + 8, 5 * H + 3 * i: 5 * H + 3 * i + 3] = np.eye(3)
             T[j, n_in - 3:, 5 * H + 3 * j: 5 * H + 3 * j + 3] = np.eye(3)
-        return cls(H, n_m, k, f, T, plan_columns(n_m, k))
+        problem = cls(H, n_m, k, f, T, np.zeros((0, 0)), plan_columns(n_m, k))
+        # the measured part is linear in m (heights and buffer relative to the anchor): read L off unit vectors
+        n_meas = 5 + nh + HISTORY_WIDTH * k
+        problem.L = np.column_stack([problem.stage_inputs(np.zeros(8 * H), *problem.unpack(e)).ravel()
+                                     for e in np.eye(n_meas)])
+        return problem
 
     @property
     def n_w(self) -> int:
         return self.T.shape[2]
+
+    def measurement(self, s0: np.ndarray, history_abs: np.ndarray, heights: np.ndarray) -> np.ndarray:
+        """m = [s_t, M_t, B_t (absolute x) row by row]: what the stage inputs take from the sensors."""
+        return np.concatenate([s0, heights, np.ravel(history_abs)])
+
+    def unpack(self, m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        nh = 2 * self.n_m + 1
+        return m[:5], m[5 + nh:].reshape(self.k, HISTORY_WIDTH), m[5: 5 + nh]
 
     def stage_inputs(self, w: np.ndarray, s0: np.ndarray, history_abs: np.ndarray, heights: np.ndarray) -> np.ndarray:
         """x_j for j = 0..H−1 (H × n_in), from w and the measured s_t, B_t (absolute x), M_t."""
@@ -201,9 +215,12 @@ class Problem:
         rows = np.stack([seq[j: j + k] for j in range(H)])
         return make_inputs(np.tile(heights, (H, 1)), np.tile(s0[:2], (H, 1)), rows, U)
 
-    def measured_part(self, s0: np.ndarray, history_abs: np.ndarray, heights: np.ndarray) -> np.ndarray:
-        """c_j for j = 0..H−1 as columns (n_in × H): the stage inputs at w = 0."""
-        return self.stage_inputs(np.zeros(self.n_w), s0, history_abs, heights).T
+    def stage_input_matrix(self, w: ca.MX, m: ca.MX) -> ca.MX:
+        """The same, symbolic: X = [x_0 … x_{H−1}] (n_in × H) = T w + L m, both constant and sparse."""
+        H, n_in = self.horizon, self.T.shape[1]
+        vec_x = ca.mtimes(ca.sparsify(ca.DM(self.T.reshape(H * n_in, -1))), w) + \
+            ca.mtimes(ca.sparsify(ca.DM(self.L)), m)
+        return ca.reshape(vec_x, n_in, H)
 
     def rollout(self, U: np.ndarray, s0: np.ndarray, history_abs: np.ndarray, heights: np.ndarray) -> np.ndarray:
         """ŝ_1..ŝ_H (H × 5) by forward simulation of f_θ with the buffer recursion (a consistent w)."""
@@ -216,26 +233,25 @@ class Problem:
         return w[: 5 * H].reshape(H, 5)
 
     def gaps(self, linearisation: ca.Function) -> ca.Function:
-        """(w, C, s_0) → (d, D): the dynamics gaps (5H) and their Jacobian (5H × 8H, sparse) at w."""
-        H, n_in, n_w = self.horizon, self.T.shape[1], self.n_w
-        w, C, s0 = ca.MX.sym("w", n_w), ca.MX.sym("C", n_in, H), ca.MX.sym("s0", 5)
-        select_all = ca.sparsify(ca.DM(self.T.reshape(H * n_in, n_w)))  # vec(X) = select_all · w + vec(C)
+        """(w, m) → (d, D): the dynamics gaps (5H) and their Jacobian (5H × 8H, sparse) at w."""
+        H, n_w = self.horizon, self.n_w
+        w, m = ca.MX.sym("w", n_w), ca.MX.sym("m", self.L.shape[1])
         select_plan = ca.sparsify(ca.DM(self.T[:, self.columns, :].reshape(H * len(self.columns), n_w)))
         shift = np.zeros((5 * H, n_w))  # ∂(ŝ_{j+1} − ŝ_j)/∂w
         shift[:, : 5 * H] = np.eye(5 * H)
         shift[5:, : 5 * (H - 1)] -= np.eye(5 * (H - 1))
-        F, J = linearisation(ca.reshape(ca.mtimes(select_all, w), n_in, H) + C)
+        F, J = linearisation(self.stage_input_matrix(w, m))
         S = ca.reshape(w[: 5 * H], 5, H)
-        d = ca.vec(S - ca.horzcat(s0, S[:, :-1]) - F)
+        d = ca.vec(S - ca.horzcat(m[:5], S[:, :-1]) - F)
         D = ca.sparsify(ca.DM(shift)) - ca.mtimes(J, select_plan)
-        return ca.Function("gaps", [w, C, s0], [d, D], ["w", "C", "s0"], ["d", "D"])
+        return ca.Function("gaps", [w, m], [d, D], ["w", "m"], ["d", "D"])
 
 
 # ----------------------------------------------------------------------------------------- the solver
 def sqp_iteration(problem: Problem, linearisation: ca.Function, qp: str) -> ca.Function:
     """One Gauss–Newton SQP iteration as one CasADi function, the model's linearisation compiled in:
 
-        (w, C, s_0, w_ref, weights, lbw, ubw) → (w⁺, cost(w⁺), max bound violation of w⁺)
+        (w, m, w_ref, weights, lbw, ubw) → (w⁺, cost(w⁺), max bound violation of w⁺)
 
     The cost Σ weights·(w − w_ref)² is quadratic in w. The linearised gaps d + D Δ = 0 are condensed
     onto the inputs: D = [D_s D_u] with D_s unit block-lower-triangular, so Δŝ = G Δu + g with
@@ -244,9 +260,9 @@ def sqp_iteration(problem: Problem, linearisation: ca.Function, qp: str) -> ca.F
     """
     H, n_w = problem.horizon, problem.n_w
     ns, nu = 5 * H, 3 * H
-    w, C, s0 = ca.MX.sym("w", n_w), ca.MX.sym("C", problem.T.shape[1], H), ca.MX.sym("s0", 5)
+    w, m = ca.MX.sym("w", n_w), ca.MX.sym("m", problem.L.shape[1])
     w_ref, weights, lbw, ubw = (ca.MX.sym(name, n_w) for name in ("w_ref", "weights", "lbw", "ubw"))
-    d, D = problem.gaps(linearisation)(w, C, s0)
+    d, D = problem.gaps(linearisation)(w, m)
     Gg = -ca.solve(D[:, :ns], ca.horzcat(D[:, ns:], d), "qr")
     G, g = ca.densify(Gg[:, :nu]), Gg[:, nu]
     Ws, Wu = weights[:ns], weights[ns:]
@@ -262,8 +278,17 @@ def sqp_iteration(problem: Problem, linearisation: ca.Function, qp: str) -> ca.F
     cost = ca.sum1(weights * (w_next - w_ref) ** 2)
     # DAQP reports success on a bound no input can move (a zero row of G): the violation says so
     violation = ca.mmax(ca.fmax(ca.fmax(lbw - w_next, w_next - ubw), 0))
-    return ca.Function("sqp_iteration", [w, C, s0, w_ref, weights, lbw, ubw], [w_next, cost, violation],
-                       ["w", "C", "s0", "w_ref", "weights", "lbw", "ubw"], ["w_next", "cost", "violation"])
+    return ca.Function("sqp_iteration", [w, m, w_ref, weights, lbw, ubw], [w_next, cost, violation],
+                       ["w", "m", "w_ref", "weights", "lbw", "ubw"], ["w_next", "cost", "violation"])
+
+
+def l1_merit(problem: Problem, linearisation: ca.Function) -> ca.Function:
+    """(w, m, w_ref, weights, ρ) → cost(w) + ρ ‖d(w)‖₁, the exact-penalty merit of the line search."""
+    w, m = ca.MX.sym("w", problem.n_w), ca.MX.sym("m", problem.L.shape[1])
+    w_ref, weights, rho = ca.MX.sym("w_ref", problem.n_w), ca.MX.sym("weights", problem.n_w), ca.MX.sym("rho")
+    d, _ = problem.gaps(linearisation)(w, m)
+    return ca.Function("l1_merit", [w, m, w_ref, weights, rho],
+                       [ca.sum1(weights * (w - w_ref) ** 2) + rho * ca.norm_1(d)])
 
 
 # --------------------------------------------------------------------------------------- controller
@@ -305,6 +330,8 @@ class NeuralMpc:
             jac = ca.Function("f_jacobian", [x], [ca.jacobian(f(x), x)])
             linearisation = vm_linearisation(f, jac, self.H, self.problem.columns)
         self.iteration = sqp_iteration(self.problem, linearisation, str(ctrl.solver.qp))
+        self.line_search, self.merit = bool(ctrl.solver.line_search), l1_merit(self.problem, linearisation)
+        self.merit_penalty = float(ctrl.solver.merit_penalty)
         self.terminal_scale = float(ctrl.terminal_scale)
         self.s_lb, self.s_ub = np.asarray(ctrl.state_bounds.lower, float), np.asarray(ctrl.state_bounds.upper, float)
         self.rate_limit = float(robot.limits.flipper_rate)
@@ -377,17 +404,28 @@ class NeuralMpc:
         QpFailure when the QP fails or its solution breaks a bound, RuntimeError on other CasADi errors."""
         weights, lbw, ubw = self.solver_vectors()
         w_ref = np.concatenate([s_ref[1:].ravel(), u_ff.ravel()])
-        C = self.problem.measured_part(s0, history_abs, heights)
+        m = self.problem.measurement(s0, history_abs, heights)
         w, cost = np.clip(w0, lbw, ubw), float("nan")
         for _ in range(iterations):
-            w_next, cost, violation = self.iteration(w, C, s0, w_ref, weights, lbw, ubw)
+            w_next, cost, violation = self.iteration(w, m, w_ref, weights, lbw, ubw)
             if float(violation) > BOUND_TOLERANCE:
                 raise QpFailure(f"the QP's solution violates a bound by {float(violation):.3g}")
-            w_next = np.asarray(w_next).ravel()
-            step, w = np.max(np.abs(w_next - w)), w_next
-            if step <= tol:
+            step = np.asarray(w_next).ravel() - w
+            if self.line_search:
+                step = self.backtracked(w, step, (m, w_ref, weights, self.merit_penalty))
+                cost = np.sum(weights * (w + step - w_ref) ** 2)
+            w = w + step
+            if np.max(np.abs(step)) <= tol:
                 break
         return w, float(cost)
+
+    def backtracked(self, w: np.ndarray, step: np.ndarray, merit_args: tuple) -> np.ndarray:
+        """Halve the step until the ℓ1 merit decreases (down to 1/1024): a full Gauss–Newton step
+        may overshoot where the learned model bends."""
+        now, alpha = float(self.merit(w, *merit_args)), 1.0
+        while alpha > 1e-3 and float(self.merit(w + alpha * step, *merit_args)) >= now:
+            alpha /= 2
+        return alpha * step
 
     def warm_start(self, s0: np.ndarray, history_abs: np.ndarray, heights: np.ndarray) -> np.ndarray:
         """The previous solution shifted by one stage (last stage repeated); else a rollout holding u_{t−1}."""
