@@ -58,7 +58,8 @@ def test_closed_loop_records_then_replays_offline_identically(tmp_path, trained_
 
     history = MlflowClient(mlflow_db).get_metric_history(run.info.run_id, "lambda.v_ref")
     assert [m.step for m in history] == [u["cycle"] for u in updates if u["after"]["v_ref"] != u["before"]["v_ref"]]
-    recorded = {"/adapt/lambda/v_ref", "/adapt/instruction", "/adapt/response", "/world/nmpc/predicted"}
+    recorded = {"/adapt/lambda/v_ref", "/adapt/instruction", "/adapt/response", "/world/nmpc/predicted",
+                "/nmpc/solve_ms", "/nmpc/status", "/nmpc/cost", "/nmpc/cost_terms/pitch", "/nmpc/cost_terms/v"}
     assert recorded <= entity_paths(tmp_path / "a" / "episode.rrd")
     assert recorded <= entity_paths(tmp_path / "b" / "episode.rrd")
 

@@ -251,7 +251,7 @@ class Problem:
 def sqp_iteration(problem: Problem, linearisation: ca.Function, qp: str) -> ca.Function:
     """One Gauss–Newton SQP iteration as one CasADi function, the model's linearisation compiled in:
 
-        (w, m, w_ref, weights, lbw, ubw) → (w⁺, cost(w⁺), max bound violation of w⁺)
+        (w, m, w_ref, weights, lbw, ubw) → (w⁺, max bound violation of w⁺)
 
     The cost Σ weights·(w − w_ref)² is quadratic in w. The linearised gaps d + D Δ = 0 are condensed
     onto the inputs: D = [D_s D_u] with D_s unit block-lower-triangular, so Δŝ = G Δu + g with
@@ -275,11 +275,10 @@ def sqp_iteration(problem: Problem, linearisation: ca.Function, qp: str) -> ca.F
     sol = solver(h=hessian, g=gradient, a=G, lba=lbw[:ns] - w[:ns] - g, uba=ubw[:ns] - w[:ns] - g,
                  lbx=lbw[ns:] - w[ns:], ubx=ubw[ns:] - w[ns:])
     w_next = w + ca.vertcat(ca.mtimes(G, sol["x"]) + g, sol["x"])
-    cost = ca.sum1(weights * (w_next - w_ref) ** 2)
     # DAQP reports success on a bound no input can move (a zero row of G): the violation says so
     violation = ca.mmax(ca.fmax(ca.fmax(lbw - w_next, w_next - ubw), 0))
-    return ca.Function("sqp_iteration", [w, m, w_ref, weights, lbw, ubw], [w_next, cost, violation],
-                       ["w", "m", "w_ref", "weights", "lbw", "ubw"], ["w_next", "cost", "violation"])
+    return ca.Function("sqp_iteration", [w, m, w_ref, weights, lbw, ubw], [w_next, violation],
+                       ["w", "m", "w_ref", "weights", "lbw", "ubw"], ["w_next", "violation"])
 
 
 def l1_merit(problem: Problem, linearisation: ca.Function) -> ca.Function:
@@ -293,6 +292,7 @@ def l1_merit(problem: Problem, linearisation: ca.Function) -> ca.Function:
 
 # --------------------------------------------------------------------------------------- controller
 BOUND_TOLERANCE = 1e-6  # a QP solution further outside a bound is a failed solve
+COST_TERMS = ("x", "z", "pitch", "front", "rear", "v", "omega_front", "omega_rear")  # ‖ŝ − s_ref‖²_W, ‖u − u_ff‖²_R
 
 
 class QpFailure(RuntimeError):
@@ -308,6 +308,7 @@ def _limited(u: float, prev: float, lo: float, hi: float, du_max: float, alpha: 
 class SolveStats:
     solve_ms: list[float] = field(default_factory=list)
     cost: list[float] = field(default_factory=list)
+    cost_terms: list[dict[str, float]] = field(default_factory=list)  # per cycle, by COST_TERMS
     status: list[str] = field(default_factory=list)
     failures: int = 0
     safe_stops: int = 0
@@ -399,25 +400,32 @@ class NeuralMpc:
         return self._vectors
 
     def solve(self, w0: np.ndarray, s0: np.ndarray, history_abs: np.ndarray, heights: np.ndarray,
-              s_ref: np.ndarray, u_ff: np.ndarray, iterations: int, tol: float = 0.0) -> tuple[np.ndarray, float]:
-        """SQP from w0, ``iterations`` at most (stopping once max |Δw| ≤ ``tol``): (w, cost). Raises
-        QpFailure when the QP fails or its solution breaks a bound, RuntimeError on other CasADi errors."""
+              s_ref: np.ndarray, u_ff: np.ndarray, iterations: int, tol: float = 0.0) -> tuple[np.ndarray, dict]:
+        """SQP from w0, ``iterations`` at most (stopping once max |Δw| ≤ ``tol``): (w, the cost terms of w).
+        Raises QpFailure when the QP fails or its solution breaks a bound, RuntimeError
+        on other CasADi errors."""
         weights, lbw, ubw = self.solver_vectors()
         w_ref = np.concatenate([s_ref[1:].ravel(), u_ff.ravel()])
         m = self.problem.measurement(s0, history_abs, heights)
-        w, cost = np.clip(w0, lbw, ubw), float("nan")
+        w = np.clip(w0, lbw, ubw)
         for _ in range(iterations):
-            w_next, cost, violation = self.iteration(w, m, w_ref, weights, lbw, ubw)
+            w_next, violation = self.iteration(w, m, w_ref, weights, lbw, ubw)
             if float(violation) > BOUND_TOLERANCE:
                 raise QpFailure(f"the QP's solution violates a bound by {float(violation):.3g}")
-            step = np.asarray(w_next).ravel() - w
+            step = w_next.toarray(True) - w
             if self.line_search:
                 step = self.backtracked(w, step, (m, w_ref, weights, self.merit_penalty))
-                cost = np.sum(weights * (w + step - w_ref) ** 2)
             w = w + step
             if np.max(np.abs(step)) <= tol:
                 break
-        return w, float(cost)
+        return w, self.cost_terms(weights * (w - w_ref) ** 2)
+
+    def cost_terms(self, weighted_squares: np.ndarray) -> dict[str, float]:
+        """Eq. 7a term by term: the squared, weighted errors summed over the horizon per state and input."""
+        H = self.H
+        sums = np.concatenate([weighted_squares[: 5 * H].reshape(H, 5).sum(0),
+                               weighted_squares[5 * H:].reshape(H, 3).sum(0)])
+        return dict(zip(COST_TERMS, sums.tolist(), strict=True))
 
     def backtracked(self, w: np.ndarray, step: np.ndarray, merit_args: tuple) -> np.ndarray:
         """Halve the step until the ℓ1 merit decreases (down to 1/1024): a full Gauss–Newton step
@@ -443,10 +451,10 @@ class NeuralMpc:
         history_abs = absolute_history(obs.history[None], obs.state[None])[0]
         args = (obs.state, history_abs, obs.height_sequence)
         try:
-            w, cost = self.solve(self.warm_start(*args), *args, s_ref, u_ff, self.rti_iterations, self.step_tol)
+            w, terms = self.solve(self.warm_start(*args), *args, s_ref, u_ff, self.rti_iterations, self.step_tol)
             status = "success"
         except RuntimeError as exc:  # the QP failed, or another CasADi evaluation error
-            w, cost = None, float("nan")
+            w, terms = None, dict.fromkeys(COST_TERMS, float("nan"))
             failed_qp = isinstance(exc, QpFailure) or "conic process failed" in str(exc)
             status = "qp_failed" if failed_qp else f"error: {exc}"[:200]
         elapsed = (time.perf_counter() - t0) * 1e3
@@ -463,7 +471,8 @@ class NeuralMpc:
             u = np.zeros(3)
         self.u_prev = u
         self.stats.solve_ms.append(elapsed)
-        self.stats.cost.append(cost)
+        self.stats.cost.append(sum(terms.values()))
+        self.stats.cost_terms.append(terms)
         self.stats.status.append(status)
         return u
 

@@ -73,11 +73,13 @@ def log_step(rec: rr.RecordingStream, episode: Episode, obs: Observation, u: np.
 
 
 def log_plan(rec: rr.RecordingStream, mpc) -> None:
-    """The NMPC cycle just solved: predicted horizon (x–z path), cost, solve time, status."""
+    """The NMPC cycle just solved: predicted horizon (x–z path), cost and its terms, solve time, status."""
     if mpc.predicted is not None:
         path = np.column_stack([mpc.predicted[:, 0], np.zeros(len(mpc.predicted)), mpc.predicted[:, 1]])
         rec.log("world/nmpc/predicted", rr.LineStrips3D([path], colors=[(0, 200, 255)], radii=0.008))
     rec.log("nmpc/cost", rr.Scalars(float(mpc.stats.cost[-1])))
+    for name, value in mpc.stats.cost_terms[-1].items():
+        rec.log(f"nmpc/cost_terms/{name}", rr.Scalars(value))
     rec.log("nmpc/solve_ms", rr.Scalars(mpc.stats.solve_ms[-1]))
     rec.log("nmpc/status", rr.TextLog(mpc.stats.status[-1]))
 
