@@ -12,8 +12,10 @@ from pipeline.control.nmpc import (
     NmpcParams,
     Problem,
     analytic_model,
+    l1_merit,
     learned_model,
-    linearisation,
+    model_functions,
+    sqp_iteration,
     vm_linearisation,
 )
 from pipeline.errors import ConfigError, InputError
@@ -112,7 +114,7 @@ def test_the_compiled_model_matches_casadi(random_model, tmp_path) -> None:
     _, weights = random_model
     f, jac, _ = learned_model(weights)
     columns = Problem.build(f, 12, 32, 4).columns
-    compiled = compiled_model.build(weights, 12, columns, tmp_path)
+    compiled, forward = compiled_model.build(weights, 12, columns, tmp_path)
     reference = vm_linearisation(f, jac, 12, columns)
     rng = np.random.default_rng(2)
     for scale in (0.1, 1.0, 100.0):  # 100: deep in tanh's saturation
@@ -120,13 +122,43 @@ def test_the_compiled_model_matches_casadi(random_model, tmp_path) -> None:
         (F, J), (F_ref, J_ref) = compiled(X), reference(X)
         assert J.sparsity() == J_ref.sparsity()
         np.testing.assert_allclose(np.asarray(F), np.asarray(F_ref), rtol=1e-6, atol=1e-9)
+        np.testing.assert_array_equal(np.asarray(forward(X)), np.asarray(F))
         J, J_ref = np.asarray(ca.densify(J)), np.asarray(ca.densify(J_ref))  # J in single precision
         np.testing.assert_allclose(J, J_ref, rtol=1e-5, atol=1e-6 * np.abs(J_ref).max())
     X[70, 3] = np.nan
     F, _ = compiled(X)
     assert np.isnan(np.asarray(F)[:, 3]).all() and np.isfinite(np.delete(np.asarray(F), 3, axis=1)).all()
-    assert compiled_model.build(weights, 12, columns, tmp_path).name() == "f_theta_lin"  # built once, loaded again
+    assert compiled_model.build(weights, 12, columns, tmp_path)[0].name() == "f_theta_lin"  # built once, loaded again
     assert len(list(tmp_path.glob("*.so"))) == 1
+
+
+def test_the_line_search_takes_the_first_step_that_lowers_the_merit() -> None:
+    """The in-graph switch against the merit evaluated by hand at α = 1, ½, …: the first α whose merit is
+    below the merit at w, else the shortest. A saturating model (0.3 tanh(A x)) makes full steps fail."""
+    rng = np.random.default_rng(3)
+    x = ca.MX.sym("x", n_inputs(32, 4))
+    f = ca.Function("f", [x], [0.3 * ca.tanh(ca.mtimes(ca.DM(rng.normal(size=(5, x.numel())) * 2), x))])
+    problem = Problem.build(f, 12, 32, 4)
+    model = vm_linearisation(f, ca.Function("J", [x], [ca.jacobian(f(x), x)]), 12, problem.columns), f.map(12)
+    full, searched = (sqp_iteration(problem, *model, "daqp", h) for h in (0, 4))
+    merit, gaps = l1_merit(problem, model[1]), problem.gaps(model[0])
+    box = np.concatenate([np.full(60, 10.0), np.full(36, 1.0)])
+    chosen = []
+    for _ in range(20):
+        s0 = np.array([0.0, 0.1, 0.0, 0.0, 0.0])
+        m = problem.measurement(s0, absolute_history(rng.normal(size=(1, 4, 8)) * 0.1, s0[None])[0],
+                                rng.normal(size=65) * 0.1)
+        w, w_ref = rng.normal(size=96) * 0.3, rng.normal(size=96) * 0.3
+        args = (m, w_ref, np.ones(96), -box, box, 1.0)
+        step = full(w, *args)[0].toarray(True) - w
+        w_next, _, alpha = searched(w, *args)
+        at_w = float(np.sum((w - w_ref) ** 2) + np.abs(np.asarray(gaps(w, m)[0])).sum())
+        trials = [float(merit(w + a * step, m, w_ref, np.ones(96), 1.0)) for a in 2.0 ** -np.arange(5)]
+        expected = next((a for a, v in zip(2.0 ** -np.arange(5), trials, strict=True) if v < at_w), 2.0 ** -4)
+        assert float(alpha) == expected
+        np.testing.assert_allclose(w_next.toarray(True), w + expected * step, atol=1e-12)
+        chosen.append(expected)
+    assert min(chosen) < 1 and max(chosen) == 1  # both branches were taken
 
 
 def test_an_injected_solver_failure_takes_the_fallback_path() -> None:
@@ -161,7 +193,7 @@ def test_an_infeasible_qp_is_a_failure_and_a_safe_stop() -> None:
 def test_closed_loop_on_a_block_with_the_learned_model(trained_weights) -> None:
     cfg = config("controller=nmpc_fixed", "terrain=block")
     f, _, _ = learned_model(trained_weights)
-    mpc = NeuralMpc(cfg.controller, cfg.robot, cfg.sim, f, linearisation(cfg.controller, trained_weights, 32, 4))
+    mpc = NeuralMpc(cfg.controller, cfg.robot, cfg.sim, f, model_functions(cfg.controller, trained_weights, 32, 4))
     ep, _, log = run_closed_loop(cfg, mpc)
     assert ep.success, f"x={log['state'][-1, 0]:.2f}, failures={mpc.stats.failures}"
     climbed = log["state"][:, 1].max() - log["state"][0, 1]
@@ -178,3 +210,25 @@ def test_bad_construction_is_a_clear_error() -> None:
         NmpcParams.from_config(config("controller=nmpc_fixed", "controller.params.v_min=0.6").controller.params)
     with pytest.raises(ConfigError, match="R_v"):
         NmpcParams.from_config(config("controller=nmpc_fixed", "controller.params.R_v=-1").controller.params)
+
+
+def test_bench_nmpc_runs_every_backend_at_a_small_scale(trained_weights, tmp_path, mlflow_db) -> None:
+    """stage=bench bench=nmpc end to end (timings are reported, never asserted)."""
+    import json
+
+    from tests.conftest import run_cli
+
+    proc = run_cli("stage=bench", "bench=nmpc", f"model.weights={trained_weights}", "bench.cycles=12",
+                   "bench.converged_iterations=8", "bench.ipopt_every=12", "bench.widths=[32]",
+                   "bench.closed_loop.terrains=[block]", "bench.closed_loop.repeats=1",
+                   "bench.closed_loop.max_cycles=12",
+                   mlflow_uri=mlflow_db, out_dir=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert metrics["problems"] == 12 and metrics["rti_failures"] == 0 and metrics["ipopt_failures"] == 0
+    for backend in ("cycle", "cycle_casadi", "cycle_converged", "solve_ipopt", "cycle_hidden32"):
+        assert 0 < metrics[f"wall_{backend}_ms_median"] <= metrics[f"wall_{backend}_ms_p99"]
+    assert np.isfinite([metrics["rti_cost_gap_median"], metrics["closed_loop_cost_gap"]]).all()
+    assert metrics["closed_loop_rti_block_0_cycles"] == metrics["closed_loop_converged_block_0_cycles"] == 12
+    table = (tmp_path / "table.txt").read_text()
+    assert "rti_compiled" in table and "ipopt" in table and "l4casadi" in table

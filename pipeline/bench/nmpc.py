@@ -5,15 +5,16 @@ cycle) on ``stairs_up`` with the trained model (model store). Then, on the same 
 controller states (warm starts), per backend:
 - ``rti_compiled``: the fast path, a full cycle (references, feedforward, solve, post-processing);
 - ``rti_casadi``: the same cycle with the model linearised in CasADi's virtual machine;
-- ``sqp_converged``: the compiled SQP with a line search on the ℓ1 merit, iterated until
-  max |Δw| ≤ ``bench.converged_tol`` (full Gauss–Newton steps cycle on this model);
+- ``sqp_converged``: the same SQP (line search on the ℓ1 merit) iterated until max |Δw| ≤
+  ``bench.converged_tol``, with ``bench.converged_halvings`` (full Gauss–Newton steps cycle here);
 - ``ipopt``: the same NLP (multiple shooting, the model as CasADi MX, limited-memory Hessian),
   the naive reference, on every ``bench.ipopt_every``-th problem (it takes ~0.1–1 s a solve);
 - L4CasADi: not a dependency of this project (reported as not installed when it is missing).
 Costs are the objective (eq. 7a) of each backend's input plan with its states rolled out through
 f_θ, so a plan whose dynamics gaps are still open is scored by what it would really do. The cost
-gap of the fast path against the converged SQP is reported per problem (open loop) and for two
-whole closed loops (the realised stage costs summed over the episode).
+gap of the fast path against the converged SQP is reported per problem (open loop) and over whole
+episodes, fast path and converged SQP each closing the loop (``bench.closed_loop``: terrains ×
+repeats, the mean realised stage cost per cycle).
 Finally the fast path's cycle time for hidden widths 64/128/256 (random weights: timing only).
 """
 
@@ -27,7 +28,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
-from pipeline.control.nmpc import NeuralMpc, learned_model, linearisation
+from pipeline.control.nmpc import NeuralMpc, learned_model, model_functions
 from pipeline.kinematics.features import absolute_history, n_inputs
 from pipeline.kinematics.model import ResidualMLP, export, weights_path
 from pipeline.sim.episode import Episode, Observation
@@ -44,15 +45,15 @@ def fast_path(cfg: DictConfig, weights: Path, backend: str = "compiled", **solve
     ctrl.solver.model = backend
     for key, value in solver.items():
         ctrl.solver[key] = value
-    return NeuralMpc(ctrl, cfg.robot, cfg.sim, f, linearisation(ctrl, weights, n_m, k))
+    return NeuralMpc(ctrl, cfg.robot, cfg.sim, f, model_functions(ctrl, weights, n_m, k))
 
 
-def closed_loop(cfg: DictConfig, mpc: NeuralMpc, cycles: int, desc: str) -> tuple[list[Problem], float]:
-    """Run ``cycles`` cycles: the (observation, controller state) before each, and the realised cost
-    Σ_t ‖s_{t+1} − s_ref,1(t)‖²_W + ‖u_t − u_ff,0(t)‖²_R with the references of cycle t."""
-    problems, cost = [], 0.0
-    terrain = build_terrain(cfg.terrain, float(cfg.sim.sensing.d_m))
-    with Episode(cfg.sim, cfg.robot, terrain, int(cfg.seed)) as ep:
+def closed_loop(cfg: DictConfig, mpc: NeuralMpc, terrain_cfg: DictConfig, seed: int, cycles: int,
+                desc: str) -> tuple[list[Problem], np.ndarray, bool]:
+    """Run at most ``cycles`` cycles: the (observation, controller state) before each, the realised
+    stage costs ‖s_{t+1} − s_ref,1(t)‖²_W + ‖u_t − u_ff,0(t)‖²_R with cycle t's references, success."""
+    problems, costs = [], []
+    with Episode(cfg.sim, cfg.robot, build_terrain(terrain_cfg, float(cfg.sim.sensing.d_m)), seed) as ep:
         obs = ep.reset()
         for _ in tqdm(range(cycles), desc=desc):
             if ep.done:
@@ -62,8 +63,35 @@ def closed_loop(cfg: DictConfig, mpc: NeuralMpc, cycles: int, desc: str) -> tupl
             u = mpc(obs)
             obs = ep.step(u)
             p = mpc.params
-            cost += float(np.sum(p.W * (obs.state - s_ref[1]) ** 2) + np.sum(p.R * (u - u_ff[0]) ** 2))
-    return problems, cost
+            costs.append(float(np.sum(p.W * (obs.state - s_ref[1]) ** 2) + np.sum(p.R * (u - u_ff[0]) ** 2)))
+        return problems, np.array(costs), ep.success
+
+
+def closed_loop_comparison(cfg: DictConfig, weights: Path, converged_solver: dict) -> tuple[dict, list[Row]]:
+    """Whole episodes, fast path against converged SQP, on every terrain × repeat of ``bench.closed_loop``:
+    the mean realised stage cost per cycle (contact makes single episodes chaotic: compare the means)."""
+    from hydra import compose
+
+    spec = cfg.bench.closed_loop
+    fast, conv, rows, metrics = [], [], [], {}
+    for name in spec.terrains:
+        terrain_cfg = compose("config", overrides=[f"terrain={name}"]).terrain
+        for repeat in range(int(spec.repeats)):
+            seed = int(cfg.seed) + repeat
+            for label, out, solver in (("rti", fast, {}), ("converged", conv, converged_solver)):
+                mpc = fast_path(cfg, weights, **solver)
+                _, costs, success = closed_loop(cfg, mpc, terrain_cfg, seed, int(spec.max_cycles),
+                                                f"{name} seed {seed}, {label}")
+                out.append(costs.mean())
+                metrics[f"closed_loop_{label}_{name}_{repeat}_cost"] = float(costs.mean())
+                metrics[f"closed_loop_{label}_{name}_{repeat}_success"] = bool(success)
+                metrics[f"closed_loop_{label}_{name}_{repeat}_cycles"] = len(costs)
+            rows.append((f"closed loop {name}, seed {seed}: stage cost rti / converged",
+                         f"{fast[-1]:.4f} / {conv[-1]:.4f}", "per cycle"))
+    metrics["closed_loop_cost_gap"] = float((np.mean(fast) - np.mean(conv)) / np.mean(conv))
+    rows.append(("closed-loop cost gap, rti vs converged SQP (mean over episodes)",
+                 f"{100 * metrics['closed_loop_cost_gap']:.2f}", "% (target ≤ 1)"))
+    return metrics, rows
 
 
 def restore(mpc: NeuralMpc, state: tuple) -> None:
@@ -147,10 +175,10 @@ def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int | bool], 
     weights = weights_path(cfg)
     _, _, meta = learned_model(weights)
     mpc = fast_path(cfg, weights)
-    problems, loop_cost = closed_loop(cfg, mpc, int(b.cycles), "closed loop, fast path")
-    converged = fast_path(cfg, weights, rti_iterations=int(b.converged_iterations), step_tol=float(b.converged_tol),
-                          line_search=True, deadline_ms=float("inf"))  # the reference is never cut short
-    _, loop_cost_converged = closed_loop(cfg, converged, int(b.cycles), "closed loop, converged SQP")
+    problems, _, _ = closed_loop(cfg, mpc, cfg.terrain, int(cfg.seed), int(b.cycles), "record problems")
+    converged_solver = {"rti_iterations": int(b.converged_iterations), "step_tol": float(b.converged_tol),
+                        "halvings": int(b.converged_halvings), "deadline_ms": float("inf")}  # never cut short
+    converged = fast_path(cfg, weights, **converged_solver)
 
     metrics: dict[str, float | int | bool] = {"problems": len(problems), "hidden": int(meta["hidden"])}
     rows: list[Row] = [("recorded problems", len(problems), "")]
@@ -164,6 +192,7 @@ def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int | bool], 
     timing(metrics, rows, "cycle_casadi", "rti_casadi: full cycle, model in CasADi's VM", vm_ms)
     conv_ms, conv_cost = replay(converged, problems, "sqp_converged")
     timing(metrics, rows, "cycle_converged", "sqp_converged: full cycle", conv_ms)
+    metrics["converged_failures"] = int(np.sum(~np.isfinite(conv_cost)))
     ip_ms, ip_cost = run_ipopt(mpc, problems, int(b.ipopt_every))
     timing(metrics, rows, "solve_ipopt", f"ipopt (every {b.ipopt_every}th problem): solve", ip_ms)
     try:
@@ -172,19 +201,19 @@ def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int | bool], 
     except ImportError:
         rows.append(("l4casadi", "not installed", ""))
 
-    open_gap = gap(rti_cost, conv_cost)
-    loop_gap = (loop_cost - loop_cost_converged) / loop_cost_converged
-    ip_gap = gap(ip_cost, conv_cost[:: int(b.ipopt_every)])
-    metrics.update({"rti_cost_gap_mean": float(open_gap.mean()), "rti_cost_gap_p95": float(np.percentile(open_gap, 95)),
-                    "closed_loop_cost_rti": loop_cost, "closed_loop_cost_converged": loop_cost_converged,
-                    "closed_loop_cost_gap": float(loop_gap),
+    open_gap, ip_gap = gap(rti_cost, conv_cost), gap(ip_cost, conv_cost[:: int(b.ipopt_every)])
+    metrics.update({"rti_cost_gap_mean": float(open_gap.mean()), "rti_cost_gap_median": float(np.median(open_gap)),
+                    "rti_cost_gap_p95": float(np.percentile(open_gap, 95)),
                     "ipopt_vs_converged_gap_median": float(np.median(ip_gap)) if len(ip_gap) else float("nan"),
                     "ipopt_failures": int(np.sum(~np.isfinite(ip_cost)))})
-    rows += [("closed-loop cost gap, rti vs converged SQP", f"{100 * loop_gap:.2f}", "% (target ≤ 1)"),
-             ("open-loop plan cost gap, rti vs converged SQP (mean / p95)",
-              f"{100 * open_gap.mean():.2f} / {100 * np.percentile(open_gap, 95):.2f}", "%"),
+    spread = [100 * np.median(open_gap), 100 * open_gap.mean(), 100 * np.percentile(open_gap, 95)]
+    rows += [("open-loop plan cost gap, rti vs converged SQP (median / mean / p95)",
+              " / ".join(f"{v:.1f}" for v in spread), "%"),
              ("ipopt vs converged SQP plan cost (median)",
               f"{100 * metrics['ipopt_vs_converged_gap_median']:.2f}", "%")]
+    loop_metrics, loop_rows = closed_loop_comparison(cfg, weights, converged_solver)
+    metrics.update(loop_metrics)
+    rows += loop_rows
 
     n_in = n_inputs(int(cfg.sim.sensing.n_m), int(cfg.sim.sensing.history))
     for width in b.widths:

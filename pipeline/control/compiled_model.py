@@ -9,6 +9,7 @@ weights compiled in, and hands CasADi one function
 
     f_theta_lin(X) → (F, J)    X: n_in × H stage inputs;  F: 5 × H increments f_θ(x_j);
                                J: block diagonal (5H × n_v·H), stage j's ∂f_θ/∂x_v
+    f_theta_fwd(X) → F         the forward pass alone
 
 where x_v are the n_v inputs that vary with the plan (history buffer and input: the heights and the
 anchor are constants of the horizon, eq. 5b) — only those columns are ever needed. Gradients of the
@@ -29,7 +30,7 @@ import numpy as np
 
 from pipeline.errors import InputError
 
-SOURCE_VERSION = "f_theta_lin-v2"
+SOURCE_VERSION = "f_theta_lin-v3"
 CFLAGS = ["-O3", "-march=native", "-fPIC", "-shared", "-fno-math-errno", "-fno-strict-aliasing"]
 
 _GEMM = r"""
@@ -185,6 +186,25 @@ EXPORT int f_theta_lin_work(casadi_int *sz_arg, casadi_int *sz_res, casadi_int *
   if (sz_w) *sz_w = WORK;
   return 0;
 }
+
+/* f_theta_fwd(X) → F: the forward pass alone (the line search's trial points). */
+EXPORT int f_theta_fwd(const casadi_real **arg, casadi_real **res, casadi_int *iw, casadi_real *w, int mem) {
+  casadi_real *both[2] = {res[0], 0};
+  return f_theta_lin(arg, both, iw, w, mem);
+}
+EXPORT casadi_int f_theta_fwd_n_in(void) { return 1; }
+EXPORT casadi_int f_theta_fwd_n_out(void) { return 1; }
+EXPORT const char *f_theta_fwd_name_in(casadi_int i) { return i == 0 ? "X" : 0; }
+EXPORT const char *f_theta_fwd_name_out(casadi_int i) { return i == 0 ? "F" : 0; }
+EXPORT const casadi_int *f_theta_fwd_sparsity_in(casadi_int i) { return i == 0 ? SP_X : 0; }
+EXPORT const casadi_int *f_theta_fwd_sparsity_out(casadi_int i) { return i == 0 ? SP_F : 0; }
+EXPORT int f_theta_fwd_work(casadi_int *sz_arg, casadi_int *sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 1;
+  if (sz_res) *sz_res = 1;
+  if (sz_iw) *sz_iw = 0;
+  if (sz_w) *sz_w = WORK;
+  return 0;
+}
 """
 
 
@@ -243,8 +263,9 @@ def _cpu_key() -> str:
     return f"{platform.machine()} {flags}"
 
 
-def build(weights_path: Path, horizon: int, varying: np.ndarray, build_dir: Path) -> ca.Function:
-    """Generate, compile (once) and load ``f_theta_lin`` for the model in ``weights_path``."""
+def build(weights_path: Path, horizon: int, varying: np.ndarray, build_dir: Path) -> tuple[ca.Function, ca.Function]:
+    """Generate, compile (once) and load ``f_theta_lin`` and ``f_theta_fwd`` (X → F alone) for the model
+    in ``weights_path``."""
     import json
 
     w = dict(np.load(weights_path))
@@ -263,4 +284,4 @@ def build(weights_path: Path, horizon: int, varying: np.ndarray, build_dir: Path
             if proc.returncode != 0:
                 raise InputError(f"compiled model: {cc} failed on {c_file.name}:\n{proc.stderr[-2000:]}")
             os.replace(tmp_lib, lib)  # atomic: parallel workers never load a half-written library
-    return ca.external("f_theta_lin", str(lib))
+    return ca.external("f_theta_lin", str(lib)), ca.external("f_theta_fwd", str(lib))

@@ -138,8 +138,9 @@ def vm_linearisation(f: ca.Function, jac: ca.Function, horizon: int, columns: np
     return ca.Function("f_theta_lin_vm", [X], [f.map(horizon)(X), J], ["X"], ["F", "J"])
 
 
-def linearisation(ctrl: DictConfig, weights_path: Path, n_m: int, k: int) -> ca.Function:
-    """The learned model's linearisation by the backend ``controller.solver.model``."""
+def model_functions(ctrl: DictConfig, weights_path: Path, n_m: int, k: int) -> tuple[ca.Function, ca.Function]:
+    """The learned model's (linearisation, forward pass) over the horizon by the backend
+    ``controller.solver.model``."""
     horizon, columns, backend = int(ctrl.horizon), plan_columns(n_m, k), str(ctrl.solver.model)
     if backend == "compiled":
         from pipeline.control import compiled_model
@@ -147,7 +148,7 @@ def linearisation(ctrl: DictConfig, weights_path: Path, n_m: int, k: int) -> ca.
         return compiled_model.build(weights_path, horizon, columns, Path(ctrl.solver.build_dir))
     if backend == "casadi":
         f, jac, _ = learned_model(weights_path)
-        return vm_linearisation(f, jac, horizon, columns)
+        return vm_linearisation(f, jac, horizon, columns), f.map(horizon)
     raise ConfigError(f"controller.solver.model={backend!r}: expected compiled or casadi")
 
 
@@ -241,27 +242,36 @@ class Problem:
         shift[:, : 5 * H] = np.eye(5 * H)
         shift[5:, : 5 * (H - 1)] -= np.eye(5 * (H - 1))
         F, J = linearisation(self.stage_input_matrix(w, m))
-        S = ca.reshape(w[: 5 * H], 5, H)
-        d = ca.vec(S - ca.horzcat(m[:5], S[:, :-1]) - F)
         D = ca.sparsify(ca.DM(shift)) - ca.mtimes(J, select_plan)
-        return ca.Function("gaps", [w, m], [d, D], ["w", "m"], ["d", "D"])
+        return ca.Function("gaps", [w, m], [self.gap_vector(w, m, F), D], ["w", "m"], ["d", "D"])
+
+    def gap_vector(self, w: ca.MX, m: ca.MX, F: ca.MX) -> ca.MX:
+        """d_j = ŝ_{j+1} − ŝ_j − f_θ(x_j) stacked (5H), from the model's increments F (5 × H)."""
+        S = ca.reshape(w[: 5 * self.horizon], 5, self.horizon)
+        return ca.vec(S - ca.horzcat(m[:5], S[:, :-1]) - F)
 
 
 # ----------------------------------------------------------------------------------------- the solver
-def sqp_iteration(problem: Problem, linearisation: ca.Function, qp: str) -> ca.Function:
-    """One Gauss–Newton SQP iteration as one CasADi function, the model's linearisation compiled in:
+def sqp_iteration(problem: Problem, linearisation: ca.Function, forward: ca.Function, qp: str,
+                  halvings: int) -> ca.Function:
+    """One Gauss–Newton SQP iteration with its line search as one CasADi function, the model's
+    linearisation compiled in:
 
-        (w, m, w_ref, weights, lbw, ubw) → (w⁺, max bound violation of w⁺)
+        (w, m, w_ref, weights, lbw, ubw, ρ) → (w + αΔ, max bound violation of w + Δ, α)
 
     The cost Σ weights·(w − w_ref)² is quadratic in w. The linearised gaps d + D Δ = 0 are condensed
     onto the inputs: D = [D_s D_u] with D_s unit block-lower-triangular, so Δŝ = G Δu + g with
     [G g] = −D_s⁻¹ [D_u d]; the QP in Δu (3H variables: Hessian GᵀW_sG + W_u, the state bounds as 5H
     general rows, the input box as bounds) goes to the ``qp`` conic plugin, which raises on failure.
+    The step length α is the first of 1, ½, …, 2^−halvings whose ℓ1 merit cost + ρ‖d‖₁ is below the
+    merit at w (else the last): a full Gauss–Newton step overshoots where the learned model bends.
+    Each trial is a forward pass of the model only, evaluated only when the longer step failed.
     """
     H, n_w = problem.horizon, problem.n_w
     ns, nu = 5 * H, 3 * H
     w, m = ca.MX.sym("w", n_w), ca.MX.sym("m", problem.L.shape[1])
     w_ref, weights, lbw, ubw = (ca.MX.sym(name, n_w) for name in ("w_ref", "weights", "lbw", "ubw"))
+    rho = ca.MX.sym("rho")
     d, D = problem.gaps(linearisation)(w, m)
     Gg = -ca.solve(D[:, :ns], ca.horzcat(D[:, ns:], d), "qr")
     G, g = ca.densify(Gg[:, :nu]), Gg[:, nu]
@@ -274,20 +284,44 @@ def sqp_iteration(problem: Problem, linearisation: ca.Function, qp: str) -> ca.F
                       {**quiet.get(qp, {}), "error_on_fail": True})
     sol = solver(h=hessian, g=gradient, a=G, lba=lbw[:ns] - w[:ns] - g, uba=ubw[:ns] - w[:ns] - g,
                  lbx=lbw[ns:] - w[ns:], ubx=ubw[ns:] - w[ns:])
-    w_next = w + ca.vertcat(ca.mtimes(G, sol["x"]) + g, sol["x"])
+    step = ca.vertcat(ca.mtimes(G, sol["x"]) + g, sol["x"])
     # DAQP reports success on a bound no input can move (a zero row of G): the violation says so
-    violation = ca.mmax(ca.fmax(ca.fmax(lbw - w_next, w_next - ubw), 0))
-    return ca.Function("sqp_iteration", [w, m, w_ref, weights, lbw, ubw], [w_next, violation],
-                       ["w", "m", "w_ref", "weights", "lbw", "ubw"], ["w_next", "violation"])
+    violation = ca.mmax(ca.fmax(ca.fmax(lbw - w - step, w + step - ubw), 0))
+    search = line_search(problem, forward, halvings)
+    w_next, alpha = search(w, step, m, w_ref, weights, rho, _l1_merit(w, w_ref, weights, rho, d))
+    return ca.Function("sqp_iteration", [w, m, w_ref, weights, lbw, ubw, rho], [w_next, violation, alpha],
+                       ["w", "m", "w_ref", "weights", "lbw", "ubw", "rho"], ["w_next", "violation", "alpha"])
 
 
-def l1_merit(problem: Problem, linearisation: ca.Function) -> ca.Function:
-    """(w, m, w_ref, weights, ρ) → cost(w) + ρ ‖d(w)‖₁, the exact-penalty merit of the line search."""
+def line_search(problem: Problem, forward: ca.Function, halvings: int, level: int = 0) -> ca.Function:
+    """(w, Δ, m, w_ref, weights, ρ, merit at w) → (w + αΔ, α), α the first of 2^−level, …, 2^−halvings
+    whose merit is lower (else the last). Each level is a switch between accepting its step and the
+    next level, so a trial runs only when every longer step failed."""
+    args = [ca.MX.sym(name, n) for name, n in (("w", problem.n_w), ("step", problem.n_w), ("m", problem.L.shape[1]),
+                                                ("w_ref", problem.n_w), ("weights", problem.n_w), ("rho", 1),
+                                                ("merit", 1))]
+    w, step, m, w_ref, weights, rho, merit = args
+    alpha = 2.0 ** -level
+    accept = ca.Function(f"accept_{level}", args, [w + alpha * step, ca.DM(alpha)])
+    if level == halvings:
+        return accept
+    trial = l1_merit(problem, forward)(w + alpha * step, m, w_ref, weights, rho)
+    switch = ca.Function.if_else(f"search_{level}", accept, line_search(problem, forward, halvings, level + 1))
+    return ca.Function(f"line_search_{level}", args, switch(trial < merit, *args))
+
+
+def _l1_merit(w: ca.MX, w_ref: ca.MX, weights: ca.MX, rho: ca.MX, d: ca.MX) -> ca.MX:
+    """The exact-penalty merit of the line search: cost(w) + ρ ‖d(w)‖₁."""
+    return ca.sum1(weights * (w - w_ref) ** 2) + rho * ca.norm_1(d)
+
+
+def l1_merit(problem: Problem, forward: ca.Function) -> ca.Function:
+    """(w, m, w_ref, weights, ρ) → the merit at a trial point: the model's forward pass only."""
     w, m = ca.MX.sym("w", problem.n_w), ca.MX.sym("m", problem.L.shape[1])
     w_ref, weights, rho = ca.MX.sym("w_ref", problem.n_w), ca.MX.sym("weights", problem.n_w), ca.MX.sym("rho")
-    d, _ = problem.gaps(linearisation)(w, m)
+    F = forward(problem.stage_input_matrix(w, m))
     return ca.Function("l1_merit", [w, m, w_ref, weights, rho],
-                       [ca.sum1(weights * (w - w_ref) ** 2) + rho * ca.norm_1(d)])
+                       [_l1_merit(w, w_ref, weights, rho, problem.gap_vector(w, m, F))])
 
 
 # --------------------------------------------------------------------------------------- controller
@@ -309,6 +343,7 @@ class SolveStats:
     solve_ms: list[float] = field(default_factory=list)
     cost: list[float] = field(default_factory=list)
     cost_terms: list[dict[str, float]] = field(default_factory=list)  # per cycle, by COST_TERMS
+    step_sizes: list[float] = field(default_factory=list)  # α of every SQP iteration
     status: list[str] = field(default_factory=list)
     failures: int = 0
     safe_stops: int = 0
@@ -318,20 +353,19 @@ class NeuralMpc:
     """Algorithm 1's loop body: references and feedforward → SQP-RTI solve → post-processing."""
 
     def __init__(self, ctrl: DictConfig, robot: DictConfig, sim: DictConfig, f: ca.Function,
-                 linearisation: ca.Function | None = None):
-        """``linearisation``: X → (F, J) for this horizon (``vm_linearisation``, ``compiled_model.build``);
+                 model: tuple[ca.Function, ca.Function] | None = None):
+        """``model``: (linearisation X → (F, J), forward pass X → F) over this horizon (``model_functions``);
         default: CasADi's AD of ``f`` in its virtual machine."""
         self.params = NmpcParams.from_config(ctrl.params)
         self.H, self.dt = int(ctrl.horizon), float(sim.control_dt)
         n_m, k = int(sim.sensing.n_m), int(sim.sensing.history)
         self.d_m = float(sim.sensing.d_m)
         self.problem = Problem.build(f, self.H, n_m, k)
-        if linearisation is None:
+        if model is None:
             x = ca.MX.sym("x", f.size1_in(0))
             jac = ca.Function("f_jacobian", [x], [ca.jacobian(f(x), x)])
-            linearisation = vm_linearisation(f, jac, self.H, self.problem.columns)
-        self.iteration = sqp_iteration(self.problem, linearisation, str(ctrl.solver.qp))
-        self.line_search, self.merit = bool(ctrl.solver.line_search), l1_merit(self.problem, linearisation)
+            model = vm_linearisation(f, jac, self.H, self.problem.columns), f.map(self.H)
+        self.iteration = sqp_iteration(self.problem, *model, str(ctrl.solver.qp), int(ctrl.solver.halvings))
         self.merit_penalty = float(ctrl.solver.merit_penalty)
         self.terminal_scale = float(ctrl.terminal_scale)
         self.s_lb, self.s_ub = np.asarray(ctrl.state_bounds.lower, float), np.asarray(ctrl.state_bounds.upper, float)
@@ -409,14 +443,13 @@ class NeuralMpc:
         m = self.problem.measurement(s0, history_abs, heights)
         w = np.clip(w0, lbw, ubw)
         for _ in range(iterations):
-            w_next, violation = self.iteration(w, m, w_ref, weights, lbw, ubw)
+            w_next, violation, alpha = self.iteration(w, m, w_ref, weights, lbw, ubw, self.merit_penalty)
             if float(violation) > BOUND_TOLERANCE:
                 raise QpFailure(f"the QP's solution violates a bound by {float(violation):.3g}")
-            step = w_next.toarray(True) - w
-            if self.line_search:
-                step = self.backtracked(w, step, (m, w_ref, weights, self.merit_penalty))
-            w = w + step
-            if np.max(np.abs(step)) <= tol:
+            self.stats.step_sizes.append(float(alpha))
+            w_next = w_next.toarray(True)
+            w, step = w_next, np.max(np.abs(w_next - w))
+            if step <= tol:
                 break
         return w, self.cost_terms(weights * (w - w_ref) ** 2)
 
@@ -426,14 +459,6 @@ class NeuralMpc:
         sums = np.concatenate([weighted_squares[: 5 * H].reshape(H, 5).sum(0),
                                weighted_squares[5 * H:].reshape(H, 3).sum(0)])
         return dict(zip(COST_TERMS, sums.tolist(), strict=True))
-
-    def backtracked(self, w: np.ndarray, step: np.ndarray, merit_args: tuple) -> np.ndarray:
-        """Halve the step until the ℓ1 merit decreases (down to 1/1024): a full Gauss–Newton step
-        may overshoot where the learned model bends."""
-        now, alpha = float(self.merit(w, *merit_args)), 1.0
-        while alpha > 1e-3 and float(self.merit(w + alpha * step, *merit_args)) >= now:
-            alpha /= 2
-        return alpha * step
 
     def warm_start(self, s0: np.ndarray, history_abs: np.ndarray, heights: np.ndarray) -> np.ndarray:
         """The previous solution shifted by one stage (last stage repeated); else a rollout holding u_{t−1}."""

@@ -15,7 +15,7 @@ from tqdm import tqdm
 from pipeline.adapt.regulator import LanguageRegulator
 from pipeline.control.adaptive import AdaptiveNmpc
 from pipeline.control.geometric import GeometricController
-from pipeline.control.nmpc import NeuralMpc, learned_model, linearisation
+from pipeline.control.nmpc import NeuralMpc, learned_model, model_functions
 from pipeline.errors import ConfigError
 from pipeline.imu.readers import write_sim_log
 from pipeline.kinematics.model import check_compatible, weights_path
@@ -36,7 +36,7 @@ def neural_mpc(cfg: DictConfig) -> NeuralMpc:
     f, _, meta = learned_model(path)
     n_m, k = int(cfg.sim.sensing.n_m), int(cfg.sim.sensing.history)
     check_compatible(meta, {"n_m": n_m, "k": k}, str(path))
-    return NeuralMpc(cfg.controller, cfg.robot, cfg.sim, f, linearisation(cfg.controller, path, n_m, k))
+    return NeuralMpc(cfg.controller, cfg.robot, cfg.sim, f, model_functions(cfg.controller, path, n_m, k))
 
 
 def make_controller(cfg: DictConfig):
