@@ -1,6 +1,8 @@
 """Constrained neural MPC: tracking and bounds, run-time λ, buffer recursion, the compiled model,
 fallback, closed loop."""
 
+from pathlib import Path
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -109,7 +111,7 @@ def test_buffer_recursion_matches_a_hand_unrolled_prediction(random_model) -> No
         np.testing.assert_allclose(D[:, i], fd, atol=1e-5)
 
 
-def test_the_compiled_model_matches_casadi(random_model, tmp_path) -> None:
+def test_the_compiled_model_matches_casadi(random_model, tmp_path, monkeypatch) -> None:
     """The generated C (the fast path) against CasADi's VM: values, Jacobian blocks, saturated tanh, NaN."""
     _, weights = random_model
     f, jac, _ = learned_model(weights)
@@ -130,6 +132,9 @@ def test_the_compiled_model_matches_casadi(random_model, tmp_path) -> None:
     assert np.isnan(np.asarray(F)[:, 3]).all() and np.isfinite(np.delete(np.asarray(F), 3, axis=1)).all()
     assert compiled_model.build(weights, 12, columns, tmp_path)[0].name() == "f_theta_lin"  # built once, loaded again
     assert len(list(tmp_path.glob("*.so"))) == 1
+    monkeypatch.setenv("CC", "no-such-compiler")
+    with pytest.raises(InputError, match="no C compiler 'no-such-compiler'"):
+        compiled_model.build(weights, 11, columns, tmp_path)
 
 
 def test_the_line_search_takes_the_first_step_that_lowers_the_merit() -> None:
@@ -208,6 +213,12 @@ def test_bad_construction_is_a_clear_error() -> None:
         NmpcParams.from_config(config("controller=nmpc_fixed", "controller.params.W_pitch=0").controller.params)
     with pytest.raises(ConfigError, match="v_min"):
         NmpcParams.from_config(config("controller=nmpc_fixed", "controller.params.v_min=0.6").controller.params)
+    with pytest.raises(ConfigError, match="halvings=-1"):
+        NeuralMpc(config("controller=nmpc_fixed", "controller.solver.halvings=-1").controller, cfg.robot, cfg.sim,
+                  analytic_model(32, 4, 0.1))
+    with pytest.raises(ConfigError, match="model='tensorrt'"):
+        model_functions(config("controller=nmpc_fixed", "controller.solver.model=tensorrt").controller,
+                        Path("weights.npz"), 32, 4)
     with pytest.raises(ConfigError, match="R_v"):
         NmpcParams.from_config(config("controller=nmpc_fixed", "controller.params.R_v=-1").controller.params)
 

@@ -1,11 +1,12 @@
 """f_θ and its plan Jacobian as generated C, loaded into CasADi as an external function.
 
 The NMPC linearises the model at the H stage inputs of every cycle: 12 forward passes and 12
-Jacobians of a 100 → 3 × 128 → 5 residual MLP, ~4 M multiply-adds — 90 % of a cycle. CasADi's own
-generated code (and its virtual machine) runs dense layers as scalar sparse loops, ~1 GFLOP/s
+Jacobians of a 100 → 3 × 128 → 5 residual MLP, ~4 M multiply-adds — 90 % of a cycle in CasADi's
+virtual machine, whose dense layers (like CasADi's generated C) are scalar sparse loops at ~1 GFLOP/s
 here. This module writes the network as batched, register-blocked matrix products over the H stages
-(GCC vector extensions, ``-O3 -march=native``: AVX-512/AVX2 where the CPU has them), with the
-weights compiled in, and hands CasADi one function
+(GCC vector extensions, ``-O3 -march=native``: AVX-512/AVX2 where the CPU has them), the forward
+pass in double and the Jacobian in single precision (relative error ~1e-7, ample for a Gauss–Newton
+step), with the weights compiled in, and hands CasADi the functions
 
     f_theta_lin(X) → (F, J)    X: n_in × H stage inputs;  F: 5 × H increments f_θ(x_j);
                                J: block diagonal (5H × n_v·H), stage j's ∂f_θ/∂x_v
@@ -279,8 +280,12 @@ def build(weights_path: Path, horizon: int, varying: np.ndarray, build_dir: Path
         with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:
             c_file, tmp_lib = Path(tmp) / "f_theta_lin.c", Path(tmp) / lib.name
             c_file.write_text(src)
-            proc = subprocess.run([cc, *CFLAGS, str(c_file), "-o", str(tmp_lib), "-lm"],
-                                  capture_output=True, text=True)
+            try:
+                proc = subprocess.run([cc, *CFLAGS, str(c_file), "-o", str(tmp_lib), "-lm"],
+                                      capture_output=True, text=True)
+            except FileNotFoundError as exc:
+                raise InputError(f"compiled model: no C compiler {cc!r} (set CC, or use "
+                                 "controller.solver.model=casadi)") from exc
             if proc.returncode != 0:
                 raise InputError(f"compiled model: {cc} failed on {c_file.name}:\n{proc.stderr[-2000:]}")
             os.replace(tmp_lib, lib)  # atomic: parallel workers never load a half-written library

@@ -14,8 +14,10 @@ the previous plan. The cost is quadratic in w (its Hessian is the constant weigh
 linearises only the dynamics gaps — f_θ and its Jacobian at the H stage inputs, one call of the
 model's linearisation (generated C by default, ``compiled_model``) — condenses the QP
   min ½ Δᵀ diag(W, R) Δ + ∇ᵀ Δ   s.t. d + D Δ = 0,  bounds on w + Δ
-onto the 3H input steps and solves it with DAQP. The whole iteration is one CasADi function
-(``sqp_iteration``): no Python between the model, the condensing and the QP.
+onto the 3H input steps, solves it with DAQP and backtracks the step on the ℓ1 merit (a full
+Gauss–Newton step overshoots where the learned model bends; full steps never converge on it). The
+whole iteration is one CasADi function (``sqp_iteration``): no Python between the model, the
+condensing, the QP and the line search.
 
 References (GenerateReference(M)): x from the ramped speed (eq. 14), the ramp reaching v_ref at
 the last stage and starting from the last command, never below v_0 (the paper's initial command) —
@@ -365,8 +367,11 @@ class NeuralMpc:
             x = ca.MX.sym("x", f.size1_in(0))
             jac = ca.Function("f_jacobian", [x], [ca.jacobian(f(x), x)])
             model = vm_linearisation(f, jac, self.H, self.problem.columns), f.map(self.H)
-        self.iteration = sqp_iteration(self.problem, *model, str(ctrl.solver.qp), int(ctrl.solver.halvings))
-        self.merit_penalty = float(ctrl.solver.merit_penalty)
+        halvings, self.merit_penalty = int(ctrl.solver.halvings), float(ctrl.solver.merit_penalty)
+        if halvings < 0 or self.merit_penalty <= 0:
+            raise ConfigError(f"controller.solver: halvings={halvings} must be ≥ 0 and "
+                              f"merit_penalty={self.merit_penalty} > 0")
+        self.iteration = sqp_iteration(self.problem, *model, str(ctrl.solver.qp), halvings)
         self.terminal_scale = float(ctrl.terminal_scale)
         self.s_lb, self.s_ub = np.asarray(ctrl.state_bounds.lower, float), np.asarray(ctrl.state_bounds.upper, float)
         self.rate_limit = float(robot.limits.flipper_rate)
