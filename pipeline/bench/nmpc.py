@@ -1,14 +1,14 @@
 """bench=nmpc: the NMPC's control cycle on recorded problems (target: median ≤ 1 ms, p99 ≤ 3 ms).
 
-Problems are recorded from a closed loop of the fast path (compiled model, one SQP iteration per
-cycle) on ``stairs_up`` with the trained model (model store). Then, on the same observations and
-controller states (warm starts), per backend:
+Problems are recorded from a closed loop of the fast path (compiled model, one SQP iteration with
+its line search per cycle) on ``stairs_up`` with the trained model (model store). Then, on the
+same observations and controller states (warm starts), per backend:
 - ``rti_compiled``: the fast path, a full cycle (references, feedforward, solve, post-processing);
 - ``rti_casadi``: the same cycle with the model linearised in CasADi's virtual machine;
 - ``sqp_converged``: the same SQP (line search on the ℓ1 merit) iterated until max |Δw| ≤
   ``bench.converged_tol``, with ``bench.converged_halvings`` (full Gauss–Newton steps cycle here);
 - ``ipopt``: the same NLP (multiple shooting, the model as CasADi MX, limited-memory Hessian),
-  the naive reference, on every ``bench.ipopt_every``-th problem (it takes ~0.1–1 s a solve);
+  the naive reference, on every ``bench.ipopt_every``-th problem (it takes seconds a solve);
 - L4CasADi: not a dependency of this project (reported as not installed when it is missing).
 Costs are the objective (eq. 7a) of each backend's input plan with its states rolled out through
 f_θ, so a plan whose dynamics gaps are still open is scored by what it would really do. The cost
@@ -39,6 +39,7 @@ Problem = tuple[Observation, tuple]
 
 
 def fast_path(cfg: DictConfig, weights: Path, backend: str = "compiled", **solver: float | bool) -> NeuralMpc:
+    """The configured NMPC with the model backend and ``controller.solver`` entries replaced."""
     f, _, _ = learned_model(weights)
     n_m, k = int(cfg.sim.sensing.n_m), int(cfg.sim.sensing.history)
     ctrl = OmegaConf.create(OmegaConf.to_container(cfg.controller, resolve=True))
