@@ -333,6 +333,8 @@ COST_TERMS = ("x", "z", "pitch", "front", "rear", "v", "omega_front", "omega_rea
 
 class QpFailure(RuntimeError):
     """The QP of an SQP iteration failed (the plugin said so, or its solution breaks a bound)."""
+
+
 def _limited(u: float, prev: float, lo: float, hi: float, du_max: float, alpha: float) -> float:
     """One channel: clip to [lo, hi], change by at most Δu_max, smooth with α_sm (Python floats: this
     runs 3(H + 1) times a cycle, where NumPy's per-call overhead would cost a tenth of the cycle)."""
