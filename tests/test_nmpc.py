@@ -21,7 +21,7 @@ from pipeline.control.nmpc import (
     vm_linearisation,
 )
 from pipeline.errors import ConfigError, InputError
-from pipeline.kinematics.features import absolute_history, make_inputs, n_inputs, push_history
+from pipeline.kinematics.features import absolute_history, make_inputs, n_inputs, plan_columns, push_history
 from pipeline.kinematics.model import ResidualMLP, export
 from pipeline.sim.episode import Episode
 from pipeline.sim.terrain import build_terrain
@@ -164,6 +164,23 @@ def test_the_line_search_takes_the_first_step_that_lowers_the_merit() -> None:
         np.testing.assert_allclose(w_next.toarray(True), w + expected * step, atol=1e-12)
         chosen.append(expected)
     assert min(chosen) < 1 and max(chosen) == 1  # both branches were taken
+
+
+def test_the_l4casadi_backend_matches_casadi_or_says_it_is_missing(random_model, tmp_path, monkeypatch) -> None:
+    """The optional paper path: without the package a clear error; with it (not in CI), the same model."""
+    _, weights = random_model
+    ctrl = config("controller=nmpc_fixed", "controller.solver.model=l4casadi",
+                  f"controller.solver.build_dir={tmp_path}").controller
+    with monkeypatch.context() as patched:
+        patched.setitem(__import__("sys").modules, "l4casadi", None)  # import l4casadi raises ImportError
+        with pytest.raises(ConfigError, match="l4casadi package is not installed"):
+            model_functions(ctrl, weights, 32, 4)
+    pytest.importorskip("l4casadi")
+    f, jac, _ = learned_model(weights)
+    (lin, forward), reference = model_functions(ctrl, weights, 32, 4), vm_linearisation(f, jac, 12, plan_columns(32, 4))
+    X = np.random.default_rng(4).normal(size=(n_inputs(32, 4), 12))
+    np.testing.assert_allclose(np.asarray(forward(X)), np.asarray(reference(X)[0]), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(ca.densify(lin(X)[1])), np.asarray(ca.densify(reference(X)[1])), atol=1e-6)
 
 
 def test_an_injected_solver_failure_takes_the_fallback_path() -> None:

@@ -34,6 +34,6 @@ solver:
   halvings: 10              # line search: α ∈ {1, ½, …, 2^-10}, the first that lowers the ℓ1 merit (0: full steps)
   merit_penalty: 100.0      # ρ of the merit cost + ρ‖d‖₁ (above the gap multipliers)
   qp: daqp                  # CasADi conic plugin for the condensed QP: daqp | qrqp | qpoases | osqp
-  model: compiled           # f_θ's linearisation: compiled (generated C, gcc) | casadi (CasADi's VM, ~10× slower)
+  model: compiled           # f_θ's linearisation: compiled (generated C, gcc) | casadi (CasADi's VM) | l4casadi (optional)
   build_dir: ${paths.root}/.build/nmpc  # compiled models, one shared library per weights/horizon/CPU
   deadline_ms: 50.0         # a slower solve counts as failed: shifted plan, then safe stop

@@ -9,7 +9,8 @@ same observations and controller states (warm starts), per backend:
   ``bench.converged_tol``, with ``bench.converged_halvings`` (full Gauss–Newton steps cycle here);
 - ``ipopt``: the same NLP (multiple shooting, the model as CasADi MX, limited-memory Hessian),
   the naive reference, on every ``bench.ipopt_every``-th problem (it takes seconds a solve);
-- L4CasADi: not a dependency of this project (reported as not installed when it is missing).
+- ``rti_l4casadi``: the same cycle with the model through L4CasADi, the paper's path, when that
+  optional package is installed (reported as not installed otherwise).
 Costs are the objective (eq. 7a) of each backend's input plan with its states rolled out through
 f_θ, so a plan whose dynamics gaps are still open is scored by what it would really do. The cost
 gap of the fast path against the converged SQP is reported per problem (open loop) and over whole
@@ -19,6 +20,7 @@ Finally the fast path's cycle time for hidden widths 64/128/256 (random weights:
 """
 
 import copy
+import importlib.util
 import time
 from pathlib import Path
 
@@ -196,11 +198,11 @@ def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int | bool], 
     metrics["converged_failures"] = int(np.sum(~np.isfinite(conv_cost)))
     ip_ms, ip_cost = run_ipopt(mpc, problems, int(b.ipopt_every))
     timing(metrics, rows, "solve_ipopt", f"ipopt (every {b.ipopt_every}th problem): solve", ip_ms)
-    try:
-        import l4casadi  # noqa: F401
-        rows.append(("l4casadi", "installed, no backend wired", ""))
-    except ImportError:
-        rows.append(("l4casadi", "not installed", ""))
+    if importlib.util.find_spec("l4casadi") is not None:
+        l4_ms, _ = replay(fast_path(cfg, weights, "l4casadi"), problems, "rti_l4casadi")
+        timing(metrics, rows, "cycle_l4casadi", "rti_l4casadi: full cycle, model through L4CasADi", l4_ms)
+    else:
+        rows.append(("rti_l4casadi", "not installed (optional)", ""))
 
     open_gap, ip_gap = gap(rti_cost, conv_cost), gap(ip_cost, conv_cost[:: int(b.ipopt_every)])
     metrics.update({"rti_cost_gap_mean": float(open_gap.mean()), "rti_cost_gap_median": float(np.median(open_gap)),

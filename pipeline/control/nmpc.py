@@ -31,6 +31,7 @@ Feedforward (eq. 13): per-pair PD on the flipper references; the speed channel i
 clipped to the box and rate-limited/smoothed like the applied control.
 """
 
+import hashlib
 import time
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -151,7 +152,30 @@ def model_functions(ctrl: DictConfig, weights_path: Path, n_m: int, k: int) -> t
     if backend == "casadi":
         f, jac, _ = learned_model(weights_path)
         return vm_linearisation(f, jac, horizon, columns), f.map(horizon)
-    raise ConfigError(f"controller.solver.model={backend!r}: expected compiled or casadi")
+    if backend == "l4casadi":
+        f, jac = l4casadi_model(Path(weights_path), Path(ctrl.solver.build_dir) / "l4casadi")
+        return vm_linearisation(f, jac, horizon, columns), f.map(horizon)
+    raise ConfigError(f"controller.solver.model={backend!r}: expected compiled, casadi or l4casadi")
+
+
+def l4casadi_model(weights_path: Path, build_dir: Path) -> tuple[ca.Function, ca.Function]:
+    """The paper's path (optional): the torch checkpoint beside ``weights.npz`` through L4CasADi
+    (libtorch, TorchScript) as f and its Jacobian. L4CasADi 2.0.0's adjoint functions fail under
+    torch 2.13, so only its forward Jacobian is generated."""
+    try:
+        import l4casadi
+    except ImportError as exc:
+        raise ConfigError("controller.solver.model=l4casadi: the l4casadi package is not installed "
+                          "(README, Optional extras)") from exc
+    from pipeline.kinematics.model import load_checkpoint
+
+    model, meta = load_checkpoint(weights_path.parent / "model.pt")
+    name = "f_theta_l4c_" + hashlib.sha256(weights_path.read_bytes()).hexdigest()[:12]
+    torch_model = l4casadi.L4CasADi(model, name=name, build_dir=str(build_dir), generate_adj1=False,
+                                    generate_jac_adj1=False)
+    x = ca.MX.sym("x", int(meta["n_in"]))
+    y = ca.reshape(torch_model(ca.reshape(x, 1, -1)), 5, 1)  # L4CasADi takes row vectors
+    return ca.Function("f_theta_l4c", [x], [y]), ca.Function("f_theta_l4c_jacobian", [x], [ca.jacobian(y, x)])
 
 
 # ---------------------------------------------------------------------------------------- the problem
