@@ -166,16 +166,21 @@ def test_the_line_search_takes_the_first_step_that_lowers_the_merit() -> None:
     assert min(chosen) < 1 and max(chosen) == 1  # both branches were taken
 
 
-def test_the_l4casadi_backend_matches_casadi_or_says_it_is_missing(random_model, tmp_path, monkeypatch) -> None:
-    """The optional paper path: without the package a clear error; with it (not in CI), the same model."""
+def test_the_l4casadi_backend_without_the_package_is_a_clear_error(random_model, tmp_path, monkeypatch) -> None:
     _, weights = random_model
     ctrl = config("controller=nmpc_fixed", "controller.solver.model=l4casadi",
                   f"controller.solver.build_dir={tmp_path}").controller
-    with monkeypatch.context() as patched:
-        patched.setitem(__import__("sys").modules, "l4casadi", None)  # import l4casadi raises ImportError
-        with pytest.raises(ConfigError, match="l4casadi package is not installed"):
-            model_functions(ctrl, weights, 32, 4)
+    monkeypatch.setitem(__import__("sys").modules, "l4casadi", None)  # import l4casadi raises ImportError
+    with pytest.raises(ConfigError, match="l4casadi package is not installed"):
+        model_functions(ctrl, weights, 32, 4)
+
+
+def test_the_l4casadi_backend_matches_casadi(random_model, tmp_path) -> None:
+    """The optional paper path (skipped where the optional package is not installed, as in CI)."""
     pytest.importorskip("l4casadi")
+    _, weights = random_model
+    ctrl = config("controller=nmpc_fixed", "controller.solver.model=l4casadi",
+                  f"controller.solver.build_dir={tmp_path}").controller
     f, jac, _ = learned_model(weights)
     (lin, forward), reference = model_functions(ctrl, weights, 32, 4), vm_linearisation(f, jac, 12, plan_columns(32, 4))
     X = np.random.default_rng(4).normal(size=(n_inputs(32, 4), 12))
