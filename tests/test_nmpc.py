@@ -1,6 +1,7 @@
 """Constrained neural MPC: tracking and bounds, run-time λ, buffer recursion, the compiled model,
 fallback, closed loop."""
 
+import sys
 from pathlib import Path
 
 import casadi as ca
@@ -170,7 +171,7 @@ def test_the_l4casadi_backend_without_the_package_is_a_clear_error(random_model,
     _, weights = random_model
     ctrl = config("controller=nmpc_fixed", "controller.solver.model=l4casadi",
                   f"controller.solver.build_dir={tmp_path}").controller
-    monkeypatch.setitem(__import__("sys").modules, "l4casadi", None)  # import l4casadi raises ImportError
+    monkeypatch.setitem(sys.modules, "l4casadi", None)  # import l4casadi raises ImportError
     with pytest.raises(ConfigError, match="l4casadi package is not installed"):
         model_functions(ctrl, weights, 32, 4)
 

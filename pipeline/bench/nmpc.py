@@ -27,10 +27,11 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 from tqdm import tqdm
 
-from pipeline.control.nmpc import NeuralMpc, learned_model, model_functions
+from pipeline.control.nmpc import NeuralMpc, learned_model
+from pipeline.control.runner import neural_mpc
 from pipeline.kinematics.features import absolute_history, n_inputs
 from pipeline.kinematics.model import ResidualMLP, export, weights_path
 from pipeline.sim.episode import Episode, Observation
@@ -41,14 +42,14 @@ Problem = tuple[Observation, tuple]
 
 
 def fast_path(cfg: DictConfig, weights: Path, backend: str = "compiled", **solver: float | bool) -> NeuralMpc:
-    """The configured NMPC with the model backend and ``controller.solver`` entries replaced."""
-    f, _, _ = learned_model(weights)
-    n_m, k = int(cfg.sim.sensing.n_m), int(cfg.sim.sensing.history)
-    ctrl = OmegaConf.create(OmegaConf.to_container(cfg.controller, resolve=True))
-    ctrl.solver.model = backend
+    """The configured NMPC (``runner.neural_mpc``) on ``weights``, with the model backend and
+    ``controller.solver`` entries replaced."""
+    variant = copy.deepcopy(cfg)
+    variant.model.weights = str(weights)
+    variant.controller.solver.model = backend
     for key, value in solver.items():
-        ctrl.solver[key] = value
-    return NeuralMpc(ctrl, cfg.robot, cfg.sim, f, model_functions(ctrl, weights, n_m, k))
+        variant.controller.solver[key] = value
+    return neural_mpc(variant)
 
 
 def closed_loop(cfg: DictConfig, mpc: NeuralMpc, terrain_cfg: DictConfig, seed: int, cycles: int,
@@ -109,8 +110,8 @@ def plan_cost(mpc: NeuralMpc, obs: Observation, s_ref: np.ndarray, u_ff: np.ndar
     history_abs = absolute_history(obs.history[None], obs.state[None])[0]
     S = mpc.problem.rollout(U, obs.state, history_abs, obs.height_sequence)
     weights, _, _ = mpc.solver_vectors()
-    w_ref = np.concatenate([s_ref[1:].ravel(), u_ff.ravel()])
-    return float(np.sum(weights * (np.concatenate([S.ravel(), U.ravel()]) - w_ref) ** 2))
+    w = np.concatenate([S.ravel(), U.ravel()])
+    return float(np.sum(weights * (w - mpc.stacked_references(s_ref, u_ff)) ** 2))
 
 
 def replay(mpc: NeuralMpc, problems: list[Problem], desc: str) -> tuple[np.ndarray, np.ndarray]:
@@ -150,8 +151,7 @@ def run_ipopt(mpc: NeuralMpc, problems: list[Problem], every: int) -> tuple[np.n
         history_abs = absolute_history(obs.history[None], obs.state[None])[0]
         args = (obs.state, history_abs, obs.height_sequence)
         weights, lbw, ubw = mpc.solver_vectors()
-        w_ref = np.concatenate([s_ref[1:].ravel(), u_ff.ravel()])
-        p = np.concatenate([mpc.problem.measurement(*args), w_ref, weights])
+        p = np.concatenate([mpc.problem.measurement(*args), mpc.stacked_references(s_ref, u_ff), weights])
         t0 = time.perf_counter()
         sol = solver(x0=np.clip(mpc.warm_start(*args), lbw, ubw), p=p, lbx=lbw, ubx=ubw, lbg=0, ubg=0)
         times.append((time.perf_counter() - t0) * 1e3)

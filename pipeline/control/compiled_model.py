@@ -180,12 +180,16 @@ EXPORT const char *f_theta_lin_name_out(casadi_int i) { return i == 0 ? "F" : i 
 static const casadi_int SP_X[3] = {NIN, H, 1}, SP_F[3] = {NO, H, 1};
 EXPORT const casadi_int *f_theta_lin_sparsity_in(casadi_int i) { return i == 0 ? SP_X : 0; }
 EXPORT const casadi_int *f_theta_lin_sparsity_out(casadi_int i) { return i == 0 ? SP_F : i == 1 ? SP_J : 0; }
-EXPORT int f_theta_lin_work(casadi_int *sz_arg, casadi_int *sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+/* Work sizes of both functions: one input, n_res outputs, WORK doubles. */
+static int work_sizes(casadi_int *sz_arg, casadi_int *sz_res, casadi_int *sz_iw, casadi_int *sz_w, casadi_int n_res) {
   if (sz_arg) *sz_arg = 1;
-  if (sz_res) *sz_res = 2;
+  if (sz_res) *sz_res = n_res;
   if (sz_iw) *sz_iw = 0;
   if (sz_w) *sz_w = WORK;
   return 0;
+}
+EXPORT int f_theta_lin_work(casadi_int *sz_arg, casadi_int *sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  return work_sizes(sz_arg, sz_res, sz_iw, sz_w, 2);
 }
 
 /* f_theta_fwd(X) → F: the forward pass alone (the line search's trial points). */
@@ -200,11 +204,7 @@ EXPORT const char *f_theta_fwd_name_out(casadi_int i) { return i == 0 ? "F" : 0;
 EXPORT const casadi_int *f_theta_fwd_sparsity_in(casadi_int i) { return i == 0 ? SP_X : 0; }
 EXPORT const casadi_int *f_theta_fwd_sparsity_out(casadi_int i) { return i == 0 ? SP_F : 0; }
 EXPORT int f_theta_fwd_work(casadi_int *sz_arg, casadi_int *sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
-  if (sz_arg) *sz_arg = 1;
-  if (sz_res) *sz_res = 1;
-  if (sz_iw) *sz_iw = 0;
-  if (sz_w) *sz_w = WORK;
-  return 0;
+  return work_sizes(sz_arg, sz_res, sz_iw, sz_w, 1);
 }
 """
 

@@ -313,16 +313,16 @@ def sqp_iteration(problem: Problem, linearisation: ca.Function, forward: ca.Func
     step = ca.vertcat(ca.mtimes(G, sol["x"]) + g, sol["x"])
     # DAQP reports success on a bound no input can move (a zero row of G): the violation says so
     violation = ca.mmax(ca.fmax(ca.fmax(lbw - w - step, w + step - ubw), 0))
-    search = line_search(problem, forward, halvings)
+    search = line_search(problem, l1_merit(problem, forward), halvings)
     w_next, alpha = search(w, step, m, w_ref, weights, rho, _l1_merit(w, w_ref, weights, rho, d))
     return ca.Function("sqp_iteration", [w, m, w_ref, weights, lbw, ubw, rho], [w_next, violation, alpha],
                        ["w", "m", "w_ref", "weights", "lbw", "ubw", "rho"], ["w_next", "violation", "alpha"])
 
 
-def line_search(problem: Problem, forward: ca.Function, halvings: int, level: int = 0) -> ca.Function:
+def line_search(problem: Problem, trial_merit: ca.Function, halvings: int, level: int = 0) -> ca.Function:
     """(w, Δ, m, w_ref, weights, ρ, merit at w) → (w + αΔ, α), α the first of 2^−level, …, 2^−halvings
-    whose merit is lower (else the last). Each level is a switch between accepting its step and the
-    next level, so a trial runs only when every longer step failed."""
+    whose ``trial_merit`` (``l1_merit``) is lower (else the last). Each level is a switch between
+    accepting its step and the next level, so a trial runs only when every longer step failed."""
     args = [ca.MX.sym(name, n) for name, n in (("w", problem.n_w), ("step", problem.n_w), ("m", problem.L.shape[1]),
                                                 ("w_ref", problem.n_w), ("weights", problem.n_w), ("rho", 1),
                                                 ("merit", 1))]
@@ -331,8 +331,8 @@ def line_search(problem: Problem, forward: ca.Function, halvings: int, level: in
     accept = ca.Function(f"accept_{level}", args, [w + alpha * step, ca.DM(alpha)])
     if level == halvings:
         return accept
-    trial = l1_merit(problem, forward)(w + alpha * step, m, w_ref, weights, rho)
-    switch = ca.Function.if_else(f"search_{level}", accept, line_search(problem, forward, halvings, level + 1))
+    trial = trial_merit(w + alpha * step, m, w_ref, weights, rho)
+    switch = ca.Function.if_else(f"search_{level}", accept, line_search(problem, trial_merit, halvings, level + 1))
     return ca.Function(f"line_search_{level}", args, switch(trial < merit, *args))
 
 
@@ -470,7 +470,7 @@ class NeuralMpc:
         Raises QpFailure when the QP fails or its solution breaks a bound, RuntimeError
         on other CasADi errors."""
         weights, lbw, ubw = self.solver_vectors()
-        w_ref = np.concatenate([s_ref[1:].ravel(), u_ff.ravel()])
+        w_ref = self.stacked_references(s_ref, u_ff)
         m = self.problem.measurement(s0, history_abs, heights)
         w = np.clip(w0, lbw, ubw)
         for _ in range(iterations):
@@ -483,6 +483,11 @@ class NeuralMpc:
             if step <= tol:
                 break
         return w, self.cost_terms(weights * (w - w_ref) ** 2)
+
+    @staticmethod
+    def stacked_references(s_ref: np.ndarray, u_ff: np.ndarray) -> np.ndarray:
+        """w_ref = [s_ref,1..H, u_ff,0..H−1], laid out like w (s_ref,0 is the measured state)."""
+        return np.concatenate([s_ref[1:].ravel(), u_ff.ravel()])
 
     def cost_terms(self, weighted_squares: np.ndarray) -> dict[str, float]:
         """Eq. 7a term by term: the squared, weighted errors summed over the horizon per state and input."""

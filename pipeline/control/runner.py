@@ -31,7 +31,7 @@ from pipeline.tracking.rerun import recording as rerun_recording
 
 def neural_mpc(cfg: DictConfig) -> NeuralMpc:
     """The NMPC with f_θ from ``model.weights`` or the model store entry of this config, linearised by
-    the backend ``controller.solver.model`` (compiled | casadi)."""
+    the backend ``controller.solver.model`` (compiled | casadi | l4casadi)."""
     path = weights_path(cfg)
     f, _, meta = learned_model(path)
     n_m, k = int(cfg.sim.sensing.n_m), int(cfg.sim.sensing.history)
