@@ -82,7 +82,7 @@ def test_buffer_recursion_matches_a_hand_unrolled_prediction(random_model) -> No
     model, weights = random_model
     f, jac, _ = learned_model(weights)
     problem = Problem.build(f, 12, 32, 4)
-    gaps = problem.gaps(vm_linearisation(f, jac, 12, problem.columns))
+    lin = vm_linearisation(f, jac, 12, problem.columns)
     rng = np.random.default_rng(1)
     s0 = np.array([0.5, 0.12, 0.1, 0.2, -0.1])
     hist = absolute_history(rng.normal(size=(1, 4, 8)) * 0.05, s0[None])[0]
@@ -100,16 +100,28 @@ def test_buffer_recursion_matches_a_hand_unrolled_prediction(random_model) -> No
     X = ca.Function("X", [wx := ca.MX.sym("w", 96), mx := ca.MX.sym("m", len(m))],
                     [problem.stage_input_matrix(wx, mx)])
     np.testing.assert_allclose(np.asarray(X(w, m)).T, problem.stage_inputs(w, s0, hist, heights), atol=1e-12)
-    np.testing.assert_allclose(np.asarray(gaps(w, m)[0]).ravel(), 0.0, atol=1e-9)  # a rollout closes every gap
-    # the gap Jacobian against central finite differences
-    w = w + rng.normal(size=96) * 0.01
-    D = np.asarray(ca.densify(gaps(w, m)[1]))
+    condensing, weights = problem.condensing(), rng.uniform(0.5, 2, size=60)
+
+    def condensed(w):
+        F, J = lin(np.asarray(X(w, m)))
+        d = ca.Function("d", [wx, mx], [problem.gap_vector(wx, mx, ca.DM(F))])(w, m)
+        return [np.asarray(v) for v in (d, *condensing(J, d, weights))]
+
+    d, G, g, Hs = condensed(w)
+    np.testing.assert_allclose(d, 0.0, atol=1e-9)  # a rollout closes every gap
+    np.testing.assert_allclose(Hs, G.T @ (weights[:, None] * G), rtol=1e-12)
+    # the condensed dynamics: G = ∂ŝ/∂U along the rollout, against central finite differences
     eps = 1e-6
-    for i in rng.choice(96, 12, replace=False):
-        e = np.zeros(96)
+    for i in rng.choice(36, 12, replace=False):
+        e = np.zeros(36)
         e[i] = eps
-        fd = (np.asarray(gaps(w + e, m)[0]) - np.asarray(gaps(w - e, m)[0])).ravel() / (2 * eps)
-        np.testing.assert_allclose(D[:, i], fd, atol=1e-5)
+        fd = problem.rollout((U.ravel() + e).reshape(12, 3), s0, hist, heights) - \
+            problem.rollout((U.ravel() - e).reshape(12, 3), s0, hist, heights)
+        np.testing.assert_allclose(G[:, i], fd.ravel() / (2 * eps), atol=1e-6)
+    # and g closes the linearised gaps of perturbed states: the rollout's states to second order
+    S_off = S + rng.normal(size=S.shape) * 1e-4
+    _, _, g, _ = condensed(np.concatenate([S_off.ravel(), U.ravel()]))
+    np.testing.assert_allclose(g.ravel(), (S - S_off).ravel(), atol=1e-7)
 
 
 def test_the_compiled_model_matches_casadi(random_model, tmp_path, monkeypatch) -> None:
@@ -131,8 +143,16 @@ def test_the_compiled_model_matches_casadi(random_model, tmp_path, monkeypatch) 
     X[70, 3] = np.nan
     F, _ = compiled(X)
     assert np.isnan(np.asarray(F)[:, 3]).all() and np.isfinite(np.delete(np.asarray(F), 3, axis=1)).all()
+    # the problem's maps as C: stage inputs and condensing against the VM twins
+    problem = Problem.build(f, 12, 32, 4)
+    stage_inputs, condensing = compiled_model.plan_functions(problem.T, problem.L, problem.plan_sources, tmp_path)
+    w, m = rng.normal(size=96), rng.normal(size=problem.L.shape[1])
+    np.testing.assert_array_equal(np.asarray(stage_inputs(w, m)), np.asarray(problem.stage_input_function()(w, m)))
+    J, d, Ws = compiled(np.asarray(stage_inputs(w, m)))[1], rng.normal(size=60), rng.uniform(0.5, 2, size=60)
+    for got, want in zip(condensing(J, d, Ws), problem.condensing()(J, d, Ws), strict=True):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-12, atol=1e-12)
     assert compiled_model.build(weights, 12, columns, tmp_path)[0].name() == "f_theta_lin"  # built once, loaded again
-    assert len(list(tmp_path.glob("*.so"))) == 1
+    assert len(list(tmp_path.glob("f_theta_lin_*.so"))) == 1
     monkeypatch.setenv("CC", "no-such-compiler")
     with pytest.raises(InputError, match="no C compiler 'no-such-compiler'"):
         compiled_model.build(weights, 11, columns, tmp_path)
@@ -146,8 +166,11 @@ def test_the_line_search_takes_the_first_step_that_lowers_the_merit() -> None:
     f = ca.Function("f", [x], [0.3 * ca.tanh(ca.mtimes(ca.DM(rng.normal(size=(5, x.numel())) * 2), x))])
     problem = Problem.build(f, 12, 32, 4)
     model = vm_linearisation(f, ca.Function("J", [x], [ca.jacobian(f(x), x)]), 12, problem.columns), f.map(12)
-    full, searched = (sqp_iteration(problem, *model, "daqp", h) for h in (0, 4))
-    merit, gaps = l1_merit(problem, model[1]), problem.gaps(model[0])
+    plan = problem.stage_input_function(), problem.condensing()
+    full, searched = (sqp_iteration(problem, *model, plan, "daqp", h) for h in (0, 4))
+    merit = l1_merit(problem, plan[0], model[1])
+    gaps = ca.Function("gaps", [wx := ca.MX.sym("w", 96), mx := ca.MX.sym("m", problem.L.shape[1])],
+                       [problem.gap_vector(wx, mx, model[1](problem.stage_input_matrix(wx, mx)))])
     box = np.concatenate([np.full(60, 10.0), np.full(36, 1.0)])
     chosen = []
     for _ in range(20):
@@ -158,7 +181,7 @@ def test_the_line_search_takes_the_first_step_that_lowers_the_merit() -> None:
         args = (m, w_ref, np.ones(96), -box, box, 1.0)
         step = full(w, *args)[0].toarray(True) - w
         w_next, _, alpha = searched(w, *args)
-        at_w = float(np.sum((w - w_ref) ** 2) + np.abs(np.asarray(gaps(w, m)[0])).sum())
+        at_w = float(np.sum((w - w_ref) ** 2) + np.abs(np.asarray(gaps(w, m))).sum())
         trials = [float(merit(w + a * step, m, w_ref, np.ones(96), 1.0)) for a in 2.0 ** -np.arange(5)]
         expected = next((a for a, v in zip(2.0 ** -np.arange(5), trials, strict=True) if v < at_w), 2.0 ** -4)
         assert float(alpha) == expected
@@ -236,9 +259,10 @@ def test_bad_construction_is_a_clear_error() -> None:
         NmpcParams.from_config(config("controller=nmpc_fixed", "controller.params.W_pitch=0").controller.params)
     with pytest.raises(ConfigError, match="v_min"):
         NmpcParams.from_config(config("controller=nmpc_fixed", "controller.params.v_min=0.6").controller.params)
-    with pytest.raises(ConfigError, match="halvings=-1"):
-        NeuralMpc(config("controller=nmpc_fixed", "controller.solver.halvings=-1").controller, cfg.robot, cfg.sim,
-                  analytic_model(32, 4, 0.1))
+    for bad in ("halvings=-1", "rti_iterations=0"):
+        with pytest.raises(ConfigError, match=bad):
+            NeuralMpc(config("controller=nmpc_fixed", f"controller.solver.{bad}").controller, cfg.robot, cfg.sim,
+                      analytic_model(32, 4, 0.1))
     with pytest.raises(ConfigError, match="model='tensorrt'"):
         model_functions(config("controller=nmpc_fixed", "controller.solver.model=tensorrt").controller,
                         Path("weights.npz"), 32, 4)
@@ -264,5 +288,7 @@ def test_bench_nmpc_runs_every_backend_at_a_small_scale(trained_weights, tmp_pat
         assert 0 < metrics[f"wall_{backend}_ms_median"] <= metrics[f"wall_{backend}_ms_p99"]
     assert np.isfinite([metrics["rti_cost_gap_median"], metrics["closed_loop_cost_gap"]]).all()
     assert metrics["closed_loop_rti_block_0_cycles"] == metrics["closed_loop_converged_block_0_cycles"] == 12
+    gap = [metrics[f"closed_loop_cost_gap{end}"] for end in ("_low", "", "_high")]
+    assert gap == sorted(gap)  # the bootstrap interval brackets the estimate
     table = (tmp_path / "table.txt").read_text()
     assert "rti_compiled" in table and "ipopt" in table and "l4casadi" in table

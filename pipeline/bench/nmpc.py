@@ -1,7 +1,8 @@
 """bench=nmpc: the NMPC's control cycle on recorded problems (target: median ≤ 1 ms, p99 ≤ 3 ms).
 
-Problems are recorded from a closed loop of the fast path (compiled model, one SQP iteration with
-its line search per cycle) on ``stairs_up`` with the trained model (model store). Then, on the
+Problems are recorded from a closed loop of the fast path (compiled model, the configured
+``controller.solver.rti_iterations`` SQP iterations with their line search per cycle) on
+``stairs_up`` with the trained model (model store). Then, on the
 same observations and controller states (warm starts), per backend:
 - ``rti_compiled``: the fast path, a full cycle (references, feedforward, solve, post-processing);
 - ``rti_casadi``: the same cycle with the model linearised in CasADi's virtual machine;
@@ -15,7 +16,9 @@ Costs are the objective (eq. 7a) of each backend's input plan with its states ro
 f_θ, so a plan whose dynamics gaps are still open is scored by what it would really do. The cost
 gap of the fast path against the converged SQP is reported per problem (open loop) and over whole
 episodes, fast path and converged SQP each closing the loop (``bench.closed_loop``: terrains ×
-repeats, the mean realised stage cost per cycle).
+repeats, the closed-loop cost: the realised stage costs summed over each episode, with a paired
+bootstrap interval — single episodes differ by ±30 % between the two controllers, so 36 episodes
+pin the gap to about ±10 %).
 Finally the fast path's cycle time for hidden widths 64/128/256 (random weights: timing only).
 """
 
@@ -73,28 +76,45 @@ def closed_loop(cfg: DictConfig, mpc: NeuralMpc, terrain_cfg: DictConfig, seed: 
 
 def closed_loop_comparison(cfg: DictConfig, weights: Path, converged_solver: dict) -> tuple[dict, list[Row]]:
     """Whole episodes, fast path against converged SQP, on every terrain × repeat of ``bench.closed_loop``:
-    the mean realised stage cost per cycle (contact makes single episodes chaotic: compare the means)."""
+    the closed-loop cost J = Σ_t stage cost over the episode (ended by success, failure or
+    ``max_cycles``). A sum, not a mean per cycle: a robot stalled in front of a step pays little a
+    cycle but for many cycles. Contact makes single episodes chaotic: compare the totals."""
     from hydra import compose
 
     spec = cfg.bench.closed_loop
-    fast, conv, rows, metrics = [], [], [], {}
+    totals: dict[str, list[float]] = {"rti": [], "converged": []}
+    successes = dict.fromkeys(totals, 0)
+    rows, metrics = [], {}
     for name in spec.terrains:
         terrain_cfg = compose("config", overrides=[f"terrain={name}"]).terrain
         for repeat in range(int(spec.repeats)):
             seed = int(cfg.seed) + repeat
-            for label, out, solver in (("rti", fast, {}), ("converged", conv, converged_solver)):
+            for label, solver in (("rti", {}), ("converged", converged_solver)):
                 mpc = fast_path(cfg, weights, **solver)
                 _, costs, success = closed_loop(cfg, mpc, terrain_cfg, seed, int(spec.max_cycles),
                                                 f"{name} seed {seed}, {label}")
-                out.append(costs.mean())
-                metrics[f"closed_loop_{label}_{name}_{repeat}_cost"] = float(costs.mean())
+                totals[label].append(float(costs.sum()))
+                successes[label] += bool(success)
+                metrics[f"closed_loop_{label}_{name}_{repeat}_cost"] = float(costs.sum())
                 metrics[f"closed_loop_{label}_{name}_{repeat}_success"] = bool(success)
                 metrics[f"closed_loop_{label}_{name}_{repeat}_cycles"] = len(costs)
-            rows.append((f"closed loop {name}, seed {seed}: stage cost rti / converged",
-                         f"{fast[-1]:.4f} / {conv[-1]:.4f}", "per cycle"))
-    metrics["closed_loop_cost_gap"] = float((np.mean(fast) - np.mean(conv)) / np.mean(conv))
-    rows.append(("closed-loop cost gap, rti vs converged SQP (mean over episodes)",
-                 f"{100 * metrics['closed_loop_cost_gap']:.2f}", "% (target ≤ 1)"))
+            summary = [f"{metrics[f'closed_loop_{label}_{name}_{repeat}_cost']:.1f} "
+                       f"({metrics[f'closed_loop_{label}_{name}_{repeat}_cycles']} cycles"
+                       f"{'' if metrics[f'closed_loop_{label}_{name}_{repeat}_success'] else ', failed'})"
+                       for label in totals]
+            rows.append((f"closed loop {name}, seed {seed}: J rti / converged", " / ".join(summary), ""))
+    metrics.update({f"closed_loop_{label}_successes": n for label, n in successes.items()})
+    fast, conv = np.array(totals["rti"]), np.array(totals["converged"])
+    metrics["closed_loop_cost_gap"] = float(fast.sum() / conv.sum() - 1)
+    # 90 % bootstrap interval: episodes resampled in pairs (same terrain and seed for both controllers)
+    draws = np.random.default_rng(int(cfg.seed)).integers(0, len(fast), size=(4000, len(fast)))
+    low, high = np.percentile(fast[draws].sum(1) / conv[draws].sum(1) - 1, [5, 95])
+    metrics["closed_loop_cost_gap_low"], metrics["closed_loop_cost_gap_high"] = float(low), float(high)
+    rows.append(("closed-loop cost gap, rti vs converged SQP (Σ J over episodes) [90 % interval]",
+                 f"{100 * metrics['closed_loop_cost_gap']:.2f} [{100 * low:.1f}, {100 * high:.1f}]", "% (target ≤ 1)"))
+    rows.append(("episodes succeeded, rti / converged",
+                 f"{metrics['closed_loop_rti_successes']} / {metrics['closed_loop_converged_successes']}",
+                 f"of {len(totals['rti'])}"))
     return metrics, rows
 
 

@@ -16,7 +16,11 @@ where x_v are the n_v inputs that vary with the plan (history buffer and input: 
 anchor are constants of the horizon, eq. 5b) — only those columns are ever needed. Gradients of the
 tanh layers run in reverse mode from the 5 outputs, all stages in one product per layer.
 
-The shared library is built once per (weights, source, compiler, CPU) and kept in ``build_dir``.
+The NMPC problem's own small maps are generated here too (``plan_functions``): the stage inputs
+X = T w + L m and the condensing recursion, whose sparse products and slices cost CasADi's VM more
+than the model's linearisation does in C.
+
+Each shared library is built once per (source, compiler, CPU) and kept in ``build_dir``.
 """
 
 import hashlib
@@ -31,7 +35,7 @@ import numpy as np
 
 from pipeline.errors import InputError
 
-SOURCE_VERSION = "f_theta_lin-v3"
+SOURCE_VERSION = "f_theta_lin-v4"
 CFLAGS = ["-O3", "-march=native", "-fPIC", "-shared", "-fno-math-errno", "-fno-strict-aliasing"]
 
 _GEMM = r"""
@@ -139,8 +143,10 @@ EXPORT int f_theta_lin(const casadi_real **arg, casadi_real **res, casadi_int *i
   (void)iw; (void)mem;
   double *X = w, *h = X + HP * NIN, *z = h + HP * NH, *t = z + HP * NH, *S = t + HP * NH;
   float *J = (float *)(w + WORK_D), *A = J + MP * NH, *Jv = A + MP * NH;
-  memset(w, 0, sizeof(double) * WORK);
-  for (int j = 0; j < H; ++j) memcpy(X + j * NIN, arg[0] + j * NIN, sizeof(double) * NIN);
+  /* only what the products accumulate into or read as padding is cleared (the work is 170 kB) */
+  memcpy(X, arg[0], sizeof(double) * H * NIN);
+  memset(X + H * NIN, 0, sizeof(double) * (HP - H) * NIN);
+  memset(z, 0, sizeof(double) * HP * NH);
   /* forward: input layer (normalisation folded in), residual tanh blocks, linear head */
   gemm_d(HP, NH, NIN, X, NIN, W0T, NH, z, NH);
   tanh_layer(HP, z, B0, h, S);
@@ -160,6 +166,9 @@ EXPORT int f_theta_lin(const casadi_real **arg, casadi_real **res, casadi_int *i
   if (!res[1]) return 0;
   /* reverse: J = ∂y/∂h for rows r = NO·j + o, back through h ← h + tanh(W h + b), then the input layer */
   for (int j = 0; j < H; ++j) memcpy(J + j * NO * NH, WHF, sizeof(float) * NO * NH);
+  memset(J + NO * H * NH, 0, sizeof(float) * (MP - NO * H) * NH);
+  memset(A + NO * H * NH, 0, sizeof(float) * (MP - NO * H) * NH);
+  memset(Jv, 0, sizeof(float) * MP * NVP);
   for (int l = NB; l >= 0; --l) {
     const double *s = S + l * HP * NH;
     for (int r = 0; r < NO * H; ++r)
@@ -232,10 +241,6 @@ def source(weights: dict[str, np.ndarray], meta: dict, horizon: int, varying: np
     W0V[:, :n_v] = W0[:, varying]
     out_std = weights["out_std"].astype(float)
     head_weights = out_std[:, None] * weights["W_head"]
-    ncol = n_v * horizon  # block-diagonal CCS pattern of J: column j·n_v + v holds rows 5j..5j+4
-    colind = 5 * np.arange(ncol + 1)
-    rows = (5 * (np.arange(ncol) // n_v))[:, None] + np.arange(5)[None, :]
-    pattern = np.concatenate([[5 * horizon, ncol], colind, rows.ravel()]).astype(int)
     head = "\n".join(f"#define {k} {v}" for k, v in {
         "NIN": n_in, "NH": hidden, "NB": blocks, "NO": 5, "NV": n_v, "NVP": n_v_pad, "H": horizon,
         "HP": h_pad, "MP": m_pad}.items())
@@ -251,8 +256,7 @@ def source(weights: dict[str, np.ndarray], meta: dict, horizon: int, varying: np
         # reverse pass (float): head, block weights, the input layer's plan-dependent columns
         _array("WHF", [head_weights], "float"), _array("WF", [weights[f"W{i}"] for i in blocks_range], "float"),
         _array("W0VF", [W0V], "float"),
-        f"static const long long int SP_J[{pattern.size}] = {{{','.join(map(str, pattern))}}};\n",
-        kernels])
+        _block_diagonal_pattern(horizon, n_v), kernels])
 
 
 def _cpu_key() -> str:
@@ -264,21 +268,15 @@ def _cpu_key() -> str:
     return f"{platform.machine()} {flags}"
 
 
-def build(weights_path: Path, horizon: int, varying: np.ndarray, build_dir: Path) -> tuple[ca.Function, ca.Function]:
-    """Generate, compile (once) and load ``f_theta_lin`` and ``f_theta_fwd`` (X → F alone) for the model
-    in ``weights_path``."""
-    import json
-
-    w = dict(np.load(weights_path))
-    meta = json.loads(str(w.pop("meta")))
-    src = source(w, meta, horizon, np.asarray(varying, int))
+def _library(src: str, stem: str, build_dir: Path) -> Path:
+    """``src`` compiled (once) into ``build_dir``, keyed by source, compiler, flags and CPU."""
     cc = os.environ.get("CC", "gcc")
     key = hashlib.sha256("\n".join([src, cc, *CFLAGS, _cpu_key()]).encode()).hexdigest()[:16]
-    lib = Path(build_dir) / f"f_theta_lin_{key}.so"
+    lib = Path(build_dir) / f"{stem}_{key}.so"
     if not lib.exists():
         lib.parent.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:
-            c_file, tmp_lib = Path(tmp) / "f_theta_lin.c", Path(tmp) / lib.name
+            c_file, tmp_lib = Path(tmp) / f"{stem}.c", Path(tmp) / lib.name
             c_file.write_text(src)
             try:
                 proc = subprocess.run([cc, *CFLAGS, str(c_file), "-o", str(tmp_lib), "-lm"],
@@ -289,4 +287,144 @@ def build(weights_path: Path, horizon: int, varying: np.ndarray, build_dir: Path
             if proc.returncode != 0:
                 raise InputError(f"compiled model: {cc} failed on {c_file.name}:\n{proc.stderr[-2000:]}")
             os.replace(tmp_lib, lib)  # atomic: parallel workers never load a half-written library
-    return ca.external("f_theta_lin", str(lib)), ca.external("f_theta_fwd", str(lib))
+    return lib
+
+
+def build(weights_path: Path, horizon: int, varying: np.ndarray, build_dir: Path) -> tuple[ca.Function, ca.Function]:
+    """Generate, compile (once) and load ``f_theta_lin`` and ``f_theta_fwd`` (X → F alone) for the model
+    in ``weights_path``."""
+    import json
+
+    w = dict(np.load(weights_path))
+    meta = json.loads(str(w.pop("meta")))
+    lib = str(_library(source(w, meta, horizon, np.asarray(varying, int)), "f_theta_lin", build_dir))
+    return ca.external("f_theta_lin", lib), ca.external("f_theta_fwd", lib)
+
+
+_PLAN_FUNCTIONS = r"""
+#include <string.h>
+#define casadi_real double
+#define casadi_int long long int
+#define EXPORT __attribute__((visibility("default")))
+
+/* X = T w + L m (stage_input_matrix): L in compressed rows, T a 0/1 selection (row TR[p] reads
+   w[TC[p]]); X column-major NIN × H, stage j's inputs contiguous. */
+EXPORT int stage_inputs(const casadi_real **arg, casadi_real **res, casadi_int *iw, casadi_real *w, int mem) {
+  (void)iw; (void)w; (void)mem;
+  const double *plan = arg[0], *m = arg[1];
+  double *X = res[0];
+  for (int r = 0; r < NX; ++r) {
+    double x = 0.0;
+    for (int p = LP[r]; p < LP[r + 1]; ++p) x += LV[p] * m[LC[p]];
+    X[r] = x;
+  }
+  for (int p = 0; p < NT; ++p) X[TR[p]] += plan[TC[p]];
+  return 0;
+}
+EXPORT casadi_int stage_inputs_n_in(void) { return 2; }
+EXPORT casadi_int stage_inputs_n_out(void) { return 1; }
+EXPORT const char *stage_inputs_name_in(casadi_int i) { return i == 0 ? "w" : i == 1 ? "m" : 0; }
+EXPORT const char *stage_inputs_name_out(casadi_int i) { return i == 0 ? "X" : 0; }
+static const casadi_int SP_W[3] = {NW, 1, 1}, SP_M[3] = {NM, 1, 1}, SP_X[3] = {NIN, H, 1};
+EXPORT const casadi_int *stage_inputs_sparsity_in(casadi_int i) { return i == 0 ? SP_W : i == 1 ? SP_M : 0; }
+EXPORT const casadi_int *stage_inputs_sparsity_out(casadi_int i) { return i == 0 ? SP_X : 0; }
+
+/* Δŝ_{j+1} = Δŝ_j + J_j Δx_j − d_j, Δx_j[v] = Δw[SRC[j][v]] (a state: its row of G and entry of g;
+   an input: a unit row); G row-major in the work, then GᵀW_sG row by row of G (contiguous, vectorised). */
+EXPORT int condensing(const casadi_real **arg, casadi_real **res, casadi_int *iw, casadi_real *w, int mem) {
+  (void)iw; (void)mem;
+  const double *J = arg[0], *d = arg[1], *Ws = arg[2];
+  double *G = w, *g = w + NS * NU;
+  for (int j = 0; j < H; ++j) {
+    double *Gj = G + 5 * j * NU, *gj = g + 5 * j;
+    if (j) memcpy(Gj, Gj - 5 * NU, sizeof(double) * 5 * NU); else memset(Gj, 0, sizeof(double) * 5 * NU);
+    for (int o = 0; o < 5; ++o) gj[o] = (j ? gj[o - 5] : 0.0) - d[5 * j + o];
+    for (int v = 0; v < NV; ++v) {
+      const int i = SRC[j][v];
+      const double *Jv = J + 5 * (j * NV + v);  /* column j·NV + v of the block diagonal: 5 values */
+      if (i < 0) continue;
+      if (i >= NS) {
+        for (int o = 0; o < 5; ++o) Gj[o * NU + i - NS] += Jv[o];
+        continue;
+      }
+      const double *Gi = G + i * NU;
+      for (int o = 0; o < 5; ++o) {
+        for (int c = 0; c < NU; ++c) Gj[o * NU + c] += Jv[o] * Gi[c];
+        gj[o] += Jv[o] * g[i];
+      }
+    }
+  }
+  double *Hs = w + NS * NU + NS;
+  memset(Hs, 0, sizeof(double) * NU * NU);
+  for (int r = 0; r < NS; ++r)
+    for (int a = 0; a < NU; ++a) {
+      const double s = Ws[r] * G[r * NU + a];
+      for (int b = 0; b < NU; ++b) Hs[a * NU + b] += s * G[r * NU + b];
+    }
+  for (int r = 0; r < NS; ++r)  /* CasADi's dense matrices are column-major */
+    for (int c = 0; c < NU; ++c) res[0][c * NS + r] = G[r * NU + c];
+  memcpy(res[1], g, sizeof(double) * NS);
+  memcpy(res[2], Hs, sizeof(double) * NU * NU);  /* symmetric */
+  return 0;
+}
+EXPORT casadi_int condensing_n_in(void) { return 3; }
+EXPORT casadi_int condensing_n_out(void) { return 3; }
+static const char *NAMES_IN[3] = {"J", "d", "Ws"}, *NAMES_OUT[3] = {"G", "g", "Hs"};
+EXPORT const char *condensing_name_in(casadi_int i) { return i < 3 ? NAMES_IN[i] : 0; }
+EXPORT const char *condensing_name_out(casadi_int i) { return i < 3 ? NAMES_OUT[i] : 0; }
+static const casadi_int SP_D[3] = {NS, 1, 1}, SP_G[3] = {NS, NU, 1}, SP_H[3] = {NU, NU, 1};
+EXPORT const casadi_int *condensing_sparsity_in(casadi_int i) { return i == 0 ? SP_J : i < 3 ? SP_D : 0; }
+EXPORT const casadi_int *condensing_sparsity_out(casadi_int i) {
+  return i == 0 ? SP_G : i == 1 ? SP_D : i == 2 ? SP_H : 0;
+}
+EXPORT int condensing_work(casadi_int *sz_arg, casadi_int *sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 3;
+  if (sz_res) *sz_res = 3;
+  if (sz_iw) *sz_iw = 0;
+  if (sz_w) *sz_w = NS * NU + NS + NU * NU;
+  return 0;
+}
+"""
+
+
+def plan_functions(T: np.ndarray, L: np.ndarray, sources: np.ndarray,
+                   build_dir: Path) -> tuple[ca.Function, ca.Function]:
+    """The NMPC problem's own maps as generated C, the twins of ``Problem.stage_input_function`` and
+    ``Problem.condensing`` (whose small sparse products cost the VM tens of microseconds each):
+
+        stage_inputs(w, m) → X = T w + L m       condensing(J, d, W_s) → (G, g, GᵀW_sG)
+
+    for the selection T (H × n_in × n_w, 0/1), the measured part L and the plan map ``sources``
+    (H × n_v, ``Problem.plan_sources``)."""
+    horizon, n_in, n_w = T.shape
+    n_v = sources.shape[1]
+    T_flat = T.reshape(horizon * n_in, n_w)
+    t_rows, t_cols = np.nonzero(T_flat)
+    if not np.all(T_flat[t_rows, t_cols] == 1) or len(np.unique(t_rows)) != len(t_rows):
+        raise InputError("compiled plan functions: T must select one entry of w per stage input")
+    l_rows, l_cols = np.nonzero(L)
+    head = "\n".join(f"#define {k} {v}" for k, v in {
+        "H": horizon, "NIN": n_in, "NX": horizon * n_in, "NW": n_w, "NM": L.shape[1], "NT": len(t_rows),
+        "NV": n_v, "NS": 5 * horizon, "NU": 3 * horizon}.items())
+
+    def ints(name: str, values: np.ndarray) -> str:
+        return f"static const int {name}[{len(values)}] = {{{','.join(map(str, np.asarray(values, int)))}}};\n"
+
+    table = ",".join("{" + ",".join(map(str, row)) + "}" for row in np.asarray(sources, int))
+    src = "".join([f"/* {SOURCE_VERSION}: plan functions, generated by pipeline/control/compiled_model.py */\n",
+                   head, "\n", ints("TR", t_rows), ints("TC", t_cols),
+                   ints("LP", np.searchsorted(l_rows, np.arange(horizon * n_in + 1))), ints("LC", l_cols),
+                   _array("LV", [L[l_rows, l_cols]]),
+                   f"static const int SRC[{horizon}][{n_v}] = {{{table}}};\n",
+                   _block_diagonal_pattern(horizon, n_v), _PLAN_FUNCTIONS])
+    lib = str(_library(src, "plan_functions", build_dir))
+    return ca.external("stage_inputs", lib), ca.external("condensing", lib)
+
+
+def _block_diagonal_pattern(horizon: int, n_v: int) -> str:
+    """SP_J: CasADi's compressed column pattern of the block-diagonal J (column j·n_v + v: rows 5j..5j+4)."""
+    ncol = n_v * horizon
+    colind = 5 * np.arange(ncol + 1)
+    rows = (5 * (np.arange(ncol) // n_v))[:, None] + np.arange(5)[None, :]
+    pattern = np.concatenate([[5 * horizon, ncol], colind, rows.ravel()]).astype(int)
+    return f"static const long long int SP_J[{pattern.size}] = {{{','.join(map(str, pattern))}}};\n"

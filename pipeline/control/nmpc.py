@@ -9,15 +9,18 @@ Problem (kept apart from the solver, acados-style):
 Multiple shooting over w = [ŝ_1..ŝ_H, u_0..u_{H−1}]. Every entry of λ (weights, bounds, gains,
 Δu_max, α_sm, v_ref) is a run-time parameter: changing it never rebuilds a CasADi function.
 
-Solver: Gauss–Newton SQP, one iteration per cycle (the RTI scheme) from a warm start that shifts
-the previous plan. The cost is quadratic in w (its Hessian is the constant weights); each iteration
-linearises only the dynamics gaps — f_θ and its Jacobian at the H stage inputs, one call of the
-model's linearisation (generated C by default, ``compiled_model``) — condenses the QP
+Solver: Gauss–Newton SQP, ``controller.solver.rti_iterations`` iterations per cycle (real-time
+iterations; 2 by default) from a warm start that shifts the previous plan. The cost is quadratic in
+w (its Hessian is the constant weights); each iteration linearises only the dynamics gaps — f_θ and
+its Jacobian at the H stage inputs, one call of the model's linearisation (generated C by default,
+``compiled_model``) — condenses the QP
   min ½ Δᵀ diag(W, R) Δ + ∇ᵀ Δ   s.t. d + D Δ = 0,  bounds on w + Δ
-onto the 3H input steps, solves it with DAQP and backtracks the step on the ℓ1 merit (a full
-Gauss–Newton step overshoots where the learned model bends; full steps never converge on it). The
-whole iteration is one CasADi function (``sqp_iteration``): no Python between the model, the
-condensing, the QP and the line search.
+onto the 3H input steps by a forward recursion, solves it with DAQP and backtracks the step on the
+ℓ1 merit (a full Gauss–Newton step overshoots where the learned model bends; full steps never
+converge on it). The whole iteration is one CasADi function (``sqp_iteration``), called in place on
+NumPy arrays: no Python between the model, the condensing, the QP and the line search. Why two
+iterations: one leaves the closed-loop cost ~19 % above the converged SQP's over 36 episodes, two
+bring it level (``bench=nmpc``), and both fit the 1 ms cycle.
 
 References (GenerateReference(M)): x from the ramped speed (eq. 14), the ramp reaching v_ref at
 the last stage and starting from the last command, never below v_0 (the paper's initial command) —
@@ -242,6 +245,11 @@ class Problem:
         rows = np.stack([seq[j: j + k] for j in range(H)])
         return make_inputs(np.tile(heights, (H, 1)), np.tile(s0[:2], (H, 1)), rows, U)
 
+    def stage_input_function(self) -> ca.Function:
+        """(w, m) → X, ``stage_input_matrix`` in CasADi's VM (``compiled_model.plan_functions``: as C)."""
+        w, m = ca.MX.sym("w", self.n_w), ca.MX.sym("m", self.L.shape[1])
+        return ca.Function("stage_inputs", [w, m], [self.stage_input_matrix(w, m)], ["w", "m"], ["X"])
+
     def stage_input_matrix(self, w: ca.MX, m: ca.MX) -> ca.MX:
         """The same, symbolic: X = [x_0 … x_{H−1}] (n_in × H) = T w + L m, both constant and sparse."""
         H, n_in = self.horizon, self.T.shape[1]
@@ -259,17 +267,33 @@ class Problem:
             w[5 * j: 5 * j + 5] = prev + np.asarray(self.f(x_j)).ravel()
         return w[: 5 * H].reshape(H, 5)
 
-    def gaps(self, linearisation: ca.Function) -> ca.Function:
-        """(w, m) → (d, D): the dynamics gaps (5H) and their Jacobian (5H × 8H, sparse) at w."""
-        H, n_w = self.horizon, self.n_w
-        w, m = ca.MX.sym("w", n_w), ca.MX.sym("m", self.L.shape[1])
+    @property
+    def plan_sources(self) -> np.ndarray:
+        """(H, n_v): the entry of w that stage j's plan-dependent input v reads (T is a 0/1 selection),
+        −1 where it reads the measured history instead."""
+        select = self.T[:, self.columns, :]
+        return np.where(select.any(axis=2), select.argmax(axis=2), -1)
+
+    def jacobian_sparsity(self) -> ca.Sparsity:
+        """The model linearisation's J: block diagonal, stage j's 5 × n_v block ∂f_θ/∂x_v."""
+        return ca.diagcat(*[ca.Sparsity.dense(5, len(self.columns))] * self.horizon)
+
+    def condensing(self) -> ca.Function:
+        """(J, d, W_s) → (G, g, GᵀW_sG): the linearised gaps d + D Δw = 0 solved for the states,
+        Δŝ = G ΔU + g, and the states' part of the condensed QP Hessian. D = [D_s D_u] with D_s unit
+        block-lower-triangular, so [G g] = −D_s⁻¹ [D_u d] (a sparse QR in CasADi's VM;
+        ``compiled_model.plan_functions`` runs the same elimination as a forward recursion in C)."""
+        H, n_w, ns, nu = self.horizon, self.n_w, 5 * self.horizon, 3 * self.horizon
+        J, d, Ws = ca.MX.sym("J", self.jacobian_sparsity()), ca.MX.sym("d", ns), ca.MX.sym("Ws", ns)
         select_plan = ca.sparsify(ca.DM(self.T[:, self.columns, :].reshape(H * len(self.columns), n_w)))
-        shift = np.zeros((5 * H, n_w))  # ∂(ŝ_{j+1} − ŝ_j)/∂w
-        shift[:, : 5 * H] = np.eye(5 * H)
-        shift[5:, : 5 * (H - 1)] -= np.eye(5 * (H - 1))
-        F, J = linearisation(self.stage_input_matrix(w, m))
+        shift = np.zeros((ns, n_w))  # ∂(ŝ_{j+1} − ŝ_j)/∂w
+        shift[:, :ns] = np.eye(ns)
+        shift[5:, : ns - 5] -= np.eye(ns - 5)
         D = ca.sparsify(ca.DM(shift)) - ca.mtimes(J, select_plan)
-        return ca.Function("gaps", [w, m], [self.gap_vector(w, m, F), D], ["w", "m"], ["d", "D"])
+        Gg = -ca.solve(D[:, :ns], ca.horzcat(D[:, ns:], d), "qr")
+        G = ca.densify(Gg[:, :nu])
+        return ca.Function("condensing", [J, d, Ws], [G, Gg[:, nu], ca.mtimes(G.T, G * ca.repmat(Ws, 1, nu))],
+                           ["J", "d", "Ws"], ["G", "g", "Hs"])
 
     def gap_vector(self, w: ca.MX, m: ca.MX, F: ca.MX) -> ca.MX:
         """d_j = ŝ_{j+1} − ŝ_j − f_θ(x_j) stacked (5H), from the model's increments F (5 × H)."""
@@ -278,17 +302,17 @@ class Problem:
 
 
 # ----------------------------------------------------------------------------------------- the solver
-def sqp_iteration(problem: Problem, linearisation: ca.Function, forward: ca.Function, qp: str,
-                  halvings: int) -> ca.Function:
+def sqp_iteration(problem: Problem, linearisation: ca.Function, forward: ca.Function,
+                  plan: tuple[ca.Function, ca.Function], qp: str, halvings: int) -> ca.Function:
     """One Gauss–Newton SQP iteration with its line search as one CasADi function, the model's
     linearisation compiled in:
 
         (w, m, w_ref, weights, lbw, ubw, ρ) → (w + αΔ, max bound violation of w + Δ, α)
 
     The cost Σ weights·(w − w_ref)² is quadratic in w. The linearised gaps d + D Δ = 0 are condensed
-    onto the inputs: D = [D_s D_u] with D_s unit block-lower-triangular, so Δŝ = G Δu + g with
-    [G g] = −D_s⁻¹ [D_u d]; the QP in Δu (3H variables: Hessian GᵀW_sG + W_u, the state bounds as 5H
-    general rows, the input box as bounds) goes to the ``qp`` conic plugin, which raises on failure.
+    onto the inputs by ``condensing`` (``Problem.condensing`` or its compiled twin): Δŝ = G Δu + g; the
+    QP in Δu (3H variables: Hessian GᵀW_sG + W_u, the state bounds as 5H general rows, the input box
+    as bounds) goes to the ``qp`` conic plugin, which raises on failure.
     The step length α is the first of 1, ½, …, 2^−halvings whose ℓ1 merit cost + ρ‖d‖₁ is below the
     merit at w (else the last): a full Gauss–Newton step overshoots where the learned model bends.
     Each trial is a forward pass of the model only, evaluated only when the longer step failed.
@@ -298,11 +322,12 @@ def sqp_iteration(problem: Problem, linearisation: ca.Function, forward: ca.Func
     w, m = ca.MX.sym("w", n_w), ca.MX.sym("m", problem.L.shape[1])
     w_ref, weights, lbw, ubw = (ca.MX.sym(name, n_w) for name in ("w_ref", "weights", "lbw", "ubw"))
     rho = ca.MX.sym("rho")
-    d, D = problem.gaps(linearisation)(w, m)
-    Gg = -ca.solve(D[:, :ns], ca.horzcat(D[:, ns:], d), "qr")
-    G, g = ca.densify(Gg[:, :nu]), Gg[:, nu]
+    stage_inputs, condensing = plan
+    F, J = linearisation(stage_inputs(w, m))
+    d = problem.gap_vector(w, m, F)
     Ws, Wu = weights[:ns], weights[ns:]
-    hessian = ca.mtimes(G.T, G * ca.repmat(Ws, 1, nu)) + ca.diag(Wu)
+    G, g, Hs = condensing(J, d, Ws)
+    hessian = Hs + ca.diag(Wu)
     gradient = ca.mtimes(G.T, Ws * (w[:ns] + g - w_ref[:ns])) + Wu * (w[ns:] - w_ref[ns:])
     quiet = {"qrqp": {"print_iter": False, "print_header": False, "print_info": False},
              "qpoases": {"printLevel": "none"}, "osqp": {"osqp": {"verbose": False}}}
@@ -313,7 +338,7 @@ def sqp_iteration(problem: Problem, linearisation: ca.Function, forward: ca.Func
     step = ca.vertcat(ca.mtimes(G, sol["x"]) + g, sol["x"])
     # DAQP reports success on a bound no input can move (a zero row of G): the violation says so
     violation = ca.mmax(ca.fmax(ca.fmax(lbw - w - step, w + step - ubw), 0))
-    search = line_search(problem, l1_merit(problem, forward), halvings)
+    search = line_search(problem, l1_merit(problem, stage_inputs, forward), halvings)
     w_next, alpha = search(w, step, m, w_ref, weights, rho, _l1_merit(w, w_ref, weights, rho, d))
     return ca.Function("sqp_iteration", [w, m, w_ref, weights, lbw, ubw, rho], [w_next, violation, alpha],
                        ["w", "m", "w_ref", "weights", "lbw", "ubw", "rho"], ["w_next", "violation", "alpha"])
@@ -341,11 +366,11 @@ def _l1_merit(w: ca.MX, w_ref: ca.MX, weights: ca.MX, rho: ca.MX, d: ca.MX) -> c
     return ca.sum1(weights * (w - w_ref) ** 2) + rho * ca.norm_1(d)
 
 
-def l1_merit(problem: Problem, forward: ca.Function) -> ca.Function:
+def l1_merit(problem: Problem, stage_inputs: ca.Function, forward: ca.Function) -> ca.Function:
     """(w, m, w_ref, weights, ρ) → the merit at a trial point: the model's forward pass only."""
     w, m = ca.MX.sym("w", problem.n_w), ca.MX.sym("m", problem.L.shape[1])
     w_ref, weights, rho = ca.MX.sym("w_ref", problem.n_w), ca.MX.sym("weights", problem.n_w), ca.MX.sym("rho")
-    F = forward(problem.stage_input_matrix(w, m))
+    F = forward(stage_inputs(w, m))
     return ca.Function("l1_merit", [w, m, w_ref, weights, rho],
                        [_l1_merit(w, w_ref, weights, rho, problem.gap_vector(w, m, F))])
 
@@ -357,6 +382,27 @@ COST_TERMS = ("x", "z", "pitch", "front", "rear", "v", "omega_front", "omega_rea
 
 class QpFailure(RuntimeError):
     """The QP of an SQP iteration failed (the plugin said so, or its solution breaks a bound)."""
+
+
+class InPlaceCall:
+    """A CasADi function evaluated on preallocated NumPy arrays through ``Function.buffer``: a plain
+    call converts every NumPy argument to a DM, ~20 µs each — a third of an SQP iteration here. The
+    outputs are the same arrays on every call (copy what must outlive the next one)."""
+
+    def __init__(self, function: ca.Function):
+        self.inputs = [np.zeros(function.nnz_in(i)) for i in range(function.n_in())]
+        self.outputs = [np.zeros(function.nnz_out(i)) for i in range(function.n_out())]
+        self._buffer, self._evaluate = function.buffer()
+        for i, array in enumerate(self.inputs):
+            self._buffer.set_arg(i, memoryview(array))
+        for i, array in enumerate(self.outputs):
+            self._buffer.set_res(i, memoryview(array))
+
+    def __call__(self, *args: np.ndarray | float) -> list[np.ndarray]:
+        for array, value in zip(self.inputs, args, strict=True):
+            array[:] = value
+        self._evaluate()  # raises RuntimeError like a plain call (a failed QP: "conic process failed")
+        return self.outputs
 
 
 def _limited(u: float, prev: float, lo: float, hi: float, du_max: float, alpha: float) -> float:
@@ -394,16 +440,23 @@ class NeuralMpc:
             jac = ca.Function("f_jacobian", [x], [ca.jacobian(f(x), x)])
             model = vm_linearisation(f, jac, self.H, self.problem.columns), f.map(self.H)
         halvings, self.merit_penalty = int(ctrl.solver.halvings), float(ctrl.solver.merit_penalty)
-        if halvings < 0 or self.merit_penalty <= 0:
-            raise ConfigError(f"controller.solver: halvings={halvings} must be ≥ 0 and "
-                              f"merit_penalty={self.merit_penalty} > 0")
-        self.iteration = sqp_iteration(self.problem, *model, str(ctrl.solver.qp), halvings)
+        self.rti_iterations, self.step_tol = int(ctrl.solver.rti_iterations), float(ctrl.solver.step_tol)
+        if halvings < 0 or self.merit_penalty <= 0 or self.rti_iterations < 1:
+            raise ConfigError(f"controller.solver: halvings={halvings} must be ≥ 0, merit_penalty="
+                              f"{self.merit_penalty} > 0 and rti_iterations={self.rti_iterations} ≥ 1")
+        if str(ctrl.solver.model) == "compiled":  # where a C compiler is the premise
+            from pipeline.control import compiled_model
+
+            plan = compiled_model.plan_functions(self.problem.T, self.problem.L, self.problem.plan_sources,
+                                                 Path(ctrl.solver.build_dir))
+        else:
+            plan = self.problem.stage_input_function(), self.problem.condensing()
+        self.iteration = InPlaceCall(sqp_iteration(self.problem, *model, plan, str(ctrl.solver.qp), halvings))
         self.terminal_scale = float(ctrl.terminal_scale)
         self.s_lb, self.s_ub = np.asarray(ctrl.state_bounds.lower, float), np.asarray(ctrl.state_bounds.upper, float)
         self.rate_limit = float(robot.limits.flipper_rate)
         self.flipper_reference = GeometricController.from_config(ctrl.flipper_reference, robot, self.d_m)
         self.track_length = float(robot.track.wheel_base)
-        self.rti_iterations, self.step_tol = int(ctrl.solver.rti_iterations), float(ctrl.solver.step_tol)
         self.deadline_ms = float(ctrl.solver.deadline_ms)
         self.v0 = float(ctrl.v0)
         self.u_prev = np.array([self.v0, 0.0, 0.0])
@@ -475,10 +528,10 @@ class NeuralMpc:
         w = np.clip(w0, lbw, ubw)
         for _ in range(iterations):
             w_next, violation, alpha = self.iteration(w, m, w_ref, weights, lbw, ubw, self.merit_penalty)
-            if float(violation) > BOUND_TOLERANCE:
-                raise QpFailure(f"the QP's solution violates a bound by {float(violation):.3g}")
-            self.stats.step_sizes.append(float(alpha))
-            w_next = w_next.toarray(True)
+            if violation[0] > BOUND_TOLERANCE:
+                raise QpFailure(f"the QP's solution violates a bound by {violation[0]:.3g}")
+            self.stats.step_sizes.append(float(alpha[0]))
+            w_next = w_next.copy()  # the call's output array is reused
             w, step = w_next, np.max(np.abs(w_next - w))
             if step <= tol:
                 break
