@@ -151,6 +151,8 @@ def test_the_compiled_model_matches_casadi(random_model, tmp_path, monkeypatch) 
     J, d, Ws = compiled(np.asarray(stage_inputs(w, m)))[1], rng.normal(size=60), rng.uniform(0.5, 2, size=60)
     for got, want in zip(condensing(J, d, Ws), problem.condensing()(J, d, Ws), strict=True):
         np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-12, atol=1e-12)
+    with pytest.raises(InputError, match="T must select one entry of w"):
+        compiled_model.plan_functions(2 * problem.T, problem.L, problem.plan_sources, tmp_path)
     assert compiled_model.build(weights, 12, columns, tmp_path)[0].name() == "f_theta_lin"  # built once, loaded again
     assert len(list(tmp_path.glob("f_theta_lin_*.so"))) == 1
     monkeypatch.setenv("CC", "no-such-compiler")

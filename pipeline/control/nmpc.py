@@ -19,8 +19,8 @@ onto the 3H input steps by a forward recursion, solves it with DAQP and backtrac
 ℓ1 merit (a full Gauss–Newton step overshoots where the learned model bends; full steps never
 converge on it). The whole iteration is one CasADi function (``sqp_iteration``), called in place on
 NumPy arrays: no Python between the model, the condensing, the QP and the line search. Why two
-iterations: one leaves the closed-loop cost ~19 % above the converged SQP's over 36 episodes, two
-bring it level (``bench=nmpc``), and both fit the 1 ms cycle.
+iterations: one leaves the closed-loop cost ~19 % above the converged SQP's, two ~9 % (``bench=nmpc``),
+and both fit the 1 ms cycle; three do not.
 
 References (GenerateReference(M)): x from the ramped speed (eq. 14), the ramp reaching v_ref at
 the last stage and starting from the last command, never below v_0 (the paper's initial command) —
