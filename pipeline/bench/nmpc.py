@@ -88,7 +88,7 @@ def closed_loop_comparison(cfg: DictConfig, weights: Path, converged_solver: dic
     for name in spec.terrains:
         terrain_cfg = compose("config", overrides=[f"terrain={name}"]).terrain
         for repeat in range(int(spec.repeats)):
-            seed = int(cfg.seed) + repeat
+            seed, summary = int(cfg.seed) + repeat, []
             for label, solver in (("rti", {}), ("converged", converged_solver)):
                 mpc = fast_path(cfg, weights, **solver)
                 _, costs, success = closed_loop(cfg, mpc, terrain_cfg, seed, int(spec.max_cycles),
@@ -98,10 +98,7 @@ def closed_loop_comparison(cfg: DictConfig, weights: Path, converged_solver: dic
                 metrics[f"closed_loop_{label}_{name}_{repeat}_cost"] = float(costs.sum())
                 metrics[f"closed_loop_{label}_{name}_{repeat}_success"] = bool(success)
                 metrics[f"closed_loop_{label}_{name}_{repeat}_cycles"] = len(costs)
-            summary = [f"{metrics[f'closed_loop_{label}_{name}_{repeat}_cost']:.1f} "
-                       f"({metrics[f'closed_loop_{label}_{name}_{repeat}_cycles']} cycles"
-                       f"{'' if metrics[f'closed_loop_{label}_{name}_{repeat}_success'] else ', failed'})"
-                       for label in totals]
+                summary.append(f"{costs.sum():.1f} ({len(costs)} cycles{'' if success else ', failed'})")
             rows.append((f"closed loop {name}, seed {seed}: J rti / converged", " / ".join(summary), ""))
     metrics.update({f"closed_loop_{label}_successes": n for label, n in successes.items()})
     fast, conv = np.array(totals["rti"]), np.array(totals["converged"])
