@@ -2,8 +2,8 @@
 
 Problems are recorded from a closed loop of the fast path (compiled model, the configured
 ``controller.solver.rti_iterations`` SQP iterations with their line search per cycle) on
-``stairs_up`` with the trained model (model store). Then, on the
-same observations and controller states (warm starts), per backend:
+``stairs_up`` with the trained model (model store). Then, on the same observations and controller
+states (warm starts), per backend:
 - ``rti_compiled``: the fast path, a full cycle (references, feedforward, solve, post-processing);
 - ``rti_casadi``: the same cycle with the model linearised in CasADi's virtual machine;
 - ``sqp_converged``: the same SQP (line search on the ℓ1 merit) iterated until max |Δw| ≤

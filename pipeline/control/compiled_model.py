@@ -74,13 +74,15 @@ def _gemm(name: str, real: str, vec: str, width: str) -> str:
     return _GEMM.replace("GEMM", name).replace("REAL", real).replace("VEC", vec).replace("WIDTH", width)
 
 
-_KERNELS = r"""
+_PRELUDE = r"""
 #include <math.h>
 #include <string.h>
 #define casadi_real double
 #define casadi_int long long int
 #define EXPORT __attribute__((visibility("default")))
+"""
 
+_KERNELS = _PRELUDE + r"""
 /* Vector widths and register blocks from the target (-march=native): AVX-512 8 doubles/16 floats
    × 4 vectors a row, AVX/AVX2 4/8 × 2, else SSE2 2/4 × 2 — GCC lowers a vector type the target lacks
    to scalar code. The forward pass runs in double (F exact to CasADi's), the Jacobian in float. */
@@ -301,12 +303,7 @@ def build(weights_path: Path, horizon: int, varying: np.ndarray, build_dir: Path
     return ca.external("f_theta_lin", lib), ca.external("f_theta_fwd", lib)
 
 
-_PLAN_FUNCTIONS = r"""
-#include <string.h>
-#define casadi_real double
-#define casadi_int long long int
-#define EXPORT __attribute__((visibility("default")))
-
+_PLAN_FUNCTIONS = _PRELUDE + r"""
 /* X = T w + L m (stage_input_matrix): L in compressed rows, T a 0/1 selection (row TR[p] reads
    w[TC[p]]); X column-major NIN × H, stage j's inputs contiguous. */
 EXPORT int stage_inputs(const casadi_real **arg, casadi_real **res, casadi_int *iw, casadi_real *w, int mem) {
