@@ -138,6 +138,10 @@ def test_the_compiled_model_matches_casadi(random_model, tmp_path, monkeypatch) 
         assert J.sparsity() == J_ref.sparsity()
         np.testing.assert_allclose(np.asarray(F), np.asarray(F_ref), rtol=1e-6, atol=1e-9)
         np.testing.assert_array_equal(np.asarray(forward(X)), np.asarray(F))
+        forward(X + 1.0)  # the kept forward pass belongs to another X now: X's is recomputed, not reused
+        F_again, J_again = compiled(X)
+        np.testing.assert_array_equal(np.asarray(F_again), np.asarray(F))
+        np.testing.assert_array_equal(np.asarray(J_again.nonzeros()), np.asarray(J.nonzeros()))
         J, J_ref = np.asarray(ca.densify(J)), np.asarray(ca.densify(J_ref))  # J in single precision
         np.testing.assert_allclose(J, J_ref, rtol=1e-5, atol=1e-6 * np.abs(J_ref).max())
     X[70, 3] = np.nan
@@ -265,6 +269,10 @@ def test_bad_construction_is_a_clear_error() -> None:
         with pytest.raises(ConfigError, match=bad):
             NeuralMpc(config("controller=nmpc_fixed", f"controller.solver.{bad}").controller, cfg.robot, cfg.sim,
                       analytic_model(32, 4, 0.1))
+    for bad in ("lower=[-1,-1,1.2,-1,-1]", "upper=[1,1,1]"):  # a pitch floor above its ceiling; 3 values
+        with pytest.raises(ConfigError, match=r"controller\.state_bounds"):
+            NeuralMpc(config("controller=nmpc_fixed", f"controller.state_bounds.{bad}").controller, cfg.robot,
+                      cfg.sim, analytic_model(32, 4, 0.1))
     with pytest.raises(ConfigError, match="model='tensorrt'"):
         model_functions(config("controller=nmpc_fixed", "controller.solver.model=tensorrt").controller,
                         Path("weights.npz"), 32, 4)

@@ -14,5 +14,5 @@ bench:
   widths: [64, 128, 256]
   closed_loop:                 # whole episodes, fast path vs converged SQP (the closed-loop cost gap)
     terrains: [block, stairs_up, stairs_down]
-    repeats: 24                # episode seeds seed, …, seed + 23 (single episodes are chaotic: ±30 %)
+    repeats: 24                # episode seeds seed, …, seed + 23 (single episodes are chaotic)
     max_cycles: 400

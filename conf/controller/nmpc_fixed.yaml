@@ -25,11 +25,11 @@ params:                     # λ: every entry is a run-time solver parameter (Ta
   v_max: 0.5
 v0: 0.12                    # the command before the first cycle (m/s)
 terminal_scale: 1.0         # W_e = terminal_scale · W
-state_bounds:               # s_lb ≤ ŝ ≤ s_ub on [x, z, θ_p, θ_f, θ_r] (x, z unbounded)
-  lower: [-1.0e6, -1.0e6, -1.2, -1.0472, -1.0472]
-  upper: [1.0e6, 1.0e6, 1.2, 1.0472, 1.0472]
+state_bounds:               # s_lb ≤ ŝ ≤ s_ub on [x, z, θ_p, θ_f, θ_r]; x, z unbounded (no QP rows)
+  lower: [-.inf, -.inf, -1.2, -1.0472, -1.0472]
+  upper: [.inf, .inf, 1.2, 1.0472, 1.0472]
 solver:
-  rti_iterations: 2         # SQP iterations per cycle (1: the classic real-time iteration; 50 with step_tol=1e-9: converged SQP)
+  rti_iterations: 3         # SQP iterations per cycle (1: the classic real-time iteration; 50 with step_tol=1e-9: converged SQP)
   step_tol: 0.0             # stop iterating once max |Δw| ≤ this (0: always rti_iterations)
   halvings: 10              # line search: α ∈ {1, ½, …, 2^-10}, the first that lowers the ℓ1 merit (0: full steps)
   merit_penalty: 100.0      # ρ of the merit cost + ρ‖d‖₁ (above the gap multipliers)

@@ -17,8 +17,8 @@ f_θ, so a plan whose dynamics gaps are still open is scored by what it would re
 gap of the fast path against the converged SQP is reported per problem (open loop) and over whole
 episodes, fast path and converged SQP each closing the loop (``bench.closed_loop``: terrains ×
 repeats, the closed-loop cost: the realised stage costs summed over each episode, with a paired
-bootstrap interval — single episodes differ by ±30 % between the two controllers, so 72 episodes
-pin the gap to about ±8 %).
+bootstrap interval — on one seed the two controllers' episode costs differ by up to a factor of 3
+(contact makes episodes chaotic), so 72 episodes pin the gap to about ±12 %).
 Finally the fast path's cycle time for hidden widths 64/128/256 (random weights: timing only).
 """
 

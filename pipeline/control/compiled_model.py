@@ -14,7 +14,9 @@ step), with the weights compiled in, and hands CasADi the functions
 
 where x_v are the n_v inputs that vary with the plan (history buffer and input: the heights and the
 anchor are constants of the horizon, eq. 5b) — only those columns are ever needed. Gradients of the
-tanh layers run in reverse mode from the 5 outputs, all stages in one product per layer.
+tanh layers run in reverse mode from the 5 outputs, all stages in one product per layer. The last
+forward pass is kept: the line search's accepted trial point (``f_theta_fwd``) is where the next
+SQP iteration linearises, so ``f_theta_lin`` on the same X only runs the reverse pass.
 
 The NMPC problem's own small maps are generated here too (``plan_functions``): the stage inputs
 X = T w + L m and the condensing recursion, whose sparse products and slices cost CasADi's VM more
@@ -35,43 +37,45 @@ import numpy as np
 
 from pipeline.errors import InputError
 
-SOURCE_VERSION = "f_theta_lin-v4"
+SOURCE_VERSION = "f_theta_lin-v5"
 CFLAGS = ["-O3", "-march=native", "-fPIC", "-shared", "-fno-math-errno", "-fno-strict-aliasing"]
 
 _GEMM = r"""
-/* C (M × N) += A (M × K) · B (K × N), row-major; M a multiple of 4, N a multiple of 16. */
+/* C (M × N) += A (M × K) · B (K × N), row-major, register-blocked ROWS rows × NQ vectors;
+   M a multiple of ROWS, N of WIDTH. */
 static void GEMM(int M, int N, int K, const REAL *A, int lda, const REAL *B, int ldb, REAL *C, int ldc) {
-  for (int m = 0; m < M; m += 4) {
+  for (int m = 0; m < M; m += ROWS) {
     const REAL *a = A + m * lda;
     int n = 0;
     for (; n + NQ * WIDTH <= N; n += NQ * WIDTH) {
-      VEC c[4][NQ] = {{0}};
+      VEC c[ROWS][NQ] = {{0}};
       for (int k = 0; k < K; ++k) {
         VEC b[NQ];
         for (int q = 0; q < NQ; ++q) b[q] = *(const VEC *)(B + k * ldb + n + q * WIDTH);
-        for (int i = 0; i < 4; ++i) {
+        for (int i = 0; i < ROWS; ++i) {
           REAL s = a[i * lda + k];
           for (int q = 0; q < NQ; ++q) c[i][q] += s * b[q];
         }
       }
-      for (int i = 0; i < 4; ++i)
+      for (int i = 0; i < ROWS; ++i)
         for (int q = 0; q < NQ; ++q) *(VEC *)(C + (m + i) * ldc + n + q * WIDTH) += c[i][q];
     }
     for (; n < N; n += WIDTH) {
-      VEC c[4] = {0};
+      VEC c[ROWS] = {0};
       for (int k = 0; k < K; ++k) {
         VEC b = *(const VEC *)(B + k * ldb + n);
-        for (int i = 0; i < 4; ++i) c[i] += a[i * lda + k] * b;
+        for (int i = 0; i < ROWS; ++i) c[i] += a[i * lda + k] * b;
       }
-      for (int i = 0; i < 4; ++i) *(VEC *)(C + (m + i) * ldc + n) += c[i];
+      for (int i = 0; i < ROWS; ++i) *(VEC *)(C + (m + i) * ldc + n) += c[i];
     }
   }
 }
 """
 
 
-def _gemm(name: str, real: str, vec: str, width: str) -> str:
-    return _GEMM.replace("GEMM", name).replace("REAL", real).replace("VEC", vec).replace("WIDTH", width)
+def _gemm(name: str, real: str, vec: str, width: str, rows: str, nq: str) -> str:
+    return (_GEMM.replace("GEMM", name).replace("REAL", real).replace("VEC", vec).replace("WIDTH", width)
+            .replace("ROWS", rows).replace("NQ", nq))
 
 
 _PRELUDE = r"""
@@ -83,18 +87,22 @@ _PRELUDE = r"""
 """
 
 _KERNELS = _PRELUDE + r"""
-/* Vector widths and register blocks from the target (-march=native): AVX-512 8 doubles/16 floats
-   × 4 vectors a row, AVX/AVX2 4/8 × 2, else SSE2 2/4 × 2 — GCC lowers a vector type the target lacks
-   to scalar code. The forward pass runs in double (F exact to CasADi's), the Jacobian in float. */
+/* Vector widths and register blocks from the target (-march=native): AVX-512 8 doubles/16 floats,
+   blocks of 4 rows × 4 vectors (double, H rows) and 12 × 2 (float, 5H rows) in its 32 registers;
+   AVX/AVX2 4/8, 4 × 2 and 6 × 2 in 16; else SSE2 2/4 likewise — GCC lowers a vector type the target
+   lacks to scalar code. The forward pass runs in double (F exact to CasADi's), the Jacobian in float. */
 #if defined(__AVX512F__)
 #define VW 8
 #define NQ 4
+#define ROWS_F 12
 #elif defined(__AVX__)
 #define VW 4
 #define NQ 2
+#define ROWS_F 6
 #else
 #define VW 2
 #define NQ 2
+#define ROWS_F 6
 #endif
 typedef double vd __attribute__((vector_size(8 * VW), aligned(8)));
 typedef float vf __attribute__((vector_size(8 * VW), aligned(4)));
@@ -136,20 +144,27 @@ static void tanh_layer(int rows, const double *z, const double *b, double *h, do
     }
 }
 
-/* Work (doubles): X HP×NIN | h HP×NH | z HP×NH | t HP×NH | slopes (NB+1)×HP×NH, then (floats)
-   J MP×NH | A MP×NH | Jv MP×NVP */
-#define WORK_D (HP * NIN + 3 * HP * NH + (NB + 1) * HP * NH)
+/* The last forward pass, per thread: input X, hidden output h, the layers' slopes, increments F.
+   The line search's accepted trial point is where the next SQP iteration linearises, so
+   f_theta_lin finds its forward pass done when X matches bit for bit (a memo: any other X
+   recomputes it). */
+static _Thread_local struct {
+  int valid;
+  double X[HP * NIN], h[HP * NH], S[(NB + 1) * HP * NH], F[H * NO];
+} last;
+
+/* Work (doubles): z HP×NH | t HP×NH, then (floats) J MP×NH | A MP×NH | Jv MP×NVP */
+#define WORK_D (2 * HP * NH)
 #define WORK (WORK_D + (2 * MP * NH + MP * NVP + 1) / 2)
 
-EXPORT int f_theta_lin(const casadi_real **arg, casadi_real **res, casadi_int *iw, casadi_real *w, int mem) {
-  (void)iw; (void)mem;
-  double *X = w, *h = X + HP * NIN, *z = h + HP * NH, *t = z + HP * NH, *S = t + HP * NH;
-  float *J = (float *)(w + WORK_D), *A = J + MP * NH, *Jv = A + MP * NH;
-  /* only what the products accumulate into or read as padding is cleared (the work is 170 kB) */
-  memcpy(X, arg[0], sizeof(double) * H * NIN);
+/* forward: input layer (normalisation folded in), residual tanh blocks, linear head (one vector
+   dot product per stage and output), into ``last``. */
+static void forward(const double *x, double *w) {
+  double *X = last.X, *h = last.h, *S = last.S, *z = w, *t = z + HP * NH;
+  last.valid = 0;
+  memcpy(X, x, sizeof(double) * H * NIN);
   memset(X + H * NIN, 0, sizeof(double) * (HP - H) * NIN);
   memset(z, 0, sizeof(double) * HP * NH);
-  /* forward: input layer (normalisation folded in), residual tanh blocks, linear head */
   gemm_d(HP, NH, NIN, X, NIN, W0T, NH, z, NH);
   tanh_layer(HP, z, B0, h, S);
   for (int l = 0; l < NB; ++l) {
@@ -158,13 +173,23 @@ EXPORT int f_theta_lin(const casadi_real **arg, casadi_real **res, casadi_int *i
     tanh_layer(HP, z, BB[l], t, S + (l + 1) * HP * NH);
     for (int r = 0; r < HP * NH; ++r) h[r] += t[r];
   }
-  if (res[0])
-    for (int j = 0; j < H; ++j)
-      for (int o = 0; o < NO; ++o) {
-        double y = BH[o];
-        for (int i = 0; i < NH; ++i) y += WH[o * NH + i] * h[j * NH + i];
-        res[0][j * NO + o] = y;
-      }
+  for (int j = 0; j < H; ++j)
+    for (int o = 0; o < NO; ++o) {
+      vd acc = {0};
+      for (int i = 0; i < NH; i += VW) acc += *(const vd *)(WH + o * NH + i) * *(const vd *)(h + j * NH + i);
+      double y = BH[o];
+      for (int q = 0; q < VW; ++q) y += acc[q];
+      last.F[j * NO + o] = y;
+    }
+  last.valid = 1;
+}
+
+EXPORT int f_theta_lin(const casadi_real **arg, casadi_real **res, casadi_int *iw, casadi_real *w, int mem) {
+  (void)iw; (void)mem;
+  if (!last.valid || memcmp(last.X, arg[0], sizeof(double) * H * NIN)) forward(arg[0], w);
+  if (res[0]) memcpy(res[0], last.F, sizeof(double) * H * NO);
+  const double *S = last.S;
+  float *J = (float *)(w + WORK_D), *A = J + MP * NH, *Jv = A + MP * NH;
   if (!res[1]) return 0;
   /* reverse: J = ∂y/∂h for rows r = NO·j + o, back through h ← h + tanh(W h + b), then the input layer */
   for (int j = 0; j < H; ++j) memcpy(J + j * NO * NH, WHF, sizeof(float) * NO * NH);
@@ -236,7 +261,8 @@ def source(weights: dict[str, np.ndarray], meta: dict, horizon: int, varying: np
     if hidden % 16:
         raise InputError(f"compiled model: hidden width {hidden} must be a multiple of 16")
     n_v = len(varying)
-    n_v_pad, h_pad, m_pad = -(-n_v // 16) * 16, -(-horizon // 4) * 4, -(-5 * horizon // 4) * 4
+    # padding: n_v to whole vectors, H rows to the double blocks (4), 5H rows to the float blocks (ROWS_F | 12)
+    n_v_pad, h_pad, m_pad = -(-n_v // 16) * 16, -(-horizon // 4) * 4, -(-5 * horizon // 12) * 12
     W0 = weights["W0"].astype(float) / weights["in_std"].astype(float)[None, :]  # x ↦ W0 (x − μ)/σ + b0
     b0 = weights["b0"] - W0 @ weights["in_mean"]
     W0V = np.zeros((hidden, n_v_pad))
@@ -246,8 +272,8 @@ def source(weights: dict[str, np.ndarray], meta: dict, horizon: int, varying: np
     head = "\n".join(f"#define {k} {v}" for k, v in {
         "NIN": n_in, "NH": hidden, "NB": blocks, "NO": 5, "NV": n_v, "NVP": n_v_pad, "H": horizon,
         "HP": h_pad, "MP": m_pad}.items())
-    kernels = _KERNELS.replace("@GEMM_DOUBLE@", _gemm("gemm_d", "double", "vd", "VW")).replace(
-        "@GEMM_FLOAT@", _gemm("gemm_f", "float", "vf", "VWF"))
+    kernels = _KERNELS.replace("@GEMM_DOUBLE@", _gemm("gemm_d", "double", "vd", "VW", "4", "NQ")).replace(
+        "@GEMM_FLOAT@", _gemm("gemm_f", "float", "vf", "VWF", "ROWS_F", "2"))
     blocks_range = range(1, blocks + 1)
     return "".join([
         f"/* {SOURCE_VERSION}: generated by pipeline/control/compiled_model.py — do not edit */\n", head, "\n",

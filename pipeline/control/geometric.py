@@ -58,21 +58,22 @@ class GeometricController:
                         z + sign * self.pivot_x * s - self.axle_below_com * c))
         return out
 
+    def offsets(self, n_m: int) -> np.ndarray:
+        """Where the samples of M_t lie along the heading, relative to the COM: (−n_m … n_m)·d_m."""
+        return np.arange(-n_m, n_m + 1) * self.d_m
+
     def targets(self, obs: Observation) -> tuple[float, float]:
-        m = obs.height_sequence
-        n_m = (len(m) - 1) // 2
-        offsets = np.arange(-n_m, n_m + 1) * self.d_m
-        pitch = obs.state[2]
-        phis = []
-        drop_ahead = rise_ahead = False
-        for sign, (px, pz) in zip((1, -1), self._pivots(obs.state), strict=True):
-            d = sign * (offsets - px)
-            window = (d > 0) & (d <= self.reach)
-            phis.append(float(np.max(np.arctan2(m[window] + self.clearance - pz, d[window]))))
-            if sign > 0:
-                ground = np.interp(px, offsets, m)
-                drop_ahead = bool(m[window].min() < ground - self.edge_tolerance)
-                rise_ahead = bool(m[window].max() > ground + self.edge_tolerance)
+        m, pitch = obs.height_sequence, obs.state[2]
+        offsets = self.offsets((len(m) - 1) // 2)
+        (front_x, front_z), (rear_x, rear_z) = self._pivots(obs.state)
+        # both pivots at once (rows: front, rear): the distance of each sample past the pivot, outwards
+        d = np.array([[1.0], [-1.0]]) * (offsets - np.array([[front_x], [rear_x]]))
+        window = (d > 0) & (d <= self.reach)
+        elevation = np.arctan2(m + self.clearance - np.array([[front_z], [rear_z]]), d)
+        phis = np.where(window, elevation, -np.inf).max(axis=1).tolist()
+        ahead, ground = m[window[0]], np.interp(front_x, offsets, m)
+        drop_ahead = bool(ahead.min() < ground - self.edge_tolerance)
+        rise_ahead = bool(ahead.max() > ground + self.edge_tolerance)
         theta_f, theta_r = phis[0] - pitch, phis[1] + pitch
         if drop_ahead and abs(pitch) < self.level_tolerance:
             theta_f = min(theta_f, -self.drop)
@@ -81,7 +82,7 @@ class GeometricController:
         if pitch > self.pitch_max:
             theta_r = min(theta_r, -(pitch - self.pitch_max) * 2.0)
         lim = self.angle_limit
-        return float(np.clip(theta_f, -lim, lim)), float(np.clip(theta_r, -lim, lim))
+        return min(max(float(theta_f), -lim), lim), min(max(float(theta_r), -lim), lim)
 
     def __call__(self, obs: Observation) -> np.ndarray:
         tf, tr = self.targets(obs)

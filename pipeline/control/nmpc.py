@@ -10,7 +10,7 @@ Multiple shooting over w = [ŝ_1..ŝ_H, u_0..u_{H−1}]. Every entry of λ (weig
 Δu_max, α_sm, v_ref) is a run-time parameter: changing it never rebuilds a CasADi function.
 
 Solver: Gauss–Newton SQP, ``controller.solver.rti_iterations`` iterations per cycle (real-time
-iterations; 2 by default) from a warm start that shifts the previous plan. The cost is quadratic in
+iterations; 3 by default) from a warm start that shifts the previous plan. The cost is quadratic in
 w (its Hessian is the constant weights); each iteration linearises only the dynamics gaps — f_θ and
 its Jacobian at the H stage inputs, one call of the model's linearisation (generated C by default,
 ``compiled_model``) — condenses the QP
@@ -18,9 +18,10 @@ its Jacobian at the H stage inputs, one call of the model's linearisation (gener
 onto the 3H input steps by a forward recursion, solves it with DAQP and backtracks the step on the
 ℓ1 merit (a full Gauss–Newton step overshoots where the learned model bends; full steps never
 converge on it). The whole iteration is one CasADi function (``sqp_iteration``), called in place on
-NumPy arrays: no Python between the model, the condensing, the QP and the line search. Why two
-iterations: one leaves the closed-loop cost ~19 % above the converged SQP's, two ~9 % (``bench=nmpc``),
-and both fit the 1 ms cycle; three do not.
+NumPy arrays: no Python between the model, the condensing, the QP and the line search. Why three
+iterations: over 72 episodes (``bench=nmpc``) one leaves the closed-loop cost ~19 % above the converged
+SQP's and two ~9 % (90 % interval [+1, +17] %), three are level with it (−8 % [−20, +4] %), and
+three fit the 1 ms cycle.
 
 References (GenerateReference(M)): x from the ramped speed (eq. 14), the ramp reaching v_ref at
 the last stage and starting from the last command, never below v_0 (the paper's initial command) —
@@ -303,7 +304,8 @@ class Problem:
 
 # ----------------------------------------------------------------------------------------- the solver
 def sqp_iteration(problem: Problem, linearisation: ca.Function, forward: ca.Function,
-                  plan: tuple[ca.Function, ca.Function], qp: str, halvings: int) -> ca.Function:
+                  plan: tuple[ca.Function, ca.Function], qp: str, halvings: int,
+                  bounded_states: tuple[int, ...] = (0, 1, 2, 3, 4)) -> ca.Function:
     """One Gauss–Newton SQP iteration with its line search as one CasADi function, the model's
     linearisation compiled in:
 
@@ -311,8 +313,9 @@ def sqp_iteration(problem: Problem, linearisation: ca.Function, forward: ca.Func
 
     The cost Σ weights·(w − w_ref)² is quadratic in w. The linearised gaps d + D Δ = 0 are condensed
     onto the inputs by ``condensing`` (``Problem.condensing`` or its compiled twin): Δŝ = G Δu + g; the
-    QP in Δu (3H variables: Hessian GᵀW_sG + W_u, the state bounds as 5H general rows, the input box
-    as bounds) goes to the ``qp`` conic plugin, which raises on failure.
+    QP in Δu (3H variables: Hessian GᵀW_sG + W_u, the bounds of the ``bounded_states`` as general
+    rows — an unbounded channel such as x has none —, the input box as bounds) goes to the ``qp``
+    conic plugin, which raises on failure.
     The step length α is the first of 1, ½, …, 2^−halvings whose ℓ1 merit cost + ρ‖d‖₁ is below the
     merit at w (else the last): a full Gauss–Newton step overshoots where the learned model bends.
     Each trial is a forward pass of the model only, evaluated only when the longer step failed.
@@ -331,10 +334,11 @@ def sqp_iteration(problem: Problem, linearisation: ca.Function, forward: ca.Func
     gradient = ca.mtimes(G.T, Ws * (w[:ns] + g - w_ref[:ns])) + Wu * (w[ns:] - w_ref[ns:])
     quiet = {"qrqp": {"print_iter": False, "print_header": False, "print_info": False},
              "qpoases": {"printLevel": "none"}, "osqp": {"osqp": {"verbose": False}}}
-    solver = ca.conic("nmpc_qp", qp, {"h": ca.Sparsity.dense(nu, nu), "a": ca.Sparsity.dense(ns, nu)},
+    rows = [5 * j + i for j in range(H) for i in sorted(bounded_states)]
+    solver = ca.conic("nmpc_qp", qp, {"h": ca.Sparsity.dense(nu, nu), "a": ca.Sparsity.dense(len(rows), nu)},
                       {**quiet.get(qp, {}), "error_on_fail": True})
-    sol = solver(h=hessian, g=gradient, a=G, lba=lbw[:ns] - w[:ns] - g, uba=ubw[:ns] - w[:ns] - g,
-                 lbx=lbw[ns:] - w[ns:], ubx=ubw[ns:] - w[ns:])
+    sol = solver(h=hessian, g=gradient, a=G[rows, :], lba=(lbw[:ns] - w[:ns] - g)[rows],
+                 uba=(ubw[:ns] - w[:ns] - g)[rows], lbx=lbw[ns:] - w[ns:], ubx=ubw[ns:] - w[ns:])
     step = ca.vertcat(ca.mtimes(G, sol["x"]) + g, sol["x"])
     # DAQP reports success on a bound no input can move (a zero row of G): the violation says so
     violation = ca.mmax(ca.fmax(ca.fmax(lbw - w - step, w + step - ubw), 0))
@@ -386,7 +390,7 @@ class QpFailure(RuntimeError):
 
 class InPlaceCall:
     """A CasADi function evaluated on preallocated NumPy arrays through ``Function.buffer``: a plain
-    call converts every NumPy argument to a DM, ~20 µs each — a third of an SQP iteration here. The
+    call converts every NumPy argument to a DM, ~0.1 ms a call for its seven — half an iteration. The
     outputs are the same arrays on every call (copy what must outlive the next one)."""
 
     def __init__(self, function: ca.Function):
@@ -405,11 +409,17 @@ class InPlaceCall:
         return self.outputs
 
 
-def _limited(u: float, prev: float, lo: float, hi: float, du_max: float, alpha: float) -> float:
-    """One channel: clip to [lo, hi], change by at most Δu_max, smooth with α_sm (Python floats: this
-    runs 3(H + 1) times a cycle, where NumPy's per-call overhead would cost a tenth of the cycle)."""
-    step = min(max(min(max(u, lo), hi) - prev, -du_max), du_max)
-    return min(max(prev + alpha * step, lo), hi)
+def _limited(targets: list[float], prev: float, lo: float, hi: float, du_max: float, alpha: float) -> list[float]:
+    """One channel through a sequence of targets: clip to [lo, hi], change by at most Δu_max, smooth
+    with α_sm, each step from the last (Python floats: this runs for 3(H + 1) values a cycle, where
+    NumPy's per-call overhead would cost a tenth of the cycle)."""
+    out = []
+    for u in targets:  # conditional expressions: a third of the time of min/max calls
+        step = (lo if u < lo else hi if u > hi else u) - prev
+        prev += alpha * (-du_max if step < -du_max else du_max if step > du_max else step)
+        prev = lo if prev < lo else hi if prev > hi else prev
+        out.append(prev)
+    return out
 
 
 @dataclass
@@ -451,14 +461,20 @@ class NeuralMpc:
                                                  Path(ctrl.solver.build_dir))
         else:
             plan = self.problem.stage_input_function(), self.problem.condensing()
-        self.iteration = InPlaceCall(sqp_iteration(self.problem, *model, plan, str(ctrl.solver.qp), halvings))
-        self.terminal_scale = float(ctrl.terminal_scale)
         self.s_lb, self.s_ub = np.asarray(ctrl.state_bounds.lower, float), np.asarray(ctrl.state_bounds.upper, float)
+        if self.s_lb.shape != (5,) or self.s_ub.shape != (5,) or not np.all(self.s_lb < self.s_ub):
+            raise ConfigError(f"controller.state_bounds: lower={self.s_lb.tolist()} and upper={self.s_ub.tolist()} "
+                              "must be 5 values each (x, z, θ_p, θ_f, θ_r) with lower < upper")
+        bounded = tuple(i for i in range(5) if np.isfinite(self.s_lb[i]) or np.isfinite(self.s_ub[i]))
+        self.iteration = InPlaceCall(sqp_iteration(self.problem, *model, plan, str(ctrl.solver.qp), halvings,
+                                                   bounded))
+        self.terminal_scale = float(ctrl.terminal_scale)
         self.rate_limit = float(robot.limits.flipper_rate)
         self.flipper_reference = GeometricController.from_config(ctrl.flipper_reference, robot, self.d_m)
         self.track_length = float(robot.track.wheel_base)
         self.deadline_ms = float(ctrl.solver.deadline_ms)
         self.v0 = float(ctrl.v0)
+        self._ramp = np.arange(1, self.H + 1) / self.H  # eq. 14's ramp, reaching v_ref at stage H
         self.u_prev = np.array([self.v0, 0.0, 0.0])
         self.plan: np.ndarray | None = None       # U of the last good solve (H × 3)
         self.predicted: np.ndarray | None = None  # ŝ_1..H of the last good solve
@@ -477,32 +493,32 @@ class NeuralMpc:
     def rate_limited(self, u: np.ndarray, prev: np.ndarray) -> np.ndarray:
         """Clip to the box, limit the change to Δu_max, smooth with α_sm (applied control and u_ff)."""
         (lo, hi), p = (b.tolist() for b in self.box()), self.params
-        return np.array([_limited(float(u[i]), float(prev[i]), lo[i], hi[i], p.du_max, p.alpha_sm) for i in range(3)])
+        return np.array([_limited([float(u[i])], float(prev[i]), lo[i], hi[i], p.du_max, p.alpha_sm)[0]
+                         for i in range(3)])
 
     def references(self, obs: Observation) -> tuple[np.ndarray, np.ndarray]:
         """(s_ref for j = 0..H, u_ff for j = 0..H−1)."""
         p, H, s = self.params, self.H, obs.state
         n_m = (len(obs.height_sequence) - 1) // 2
         # eq. 14 from the last command, reaching v_ref at the last stage (see the module docstring)
-        v0 = float(np.clip(max(self.u_prev[0], self.v0), p.v_min, p.v_max))
-        v_ramp = v0 + np.arange(1, H + 1) / H * (p.v_ref - v0)
+        v0 = min(max(float(self.u_prev[0]), self.v0, p.v_min), p.v_max)
+        v_ramp = v0 + self._ramp * (p.v_ref - v0)
         x_ref = np.concatenate([[0.0], np.cumsum(v_ramp * self.dt)])  # relative to s_t's x
         half = self.track_length / 2
         # the ground under s_t, under x_ref and under both track ends, from M_t in one interpolation
         ground = np.interp(np.concatenate([[0.0], x_ref, x_ref + half, x_ref - half]),
-                           np.arange(-n_m, n_m + 1) * self.d_m, obs.height_sequence)
+                           self.flipper_reference.offsets(n_m), obs.height_sequence)
         under, front, rear = ground[1: H + 2], ground[H + 2: 2 * H + 3], ground[2 * H + 3:]
         tf, tr = self.flipper_reference.targets(obs)
         s_ref = np.column_stack([s[0] + x_ref, under + (s[1] - ground[0]), np.arctan2(front - rear, 2 * half),
                                  np.full(H + 1, tf), np.full(H + 1, tr)])
         # eq. 13 with zero reference rates, then the same box/rate limit as the applied u, per channel
-        raw = (p.Kp_front * (tf - s[3]) - p.Kd_front * obs.rates[1], p.Kp_rear * (tr - s[4]) - p.Kd_rear * obs.rates[2])
+        raw = (float(p.Kp_front * (tf - s[3]) - p.Kd_front * obs.rates[1]),
+               float(p.Kp_rear * (tr - s[4]) - p.Kd_rear * obs.rates[2]))
         lo, hi = (b.tolist() for b in self.box())
-        u_ff = np.empty((H, 3))
-        for i, channel in enumerate((v_ramp, (raw[0],) * H, (raw[1],) * H)):
-            prev = float(self.u_prev[i])
-            for j in range(H):
-                prev = u_ff[j, i] = _limited(float(channel[j]), prev, lo[i], hi[i], p.du_max, p.alpha_sm)
+        channels = (v_ramp.tolist(), [raw[0]] * H, [raw[1]] * H)
+        u_ff = np.array([_limited(channel, prev, lo[i], hi[i], p.du_max, p.alpha_sm)
+                         for i, (channel, prev) in enumerate(zip(channels, self.u_prev.tolist(), strict=True))]).T
         return s_ref, u_ff
 
     def solver_vectors(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
