@@ -41,9 +41,13 @@ def _adaptive_run(out: Path, weights: Path, cache_dir: Path, mlflow_db: str, *ex
 
 
 def test_closed_loop_records_then_replays_offline_identically(tmp_path, trained_weights, mlflow_db) -> None:
+    """On the block (flat, ascend, descend, flat), the terrain the small test model was trained on. On
+    stairs_down that model predicts a nose-dive off the last step dearer than stopping: a converged
+    SQP stops there on 6 of 6 seeds, three iterations a cycle on 4, two on none (with the model that
+    `make run` trains, every bench seed and comparison repeat descends)."""
     cache_dir = tmp_path / "cache"
-    first, updates = _adaptive_run(tmp_path / "a", trained_weights, cache_dir, mlflow_db, "terrain=stairs_down")
-    second, replayed = _adaptive_run(tmp_path / "b", trained_weights, cache_dir, mlflow_db, "terrain=stairs_down",
+    first, updates = _adaptive_run(tmp_path / "a", trained_weights, cache_dir, mlflow_db, "terrain=block")
+    second, replayed = _adaptive_run(tmp_path / "b", trained_weights, cache_dir, mlflow_db, "terrain=block",
                                      "llm.cache.mode=replay", env=offline_env())
     assert first["success"] and first["adapt_instructions"] >= 2 and first["adapt_applied"] >= 2
     assert first["lambda_final.v_ref"] != pytest.approx(0.30)  # guidance changed λ
