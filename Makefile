@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: run smoke report test test-slow lint bench
+.PHONY: run smoke report verify golden test test-slow lint bench
 
 # `make run EXP=smoke`: the same chain at CI scale (a few minutes).
 EXP ?=
@@ -23,13 +23,25 @@ $(STAMP): pyproject.toml
 	@touch $(STAMP)
 
 # The main job: datagen → train → ablation → train_ppo → generalize → imu, the comparison multirun
-# (3 terrains × 4 controllers × 3 repeats), an Optuna λ search per terrain, then the report in reports/.
+# (3 terrains × 4 controllers × 3 repeats), an Optuna λ search per terrain, then the report in reports/
+# with its ledger reports/runs.csv and exactly the LLM cache records its episodes used (cache/llm/).
+# The episodes record missing LLM answers (llm.cache.mode=record); verify and CI only replay.
 run: $(STAMP)
-	$(PY) -m pipeline stage=all $(XARG)
-	$(PY) -m pipeline +experiment=[compare$(PLUS)] hydra/launcher=local_parallel $(REPEATS)
+	$(PY) -m pipeline stage=all llm.cache.mode=record $(XARG)
+	$(PY) -m pipeline +experiment=[compare$(PLUS)] hydra/launcher=local_parallel llm.cache.mode=record $(REPEATS)
 	for t in $(SWEEP_TERRAINS); do \
 	  $(PY) -m pipeline +experiment=[sweep_optuna$(PLUS)] terrain=$$t hydra.sweeper.n_trials=$(TRIALS) || exit 1; done
 	$(PY) -m pipeline stage=report $(XARG)
+
+# Re-run every row of the committed ledger offline in strict replay; exit 2 unless every metric is identical.
+verify: $(STAMP)
+	$(PY) -m pipeline stage=verify
+
+# The CI golden (tests/golden/): the smoke chain's ledger and its LLM records, replayed by `make test`.
+golden: $(STAMP)
+	$(MAKE) run EXP=smoke
+	rm -rf tests/golden && mkdir -p tests/golden
+	cp outputs/report_smoke/runs.csv tests/golden/ && cp -r outputs/report_smoke/llm tests/golden/llm
 
 smoke:
 	$(MAKE) run EXP=smoke

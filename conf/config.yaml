@@ -17,6 +17,7 @@ defaults:
   - ppo: default
   - report: default
   - generalize: default
+  - verify: default
   - stage: all              # last: a stage preset may override the groups above
   - _self_
 

@@ -86,3 +86,54 @@ def write_table(rows: list[dict[str, Scalar]], stem: Path) -> list[Path]:
     lines += ["| " + " | ".join(cell(row.get(c)) for c in columns) + " |" for row in rows]
     md_path.write_text("\n".join(lines) + "\n")
     return [csv_path, md_path]
+
+
+# ------------------------------------------------------------------------------------------ ledger
+# The per-episode ledger (``reports/runs.csv``): one row per episode behind a number of the report,
+# with what re-runs it (section → stage, the config choices, further overrides as a JSON object) and
+# the LLM cache keys it used in call order, then its metrics.json at full precision (``str`` of a
+# Python float is its shortest exact spelling, so a cell compares exactly as text).
+LEDGER_COLUMNS = ("section", "terrain", "controller", "llm", "llm_model", "repeat", "seed", "overrides", "llm_keys")
+
+
+def ledger_cell(value: object) -> str:
+    return "" if value is None else str(value)
+
+
+def write_ledger(rows: list[dict[str, object]], path: Path) -> Path:
+    """The ledger columns, then the union of the rows' metric keys (sorted); written atomically."""
+    import csv
+    import os
+    import tempfile
+
+    metric_columns = sorted({k for row in rows for k in row} - set(LEDGER_COLUMNS))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    with os.fdopen(fd, "w", newline="") as f:
+        writer = csv.writer(f, lineterminator="\n")
+        writer.writerow([*LEDGER_COLUMNS, *metric_columns])
+        writer.writerows([[ledger_cell(row.get(c)) for c in (*LEDGER_COLUMNS, *metric_columns)] for row in rows])
+    os.chmod(tmp, 0o644)
+    os.replace(tmp, path)
+    return path
+
+
+def read_ledger(path: Path) -> list[dict[str, str]]:
+    """The ledger's rows as text cells; a file without the ledger's columns is an error naming it."""
+    import csv
+
+    try:
+        with Path(path).open(newline="") as f:
+            rows = list(csv.DictReader(f))
+            header = rows[0].keys() if rows else []
+    except OSError as exc:
+        raise PipelineError(f"ledger {path}: cannot be read ({exc})") from exc
+    missing = [c for c in LEDGER_COLUMNS if c not in header]
+    if rows and missing:
+        raise PipelineError(f"ledger {path}: not a ledger (no column {', '.join(missing)})")
+    return rows
+
+
+def ledger_keys(paths: list[Path]) -> list[str]:
+    """Every LLM cache key the ledgers name, in order, without repeats."""
+    return list(dict.fromkeys(k for path in paths for row in read_ledger(path) for k in row["llm_keys"].split()))

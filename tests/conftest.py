@@ -7,6 +7,8 @@ from pathlib import Path
 
 import pytest
 
+import pipeline  # noqa: F401 — first: it pins the math libraries' code paths before NumPy loads
+
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("PIPELINE_SHARED", REPO.parent / "shared"))
 
@@ -17,9 +19,10 @@ def mlflow_db(tmp_path_factory) -> str:
     return f"sqlite:///{tmp_path_factory.mktemp('mlflow') / 'mlflow.db'}"
 
 
-def run_cli(*overrides: str, mlflow_uri: str, out_dir: Path | None = None,
-            env: dict[str, str] | None = None, timeout: float = 600) -> subprocess.CompletedProcess:
-    args = [sys.executable, "-m", "pipeline", *overrides, f"tracking.mlflow.uri={mlflow_uri}"]
+def run_cli(*overrides: str, mlflow_uri: str, out_dir: Path | None = None, env: dict[str, str] | None = None,
+            timeout: float = 600, prefix: list[str] | None = None) -> subprocess.CompletedProcess:
+    """``python -m pipeline`` with ``overrides`` (behind ``prefix``, e.g. ``unshare -rn``)."""
+    args = [*(prefix or []), sys.executable, "-m", "pipeline", *overrides, f"tracking.mlflow.uri={mlflow_uri}"]
     if out_dir is not None:
         args.append(f"hydra.run.dir={out_dir}")
     full_env = {**os.environ, **(env or {})}

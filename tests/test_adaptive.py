@@ -46,7 +46,8 @@ def test_closed_loop_records_then_replays_offline_identically(tmp_path, trained_
     SQP stops there on 6 of 6 seeds, three iterations a cycle on 4, two on none (with the model that
     `make run` trains, every bench seed and comparison repeat descends)."""
     cache_dir = tmp_path / "cache"
-    first, updates = _adaptive_run(tmp_path / "a", trained_weights, cache_dir, mlflow_db, "terrain=block")
+    first, updates = _adaptive_run(tmp_path / "a", trained_weights, cache_dir, mlflow_db, "terrain=block",
+                                   "llm.cache.mode=record")
     second, replayed = _adaptive_run(tmp_path / "b", trained_weights, cache_dir, mlflow_db, "terrain=block",
                                      "llm.cache.mode=replay", env=offline_env())
     assert first["success"] and first["adapt_instructions"] >= 2 and first["adapt_applied"] >= 2

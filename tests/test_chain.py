@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import yaml
 
+from pipeline.results import read_ledger
 from pipeline.sim.terrain import build_terrain
 from pipeline.stages.generalize import segments
 from tests.conftest import mlflow_runs, run_cli
@@ -16,17 +17,25 @@ from tests.test_sim import config
 
 def test_the_smoke_chain_end_to_end(tmp_path) -> None:
     db = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    proc = run_cli("stage=all", "+experiment=smoke", mlflow_uri=db, out_dir=tmp_path / "all")
+    proc = run_cli("stage=all", "+experiment=smoke", "llm.cache.mode=record", f"llm.cache.dir={tmp_path / 'cache'}",
+                   mlflow_uri=db, out_dir=tmp_path / "all")
     assert proc.returncode == 0, proc.stderr[-3000:]
-    proc = run_cli("+experiment=[compare,smoke]", "hydra/launcher=local_parallel", "repeat=0",
-                   f"hydra.sweep.dir={tmp_path / 'cmp'}", mlflow_uri=db)
+    proc = run_cli("+experiment=[compare,smoke]", "hydra/launcher=local_parallel", "repeat=0", "llm.cache.mode=record",
+                   f"llm.cache.dir={tmp_path / 'cache'}", f"hydra.sweep.dir={tmp_path / 'cmp'}", mlflow_uri=db)
     assert proc.returncode == 0, proc.stderr[-3000:]
     proc = run_cli("+experiment=[sweep_optuna,smoke]", "terrain=stairs_down", "hydra.sweeper.n_trials=2",
                    f"hydra.sweep.dir={tmp_path / 'sweep'}", mlflow_uri=db)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    proc = run_cli("stage=report", "+experiment=smoke", f"report.dir={tmp_path / 'report'}", mlflow_uri=db,
-                   out_dir=tmp_path / "rep")
+    proc = run_cli("stage=report", "+experiment=smoke", f"report.dir={tmp_path / 'report'}",
+                   f"llm.cache.dir={tmp_path / 'cache'}", mlflow_uri=db, out_dir=tmp_path / "rep")
     assert proc.returncode == 0, proc.stderr[-3000:]
+    # the ledger: every episode behind the report, and exactly the LLM records they used beside it
+    ledger = read_ledger(tmp_path / "report" / "runs.csv")
+    assert [r["section"] for r in ledger] == ["comparison"] * 12 + ["generalization", "sweep"]
+    used = {k for r in ledger for k in r["llm_keys"].split()}
+    assert used and {p.stem for p in (tmp_path / "report" / "llm").glob("*.json")} == used
+    assert all(r["llm_keys"] for r in ledger if r["controller"] == "nmpc_adaptive")
+    assert all(json.loads(r["overrides"]) == {"+experiment": "smoke"} for r in ledger if r["section"] != "sweep")
 
     summary = json.loads((tmp_path / "report" / "comparison.json").read_text())
     assert set(summary["aggregate"]) == {"nmpc_adaptive", "nmpc_fixed", "ppo", "geometric"}

@@ -247,6 +247,46 @@ def test_an_infeasible_qp_is_a_failure_and_a_safe_stop() -> None:
         np.testing.assert_allclose(u, 0.0)
 
 
+TARGETS = ("native", "x86-64-v3", "x86-64")  # this CPU (AVX-512 here), AVX2 + FMA, SSE2 only
+
+
+def test_the_compiled_model_gives_the_same_bits_on_every_target(random_model, tmp_path, monkeypatch) -> None:
+    """Builds for AVX-512, AVX2 and SSE2 give bit-identical F and J; with FMA contraction left to the
+    compiler they would not (the check can fail)."""
+    _, weights = random_model
+    f, _, _ = learned_model(weights)
+    columns = Problem.build(f, 12, 32, 4).columns
+    X = np.random.default_rng(5).normal(size=(n_inputs(32, 4), 12))
+
+    def outputs(march: str, build_dir: Path) -> list[np.ndarray]:
+        compiled, _ = compiled_model.build(weights, 12, columns, build_dir, march)
+        F, J = compiled(X)
+        return [np.asarray(F), np.asarray(J.nonzeros())]
+
+    native = outputs("native", tmp_path / "a")
+    for march in TARGETS[1:]:
+        for got, want in zip(outputs(march, tmp_path / "a"), native, strict=True):
+            np.testing.assert_array_equal(got, want)
+    flags = compiled_model.cflags
+    monkeypatch.setattr(compiled_model, "cflags", lambda march: [f for f in flags(march) if f != "-ffp-contract=off"])
+    fused, unfused = outputs("x86-64-v3", tmp_path / "b"), outputs("x86-64", tmp_path / "b")
+    assert not np.array_equal(fused[0], unfused[0])
+
+
+def test_a_closed_loop_is_the_same_bits_for_every_target(trained_weights) -> None:
+    """The NMPC (model and plan functions compiled per target) drives the same trajectory to the last bit."""
+    logs = []
+    for march in TARGETS:
+        cfg = config("controller=nmpc_fixed", "terrain=block", f"controller.solver.march={march}")
+        f, _, _ = learned_model(trained_weights)
+        mpc = NeuralMpc(cfg.controller, cfg.robot, cfg.sim, f, model_functions(cfg.controller, trained_weights, 32, 4))
+        _, commands, log = run_closed_loop(cfg, mpc, steps=60)
+        logs.append((commands, log["state"]))
+    for commands, states in logs[1:]:
+        np.testing.assert_array_equal(commands, logs[0][0])
+        np.testing.assert_array_equal(states, logs[0][1])
+
+
 def test_closed_loop_on_a_block_with_the_learned_model(trained_weights) -> None:
     cfg = config("controller=nmpc_fixed", "terrain=block")
     f, _, _ = learned_model(trained_weights)
@@ -294,7 +334,8 @@ def test_bench_nmpc_runs_every_backend_at_a_small_scale(trained_weights, tmp_pat
     assert proc.returncode == 0, proc.stderr[-3000:]
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert metrics["problems"] == 12 and metrics["rti_failures"] == 0 and metrics["ipopt_failures"] == 0
-    for backend in ("cycle", "cycle_casadi", "cycle_converged", "solve_ipopt", "cycle_hidden32"):
+    assert metrics["x86_64_v3_identical_plans"] == 12  # AVX2 + FMA build, the same bits as this CPU's
+    for backend in ("cycle", "cycle_x86_64_v3", "cycle_casadi", "cycle_converged", "solve_ipopt", "cycle_hidden32"):
         assert 0 < metrics[f"wall_{backend}_ms_median"] <= metrics[f"wall_{backend}_ms_p99"]
     assert np.isfinite([metrics["rti_cost_gap_median"], metrics["closed_loop_cost_gap"]]).all()
     assert metrics["closed_loop_rti_block_0_cycles"] == metrics["closed_loop_converged_block_0_cycles"] == 12

@@ -35,5 +35,6 @@ solver:
   merit_penalty: 100.0      # ρ of the merit cost + ρ‖d‖₁ (above the gap multipliers)
   qp: daqp                  # CasADi conic plugin for the condensed QP: daqp | qrqp | qpoases | osqp
   model: compiled           # f_θ's linearisation: compiled (generated C, gcc) | casadi (CasADi's VM) | l4casadi (optional)
-  build_dir: ${paths.root}/.build/nmpc  # compiled models, one shared library per weights/horizon/CPU
+  march: native             # the compiled model's target (gcc -march): native, x86-64-v3, … — the same bits on every one
+  build_dir: ${paths.root}/.build/nmpc  # compiled models, one shared library per weights/horizon/flags/CPU
   deadline_ms: 50.0         # a slower solve counts as failed: shifted plan, then safe stop

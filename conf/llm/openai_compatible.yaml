@@ -15,3 +15,4 @@ deadline_s: 45.0
 cache:
   mode: record
   dir: ${paths.root}/cache
+  records: ${.dir}/llm   # the committed records

@@ -16,3 +16,4 @@ deadline_s: 45.0         # overall, retries included; past it λ_{t−1} stays
 cache:
   mode: replay           # replay | record | refresh | off
   dir: ${paths.root}/cache
+  records: ${.dir}/llm   # the committed records

@@ -26,5 +26,6 @@ max_retries: 0
 backoff_s: 0.0
 deadline_s: 1.0
 cache:
-  mode: record           # no network behind it: a miss is computed and stored locally
+  mode: replay           # records only when asked (llm.cache.mode=record: `make run` does); verify and CI never record
   dir: ${paths.root}/cache
+  records: ${.dir}/llm   # the committed records (reports/runs.csv names the ones the report used)

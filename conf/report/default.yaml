@@ -20,3 +20,6 @@ paper:
     ppo: 67
   ablation: "Type 3 (full loss) gives the most accurate and stable rollouts for every component"
   generalize: "feasible configurations and bounded pitch at every height, no retraining"
+# Where the LLM cache records of the ledger's episodes are committed: the report stage exports exactly
+# those from the local cache and deletes every other record there.
+llm_records: ${paths.root}/cache/llm

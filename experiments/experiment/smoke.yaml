@@ -18,3 +18,4 @@ ppo:
   checkpoint_every: 1024
 report:
   dir: ${paths.root}/outputs/report_smoke   # the committed reports/ come from the full chain only
+  llm_records: ${report.dir}/llm            # its LLM records beside it (`make golden` copies both to tests/golden/)

@@ -2,18 +2,24 @@
 
 Key = SHA-256 of canonical JSON (sorted keys, fixed separators, no NaN; integral numbers as ints,
 numpy scalars as Python numbers) of {key schema, provider, model, prompt template version,
-messages, the allow-listed sampling parameters}. Entries hold the request, the response text and
-metadata (returned model, created, SDK, latency, token usage) — never keys, headers or base URLs —
-and only successful, parseable answers are stored.
+messages, the allow-listed sampling parameters}. Entries hold the request, the response text, the
+SHA-256 of the response (so an edited answer is caught as surely as an edited prompt) and metadata
+(returned model, created, SDK, latency, token usage) — never keys, headers or base URLs — and only
+successful, parseable answers are stored.
 
 Modes (``llm.cache.mode``): ``replay`` never calls the client, a miss is an error naming the key;
 ``record`` serves hits and stores misses; ``refresh`` calls and overwrites; ``off`` calls and
 stores nothing. A per-key file lock makes concurrent workers of a multirun send one request per
 key; diskcache (SQLite) keeps entries whole across processes.
 
-Two forms on disk under ``llm.cache.dir``: ``.diskcache/`` (git-ignored, fast lookups) and
-``llm/<key>.json`` (committed, one reviewable JSON record per entry), imported into diskcache on
-first use. ``python -m pipeline.adapt.cache list|show|verify|export|import`` moves between them.
+Two forms on disk: ``llm.cache.dir/.diskcache/`` (git-ignored, fast lookups) and
+``llm.cache.records/<key>.json`` (committed, one reviewable JSON record per entry). Every committed
+record is checked when a cache opens and imported where diskcache lacks it or holds something else;
+a record with a problem (its key not the hash of its request, its digest not that of its response,
+an unknown schema, not JSON) is an error naming the file. Diskcache entries are checked against
+their key and digest on every read. ``python -m pipeline.adapt.cache list|show|verify|export|import|
+prune`` moves between the forms; ``prune --keep LEDGER`` keeps only the records a ledger
+(``reports/runs.csv``) names.
 """
 
 import argparse
@@ -33,7 +39,7 @@ from pipeline import REPO_ROOT
 from pipeline.adapt.clients import SAMPLING_KEYS, Completion, LlmRequest
 from pipeline.errors import ConfigError, InputError, PipelineError
 
-KEY_SCHEMA = 1
+KEY_SCHEMA = 2  # 2: records carry response_sha256
 MODES = ("replay", "record", "refresh", "off")
 # what must never be stored: credentials, headers, endpoints
 _FORBIDDEN_FIELDS = {"api_key", "authorization", "headers", "base_url", "base_http_api_url"}
@@ -86,13 +92,34 @@ def _request_of(entry: dict) -> LlmRequest:
     return LlmRequest(r["provider"], r["model"], r["template_version"], r["messages"], r["sampling"])
 
 
+def response_digest(response: dict[str, Any]) -> str:
+    return hashlib.sha256(dumps(response).encode()).hexdigest()
+
+
 def make_entry(request: LlmRequest, completion: Completion) -> dict[str, Any]:
     doc = request_document(request)
-    return canonical({"key": request_key(request), "request": doc,
-                      "response": {"text": completion.text, "returned_model": completion.returned_model,
-                                   "finish_reason": completion.finish_reason, "usage": completion.usage},
+    response = canonical({"text": completion.text, "returned_model": completion.returned_model,
+                          "finish_reason": completion.finish_reason, "usage": completion.usage})
+    return canonical({"key": request_key(request), "request": doc, "response": response,
+                      "response_sha256": response_digest(response),
                       "meta": {"created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
                                "sdk": completion.sdk, "latency_s": round(completion.latency_s, 4)}})
+
+
+def integrity_problem(entry: Any) -> str | None:
+    """Why an entry is not what its key and digest say (None: it is): a changed prompt or answer, or
+    a record of another schema."""
+    try:
+        schema = entry["request"]["schema"]
+        if schema != KEY_SCHEMA:
+            return f"schema version {schema!r} is not {KEY_SCHEMA} (re-record it)"
+        if request_key(_request_of(entry)) != entry["key"]:
+            return "its key is not the hash of its request (the prompt or a setting was edited)"
+        if response_digest(entry["response"]) != entry["response_sha256"]:
+            return "response_sha256 is not the hash of its response (the answer was edited)"
+    except (KeyError, TypeError, ValueError) as exc:
+        return f"malformed entry ({type(exc).__name__}: {exc})"[:200]
+    return None
 
 
 def completion_of(entry: dict) -> Completion:
@@ -103,14 +130,11 @@ def completion_of(entry: dict) -> Completion:
 
 def problems(entry: Any, parseable: Callable[[str], bool]) -> list[str]:
     """Why an entry must not be served or committed (empty: fine)."""
-    try:
-        if request_key(_request_of(entry)) != entry["key"]:
-            return ["its key is not the hash of its request"]
-        found = []
-        if not parseable(entry["response"]["text"]):
-            found.append("the response holds no JSON object")
-    except (KeyError, TypeError, ValueError) as exc:
-        return [f"malformed entry ({type(exc).__name__}: {exc})"[:200]]
+    if (problem := integrity_problem(entry)) is not None:
+        return [problem]
+    found = []
+    if not parseable(entry["response"]["text"]):
+        found.append("the response holds no JSON object")
 
     def walk(node: Any, where: str) -> None:
         if isinstance(node, dict):
@@ -127,32 +151,40 @@ def problems(entry: Any, parseable: Callable[[str], bool]) -> list[str]:
     return found
 
 
-def committed_problems(directory: Path) -> list[tuple[Path, str]]:
-    """Every problem of the committed records, file by file."""
+def read_record(path: Path) -> tuple[dict | None, list[str]]:
+    """(the committed record, its problems)."""
     from pipeline.adapt.gate import has_json_object
 
-    found = []
-    for path in sorted(directory.glob("*.json")) if directory.is_dir() else []:
-        try:
-            entry = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            found.append((path, f"not a JSON cache record ({exc})"))
-            continue
-        bad = problems(entry, has_json_object)
-        if not bad and entry["key"] != path.stem:
-            bad = ["the file name is not the entry's key"]
-        found += [(path, p) for p in bad]
-    return found
+    try:
+        entry = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        return None, [f"not a JSON cache record ({type(exc).__name__}: {exc})"[:200]]
+    bad = problems(entry, has_json_object)
+    if not bad and entry["key"] != path.stem:
+        bad = ["the file name is not the entry's key"]
+    return entry, bad
+
+
+def committed_problems(directory: Path) -> list[tuple[Path, str]]:
+    """Every problem of the committed records, file by file."""
+    return [(path, p) for path in record_paths(directory) for p in read_record(path)[1]]
+
+
+def record_paths(directory: Path) -> list[Path]:
+    return sorted(directory.glob("*.json")) if directory.is_dir() else []
 
 
 class LlmCache:
-    def __init__(self, directory: Path, mode: str):
+    """``directory``: where ``.diskcache/`` lives; ``records``: the committed records (default
+    ``directory/llm``)."""
+
+    def __init__(self, directory: Path, mode: str, records: Path | None = None):
         if mode not in MODES:
             raise ConfigError(f"llm.cache.mode={mode!r}: one of {', '.join(MODES)}")
         import diskcache
 
         self.mode, self.dir = mode, Path(directory)
-        self.committed = self.dir / "llm"
+        self.committed = Path(records) if records is not None else self.dir / "llm"
         self._locks = self.dir / ".diskcache" / "locks"
         self._locks.mkdir(parents=True, exist_ok=True)
         self.db = diskcache.Cache(str(self.dir / ".diskcache" / "entries"))
@@ -169,28 +201,34 @@ class LlmCache:
         self.close()
 
     def import_committed(self, overwrite: bool = False) -> int:
-        """Load ``llm/<key>.json`` records missing from diskcache; a record with a problem is an error."""
-        paths = sorted(self.committed.glob("*.json")) if self.committed.is_dir() else []
-        todo = [p for p in paths if overwrite or p.stem not in self.db]
-        if not todo:
-            return 0
-        bad = committed_problems(self.committed)
-        if bad:
-            raise InputError("; ".join(f"{path}: {problem}" for path, problem in bad[:3])
-                             + " (python -m pipeline.adapt.cache verify lists all)")
-        for path in todo:
-            self.db.set(path.stem, dumps(json.loads(path.read_text())))
-        return len(todo)
+        """Check every committed record; load those diskcache lacks or holds otherwise (all with
+        ``overwrite``). The first record with a problem is an error naming its file."""
+        loaded = 0
+        for path in record_paths(self.committed):
+            entry, bad = read_record(path)
+            if bad:
+                raise InputError(f"{path}: {bad[0]} (python -m pipeline.adapt.cache verify lists every problem)")
+            text = dumps(entry)
+            if overwrite or self.db.get(path.stem) != text:
+                self.db.set(path.stem, text)
+                loaded += 1
+        return loaded
 
     def get(self, key: str) -> dict | None:
+        """The entry under ``key``, checked against its key and digest; None when there is none."""
         raw = self.db.get(key)
         if raw is None:
             return None
+        where = f"{self.dir / '.diskcache'}: entry {key}"
         try:
-            return json.loads(raw)
+            entry = json.loads(raw)
         except (TypeError, json.JSONDecodeError) as exc:
-            raise InputError(f"{self.dir / '.diskcache'}: entry {key} is corrupt ({exc}); delete the folder "
-                             "to rebuild it from llm/") from exc
+            raise InputError(f"{where} is corrupt ({exc}); delete the folder to rebuild it from "
+                             f"{self.committed}") from exc
+        problem = integrity_problem(entry) or (None if entry["key"] == key else "it is stored under another key")
+        if problem:
+            raise InputError(f"{where}: {problem}; delete the folder to rebuild it from {self.committed}")
+        return entry
 
     def stored_keys(self) -> list[str]:
         return sorted(self.db.iterkeys())
@@ -223,22 +261,36 @@ class LlmCache:
                 f"{instruction[:160]}. Record it with llm.cache.mode=record (the provider must be reachable) "
                 f"or run llm=rules")
 
-    def export(self, provider: str | None = None) -> list[Path]:
-        """diskcache → ``llm/<key>.json`` (the form to commit)."""
-        self.committed.mkdir(parents=True, exist_ok=True)
+    def export(self, provider: str | None = None, keys: list[str] | None = None,
+               into: Path | None = None) -> list[Path]:
+        """diskcache → ``<records>/<key>.json`` (the form to commit): every entry, those of ``provider``,
+        or exactly ``keys`` (a key diskcache lacks is an error), into ``into`` (default: the records)."""
+        into = Path(into) if into is not None else self.committed
+        into.mkdir(parents=True, exist_ok=True)
         written = []
-        for key in self.stored_keys():
+        for key in self.stored_keys() if keys is None else list(dict.fromkeys(keys)):
             entry = self.get(key)
+            if entry is None:
+                raise InputError(f"cache export: no entry {key} in {self.dir / '.diskcache'} (was the episode "
+                                 "that used it run with this llm.cache.dir?)")
             if provider and entry["request"]["provider"] != provider:
                 continue
-            path = self.committed / f"{key}.json"
-            fd, tmp = tempfile.mkstemp(dir=self.committed, suffix=".tmp")
+            path = into / f"{key}.json"
+            fd, tmp = tempfile.mkstemp(dir=into, suffix=".tmp")
             with os.fdopen(fd, "w") as fh:
                 fh.write(json.dumps(entry, sort_keys=True, indent=1, ensure_ascii=False) + "\n")
             os.chmod(tmp, 0o644)
             os.replace(tmp, path)
             written.append(path)
         return written
+
+
+def prune(records: Path, keep: set[str]) -> list[Path]:
+    """Delete the committed records whose key is not in ``keep``; return what was deleted."""
+    gone = [p for p in record_paths(records) if p.stem not in keep]
+    for path in gone:
+        path.unlink()
+    return gone
 
 
 # ------------------------------------------------------------------------------------------- CLI
@@ -255,8 +307,18 @@ def main(argv: list[str] | None = None) -> int:
     export = sub.add_parser("export", help="write diskcache entries to llm/<key>.json for committing")
     export.add_argument("--provider")
     sub.add_parser("import", help="load llm/<key>.json into diskcache, overwriting")
+    prune_cmd = sub.add_parser("prune", help="delete the committed records that no ledger names")
+    prune_cmd.add_argument("--keep", type=Path, action="append", required=True, metavar="LEDGER",
+                           help="a ledger (reports/runs.csv) whose llm_keys stay; repeatable")
     args = parser.parse_args(argv)
     try:
+        if args.command == "prune":
+            from pipeline.results import ledger_keys
+
+            gone = prune(args.dir / "llm", set(ledger_keys(args.keep)))
+            print(f"pruned {len(gone)} record(s) from {args.dir / 'llm'}; "
+                  f"{len(record_paths(args.dir / 'llm'))} kept")
+            return 0
         with LlmCache(args.dir, "off" if args.command in ("verify", "import") else "record") as cache:
             if args.command == "list":
                 for key in cache.stored_keys():

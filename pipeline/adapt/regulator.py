@@ -48,7 +48,7 @@ class LanguageRegulator:
     def __init__(self, llm: DictConfig, adapt: DictConfig):
         self.llm, self.editable = llm, EditableSet.from_config(adapt)
         self.model, self.sampling = model_id(llm), sampling_of(llm)
-        self.cache = LlmCache(Path(llm.cache.dir), str(llm.cache.mode))
+        self.cache = LlmCache(Path(llm.cache.dir), str(llm.cache.mode), Path(llm.cache.records))
         self._client: Client | None = None  # built on the first miss: replay needs no key and no SDK
 
     def close(self) -> None:

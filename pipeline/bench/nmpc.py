@@ -11,7 +11,9 @@ states (warm starts), per backend:
 - ``ipopt``: the same NLP (multiple shooting, the model as CasADi MX, limited-memory Hessian),
   the naive reference, on every ``bench.ipopt_every``-th problem (it takes seconds a solve);
 - ``rti_l4casadi``: the same cycle with the model through L4CasADi, the paper's path, when that
-  optional package is installed (reported as not installed otherwise).
+  optional package is installed (reported as not installed otherwise);
+- ``rti_x86-64-v3``: the fast path compiled for AVX2 + FMA instead of this CPU, its plans compared
+  bit for bit with the native build's (the generated C gives the same bits on every target).
 Costs are the objective (eq. 7a) of each backend's input plan with its states rolled out through
 f_θ, so a plan whose dynamics gaps are still open is scored by what it would really do. The cost
 gap of the fast path against the converged SQP is reported per problem (open loop) and over whole
@@ -146,6 +148,19 @@ def replay(mpc: NeuralMpc, problems: list[Problem], desc: str) -> tuple[np.ndarr
     return np.array(times), np.array(costs)
 
 
+def identical_plans(a: NeuralMpc, b: NeuralMpc, problems: list[Problem]) -> int:
+    """On how many recorded problems two builds of the controller plan the same bits."""
+    same = 0
+    for obs, state in problems:
+        plans = []
+        for mpc in (a, b):
+            restore(mpc, state)
+            mpc(obs)
+            plans.append(None if mpc.plan is None else mpc.plan.copy())
+        same += plans[0] is not None and plans[1] is not None and np.array_equal(plans[0], plans[1])
+    return same
+
+
 def ipopt_solver(mpc: NeuralMpc) -> ca.Function:
     """The naive reference: the same multiple-shooting NLP handed to ipopt as it stands."""
     problem, H = mpc.problem, mpc.H
@@ -208,6 +223,12 @@ def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int | bool], 
     metrics["rti_failures"] = int(np.sum(~np.isfinite(rti_cost)))
     rows.append((f"rti_compiled: full cycle, hidden {meta['hidden']} (median / p99)",
                  f"{np.median(rti_ms):.3f} / {np.percentile(rti_ms, 99):.3f}", "ms (target ≤ 1 / ≤ 3)"))
+    portable = fast_path(cfg, weights, march="x86-64-v3")
+    v3_ms, _ = replay(portable, problems, "rti_x86-64-v3")
+    timing(metrics, rows, "cycle_x86_64_v3", "rti_x86-64-v3: full cycle, built for AVX2 + FMA", v3_ms)
+    metrics["x86_64_v3_identical_plans"] = identical_plans(mpc, portable, problems)
+    rows.append(("rti_x86-64-v3: plans bit-identical to the native build's",
+                 f"{metrics['x86_64_v3_identical_plans']} / {len(problems)}", "problems"))
     vm_ms, _ = replay(fast_path(cfg, weights, "casadi"), problems, "rti_casadi")
     timing(metrics, rows, "cycle_casadi", "rti_casadi: full cycle, model in CasADi's VM", vm_ms)
     conv_ms, conv_cost = replay(converged, problems, "sqp_converged")

@@ -4,9 +4,9 @@ The NMPC linearises the model at the H stage inputs of every cycle: 12 forward p
 Jacobians of a 100 → 3 × 128 → 5 residual MLP, ~4 M multiply-adds — 90 % of a cycle in CasADi's
 virtual machine, whose dense layers (like CasADi's generated C) are scalar sparse loops at ~1 GFLOP/s
 here. This module writes the network as batched, register-blocked matrix products over the H stages
-(GCC vector extensions, ``-O3 -march=native``: AVX-512/AVX2 where the CPU has them), the forward
-pass in double and the Jacobian in single precision (relative error ~1e-7, ample for a Gauss–Newton
-step), with the weights compiled in, and hands CasADi the functions
+(GCC vector extensions, ``-O3 -march=<controller.solver.march>``: AVX-512/AVX2 where the CPU has
+them), the forward pass in double and the Jacobian in single precision (relative error ~1e-7, ample
+for a Gauss–Newton step), with the weights compiled in, and hands CasADi the functions
 
     f_theta_lin(X) → (F, J)    X: n_in × H stage inputs;  F: 5 × H increments f_θ(x_j);
                                J: block diagonal (5H × n_v·H), stage j's ∂f_θ/∂x_v
@@ -22,7 +22,13 @@ The NMPC problem's own small maps are generated here too (``plan_functions``): t
 X = T w + L m and the condensing recursion, whose sparse products and slices cost CasADi's VM more
 than the model's linearisation does in C.
 
-Each shared library is built once per (source, compiler, CPU) and kept in ``build_dir``.
+The results are the same bits on every x86-64 CPU, whatever vector width the build targets: every
+output element is one sequential sum in a fixed order (the register blocks split rows and columns,
+never a sum), the one horizontal sum (the head) has a fixed 8-lane order, the matrix products and
+the tanh polynomial use explicit fused multiply–adds (the FMA instruction, or libm's exact ``fma``
+on a target without it), and ``-ffp-contract=off`` keeps the compiler from fusing any other multiply
+and add by target (a fused operation rounds once, a separate pair twice). Each shared library is built once per (source, compiler, flags,
+CPU) and kept in ``build_dir``.
 """
 
 import hashlib
@@ -37,8 +43,13 @@ import numpy as np
 
 from pipeline.errors import InputError
 
-SOURCE_VERSION = "f_theta_lin-v5"
-CFLAGS = ["-O3", "-march=native", "-fPIC", "-shared", "-fno-math-errno", "-fno-strict-aliasing"]
+SOURCE_VERSION = "f_theta_lin-v7"
+
+
+def cflags(march: str) -> list[str]:
+    """The compiler flags for a target (``native``, ``x86-64-v3``, …): IEEE operations one by one."""
+    return ["-O3", f"-march={march}", "-ffp-contract=off", "-fPIC", "-shared", "-fno-math-errno",
+            "-fno-strict-aliasing"]
 
 _GEMM = r"""
 /* C (M × N) += A (M × K) · B (K × N), row-major, register-blocked ROWS rows × NQ vectors;
@@ -53,8 +64,8 @@ static void GEMM(int M, int N, int K, const REAL *A, int lda, const REAL *B, int
         VEC b[NQ];
         for (int q = 0; q < NQ; ++q) b[q] = *(const VEC *)(B + k * ldb + n + q * WIDTH);
         for (int i = 0; i < ROWS; ++i) {
-          REAL s = a[i * lda + k];
-          for (int q = 0; q < NQ; ++q) c[i][q] += s * b[q];
+          VEC s = (VEC){0} + a[i * lda + k];
+          for (int q = 0; q < NQ; ++q) c[i][q] = FMA(s, b[q], c[i][q]);
         }
       }
       for (int i = 0; i < ROWS; ++i)
@@ -64,7 +75,7 @@ static void GEMM(int M, int N, int K, const REAL *A, int lda, const REAL *B, int
       VEC c[ROWS] = {0};
       for (int k = 0; k < K; ++k) {
         VEC b = *(const VEC *)(B + k * ldb + n);
-        for (int i = 0; i < ROWS; ++i) c[i] += a[i * lda + k] * b;
+        for (int i = 0; i < ROWS; ++i) c[i] = FMA((VEC){0} + a[i * lda + k], b, c[i]);
       }
       for (int i = 0; i < ROWS; ++i) *(VEC *)(C + (m + i) * ldc + n) += c[i];
     }
@@ -74,8 +85,8 @@ static void GEMM(int M, int N, int K, const REAL *A, int lda, const REAL *B, int
 
 
 def _gemm(name: str, real: str, vec: str, width: str, rows: str, nq: str) -> str:
-    return (_GEMM.replace("GEMM", name).replace("REAL", real).replace("VEC", vec).replace("WIDTH", width)
-            .replace("ROWS", rows).replace("NQ", nq))
+    return (_GEMM.replace("GEMM", name).replace("REAL", real).replace("FMA", f"fma_{vec}").replace("VEC", vec)
+            .replace("WIDTH", width).replace("ROWS", rows).replace("NQ", nq))
 
 
 _PRELUDE = r"""
@@ -87,10 +98,12 @@ _PRELUDE = r"""
 """
 
 _KERNELS = _PRELUDE + r"""
-/* Vector widths and register blocks from the target (-march=native): AVX-512 8 doubles/16 floats,
-   blocks of 4 rows × 4 vectors (double, H rows) and 12 × 2 (float, 5H rows) in its 32 registers;
-   AVX/AVX2 4/8, 4 × 2 and 6 × 2 in 16; else SSE2 2/4 likewise — GCC lowers a vector type the target
-   lacks to scalar code. The forward pass runs in double (F exact to CasADi's), the Jacobian in float. */
+/* Vector widths and register blocks from the target (-march): AVX-512 8 doubles/16 floats, blocks
+   of 4 rows × 4 vectors (double, H rows) and 12 × 2 (float, 5H rows) in its 32 registers; AVX/AVX2
+   4/8, 4 × 2 and 6 × 2 in 16; else SSE2 2/4 likewise — GCC lowers a vector type the target lacks to
+   scalar code. Widths and blocks only choose which elements are computed together: each element's
+   arithmetic, and so its bits, is the same on every target. The forward pass runs in double (F exact
+   to CasADi's), the Jacobian in float. */
 #if defined(__AVX512F__)
 #define VW 8
 #define NQ 4
@@ -105,8 +118,36 @@ _KERNELS = _PRELUDE + r"""
 #define ROWS_F 6
 #endif
 typedef double vd __attribute__((vector_size(8 * VW), aligned(8)));
+typedef double vd8 __attribute__((vector_size(64), aligned(8)));  /* the head's fixed 8-lane sum */
 typedef float vf __attribute__((vector_size(8 * VW), aligned(4)));
 #define VWF (2 * VW)
+
+/* a·b + c rounded once (IEEE fma), lane by lane: the FMA instruction where the target has it, libm's
+   fma (exact, so the same bits, slower) where it does not. Written out, because the compiler's own
+   contraction of a·b + c depends on the target; -ffp-contract=off forbids it everywhere else. */
+#include <immintrin.h>
+static inline vd fma_vd(vd a, vd b, vd c) {
+#if defined(__AVX512F__)
+  return (vd)_mm512_fmadd_pd((__m512d)a, (__m512d)b, (__m512d)c);
+#elif defined(__FMA__) && defined(__AVX__)
+  return (vd)_mm256_fmadd_pd((__m256d)a, (__m256d)b, (__m256d)c);
+#else
+  vd r;
+  for (int q = 0; q < VW; ++q) r[q] = fma(a[q], b[q], c[q]);
+  return r;
+#endif
+}
+static inline vf fma_vf(vf a, vf b, vf c) {
+#if defined(__AVX512F__)
+  return (vf)_mm512_fmadd_ps((__m512)a, (__m512)b, (__m512)c);
+#elif defined(__FMA__) && defined(__AVX__)
+  return (vf)_mm256_fmadd_ps((__m256)a, (__m256)b, (__m256)c);
+#else
+  vf r;
+  for (int q = 0; q < VWF; ++q) r[q] = fmaf(a[q], b[q], c[q]);
+  return r;
+#endif
+}
 
 @GEMM_DOUBLE@
 @GEMM_FLOAT@
@@ -128,7 +169,7 @@ static inline vd vtanh(vd x) {
   static const double c[13] = {1.0 / 479001600.0, 1.0 / 39916800.0, 1.0 / 3628800.0, 1.0 / 362880.0,
                                1.0 / 40320.0, 1.0 / 5040.0, 1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0,
                                1.0 / 6.0, 0.5, 1.0, 1.0};
-  for (int i = 0; i < 13; ++i) p = p * r + c[i];
+  for (int i = 0; i < 13; ++i) p = fma_vd(p, r, VD(c[i]));
   vd e = p * (vd)((((vi)k - (vi)VD(0x1.8p52)) + 1023) << 52);
   vd t = 1.0 - 2.0 / (e + 1.0);
   return (vd)((vi)t | sign);
@@ -157,8 +198,9 @@ static _Thread_local struct {
 #define WORK_D (2 * HP * NH)
 #define WORK (WORK_D + (2 * MP * NH + MP * NVP + 1) / 2)
 
-/* forward: input layer (normalisation folded in), residual tanh blocks, linear head (one vector
-   dot product per stage and output), into ``last``. */
+/* forward: input layer (normalisation folded in), residual tanh blocks, linear head (one 8-lane
+   dot product per stage and output, lanes summed in order: the same sum on every target), into
+   ``last``. */
 static void forward(const double *x, double *w) {
   double *X = last.X, *h = last.h, *S = last.S, *z = w, *t = z + HP * NH;
   last.valid = 0;
@@ -175,10 +217,10 @@ static void forward(const double *x, double *w) {
   }
   for (int j = 0; j < H; ++j)
     for (int o = 0; o < NO; ++o) {
-      vd acc = {0};
-      for (int i = 0; i < NH; i += VW) acc += *(const vd *)(WH + o * NH + i) * *(const vd *)(h + j * NH + i);
+      vd8 acc = {0};
+      for (int i = 0; i < NH; i += 8) acc += *(const vd8 *)(WH + o * NH + i) * *(const vd8 *)(h + j * NH + i);
       double y = BH[o];
-      for (int q = 0; q < VW; ++q) y += acc[q];
+      for (int q = 0; q < 8; ++q) y += acc[q];
       last.F[j * NO + o] = y;
     }
   last.valid = 1;
@@ -288,7 +330,7 @@ def source(weights: dict[str, np.ndarray], meta: dict, horizon: int, varying: np
 
 
 def _cpu_key() -> str:
-    """The compiled code is specific to the CPU it was built on (-march=native)."""
+    """A native build is specific to the CPU it was built on (its instructions, not its results)."""
     try:
         flags = next(line for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("flags"))
     except (OSError, StopIteration):
@@ -296,10 +338,10 @@ def _cpu_key() -> str:
     return f"{platform.machine()} {flags}"
 
 
-def _library(src: str, stem: str, build_dir: Path) -> Path:
-    """``src`` compiled (once) into ``build_dir``, keyed by source, compiler, flags and CPU."""
-    cc = os.environ.get("CC", "gcc")
-    key = hashlib.sha256("\n".join([src, cc, *CFLAGS, _cpu_key()]).encode()).hexdigest()[:16]
+def _library(src: str, stem: str, build_dir: Path, march: str) -> Path:
+    """``src`` compiled (once) for ``march`` into ``build_dir``, keyed by source, compiler, flags and CPU."""
+    cc, flags = os.environ.get("CC", "gcc"), cflags(march)
+    key = hashlib.sha256("\n".join([src, cc, *flags, _cpu_key()]).encode()).hexdigest()[:16]
     lib = Path(build_dir) / f"{stem}_{key}.so"
     if not lib.exists():
         lib.parent.mkdir(parents=True, exist_ok=True)
@@ -307,7 +349,7 @@ def _library(src: str, stem: str, build_dir: Path) -> Path:
             c_file, tmp_lib = Path(tmp) / f"{stem}.c", Path(tmp) / lib.name
             c_file.write_text(src)
             try:
-                proc = subprocess.run([cc, *CFLAGS, str(c_file), "-o", str(tmp_lib), "-lm"],
+                proc = subprocess.run([cc, *flags, str(c_file), "-o", str(tmp_lib), "-lm"],
                                       capture_output=True, text=True)
             except FileNotFoundError as exc:
                 raise InputError(f"compiled model: no C compiler {cc!r} (set CC, or use "
@@ -318,14 +360,15 @@ def _library(src: str, stem: str, build_dir: Path) -> Path:
     return lib
 
 
-def build(weights_path: Path, horizon: int, varying: np.ndarray, build_dir: Path) -> tuple[ca.Function, ca.Function]:
+def build(weights_path: Path, horizon: int, varying: np.ndarray, build_dir: Path,
+          march: str = "native") -> tuple[ca.Function, ca.Function]:
     """Generate, compile (once) and load ``f_theta_lin`` and ``f_theta_fwd`` (X → F alone) for the model
     in ``weights_path``."""
     import json
 
     w = dict(np.load(weights_path))
     meta = json.loads(str(w.pop("meta")))
-    lib = str(_library(source(w, meta, horizon, np.asarray(varying, int)), "f_theta_lin", build_dir))
+    lib = str(_library(source(w, meta, horizon, np.asarray(varying, int)), "f_theta_lin", build_dir, march))
     return ca.external("f_theta_lin", lib), ca.external("f_theta_fwd", lib)
 
 
@@ -410,8 +453,8 @@ EXPORT int condensing_work(casadi_int *sz_arg, casadi_int *sz_res, casadi_int *s
 """
 
 
-def plan_functions(T: np.ndarray, L: np.ndarray, sources: np.ndarray,
-                   build_dir: Path) -> tuple[ca.Function, ca.Function]:
+def plan_functions(T: np.ndarray, L: np.ndarray, sources: np.ndarray, build_dir: Path,
+                   march: str = "native") -> tuple[ca.Function, ca.Function]:
     """The NMPC problem's own maps as generated C, the twins of ``Problem.stage_input_function`` and
     ``Problem.condensing`` (whose small sparse products cost the VM tens of microseconds each):
 
@@ -440,7 +483,7 @@ def plan_functions(T: np.ndarray, L: np.ndarray, sources: np.ndarray,
                    _array("LV", [L[l_rows, l_cols]]),
                    f"static const int SRC[{horizon}][{n_v}] = {{{table}}};\n",
                    _block_diagonal_pattern(horizon, n_v), _PLAN_FUNCTIONS])
-    lib = str(_library(src, "plan_functions", build_dir))
+    lib = str(_library(src, "plan_functions", build_dir, march))
     return ca.external("stage_inputs", lib), ca.external("condensing", lib)
 
 

@@ -152,7 +152,7 @@ def model_functions(ctrl: DictConfig, weights_path: Path, n_m: int, k: int) -> t
     if backend == "compiled":
         from pipeline.control import compiled_model
 
-        return compiled_model.build(weights_path, horizon, columns, Path(ctrl.solver.build_dir))
+        return compiled_model.build(weights_path, horizon, columns, Path(ctrl.solver.build_dir), str(ctrl.solver.march))
     if backend == "casadi":
         f, jac, _ = learned_model(weights_path)
         return vm_linearisation(f, jac, horizon, columns), f.map(horizon)
@@ -458,7 +458,7 @@ class NeuralMpc:
             from pipeline.control import compiled_model
 
             plan = compiled_model.plan_functions(self.problem.T, self.problem.L, self.problem.plan_sources,
-                                                 Path(ctrl.solver.build_dir))
+                                                 Path(ctrl.solver.build_dir), str(ctrl.solver.march))
         else:
             plan = self.problem.stage_input_function(), self.problem.condensing()
         self.s_lb, self.s_ub = np.asarray(ctrl.state_bounds.lower, float), np.asarray(ctrl.state_bounds.upper, float)

@@ -71,7 +71,7 @@ def adaptation_metrics(controller: AdaptiveNmpc, out_dir: Path, run: MlflowRun) 
     return {"adapt_instructions": len(updates), "adapt_applied": sum(bool(u.changed) for u in updates),
             "adapt_rejected": sum(bool(u.gate.get("rejected")) for u in updates),
             "adapt_errors": sum(u.error is not None for u in updates),
-            "adapt_dropped_keys": sum(len(u.dropped) for u in updates),
+            "adapt_dropped_keys": sum(len(u.dropped) for u in updates), "llm_model": controller.regulator.model,
             **{f"lambda_final.{n}": v for n, v in final.items()}}
 
 

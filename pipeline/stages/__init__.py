@@ -20,6 +20,7 @@ STAGES: dict[str, str] = {
     "train_ppo": "pipeline.stages.train_ppo",
     "generalize": "pipeline.stages.generalize",
     "report": "pipeline.stages.report",
+    "verify": "pipeline.stages.verify",
 }
 
 

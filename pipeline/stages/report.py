@@ -1,7 +1,9 @@
 """Stage ``report``: ``reports/`` from the latest finished experiments (found through MLflow).
 
 ``python -m pipeline stage=report`` (``make report`` runs every experiment first)
-→ ``reports/report.md``, ``reports/report.html``, ``reports/figures/``, ``reports/comparison.json``.
+→ ``reports/report.md``, ``reports/report.html``, ``reports/figures/``, ``reports/comparison.json``,
+the ledger ``reports/runs.csv`` (one row per episode behind a number, what ``stage=verify`` re-runs)
+and, in ``report.llm_records`` (``cache/llm/``), exactly the LLM cache records those episodes used.
 Sections: the comparison (Table II, Sec. V-D), generalisation (Fig. 7), the loss ablation (Figs. 4–5),
 the PPO baseline's training, the real-log IMU analysis (Fig. 8); a missing experiment is named with
 the command that produces it.
@@ -11,12 +13,15 @@ import datetime as dt
 import json
 import subprocess
 from pathlib import Path
+from typing import Any
 
 from omegaconf import DictConfig
 
+from pipeline.adapt.cache import LlmCache, prune
 from pipeline.metrics.penalties import TERMS
 from pipeline.report import Section, Source, child_runs, latest_comparison, latest_stage, sweeps, write
-from pipeline.results import Scalar, read_metrics
+from pipeline.results import Scalar, read_metrics, write_ledger
+from pipeline.tracking.ledger import episode_row
 from pipeline.tracking.mlflow import MlflowRun, ensure_experiment
 
 COMPONENTS = ("x", "z", "pitch", "front_flipper", "rear_flipper")
@@ -74,6 +79,20 @@ def comparison(src: Source | None, paper: DictConfig, client, exp_id: str) -> tu
     return s, {**summary, "provenance": provenance}
 
 
+def best_trials(found: list[Source]) -> list[tuple[Source, Any, Any]]:
+    """(sweep, its jobs on the terrain, the best job) per terrain, from the newest sweep of each terrain."""
+    import pandas as pd
+
+    best, seen = [], set()
+    for src in found:
+        jobs = pd.read_csv(src.directory / "summary.csv")
+        for terrain, group in jobs.groupby("terrain"):
+            if terrain not in seen:
+                seen.add(terrain)
+                best.append((src, group, group.loc[group.sweep_objective.idxmin()]))
+    return best
+
+
 def sweep(found: list[Source], compare_src: Source | None) -> Section:
     s = Section("λ sweeps: the black-box upper bound for adaptation (grid and Optuna)")
     if not found:
@@ -84,25 +103,20 @@ def sweep(found: list[Source], compare_src: Source | None) -> Section:
            "penalty + `compare.failure_cost` if it fails. Beside the best λ: the language-guided controller's and "
            "the paper-default fixed NMPC's mean objective on the same terrain (from the comparison).")
     runs = pd.read_csv(compare_src.directory / "runs.csv") if compare_src else pd.DataFrame()
-    rows, seen = [], set()
-    for src in found:
-        jobs = pd.read_csv(src.directory / "summary.csv")
-        for terrain, group in jobs.groupby("terrain"):
-            if terrain in seen:
-                continue  # the newest sweep per terrain
-            seen.add(terrain)
-            best = group.loc[group.sweep_objective.idxmin()]
-            lam = ", ".join(f"{k}={float(v):.3g}" for k, v in (o.removeprefix("controller.params.").split("=")
-                                                               for o in str(best.overrides).split()
-                                                               if o.startswith("controller.params.")))
-            kind = "optuna" if (src.directory / "optimization_results.yaml").exists() else "grid"
+    rows = []
+    for src, group, best in best_trials(found):
+        terrain = best.terrain
+        lam = ", ".join(f"{k}={float(v):.3g}" for k, v in (o.removeprefix("controller.params.").split("=")
+                                                           for o in str(best.overrides).split()
+                                                           if o.startswith("controller.params.")))
+        kind = "optuna" if (src.directory / "optimization_results.yaml").exists() else "grid"
 
-            def mean_of(method: str, terrain=terrain) -> float | None:
-                sel = runs[(runs.method == method) & (runs.terrain == terrain)] if len(runs) else runs
-                return float(sel.sweep_objective.mean()) if len(sel) and "sweep_objective" in sel else None
+        def mean_of(method: str, terrain=terrain) -> float | None:
+            sel = runs[(runs.method == method) & (runs.terrain == terrain)] if len(runs) else runs
+            return float(sel.sweep_objective.mean()) if len(sel) and "sweep_objective" in sel else None
 
-            rows.append([terrain, kind, len(group), float(best.sweep_objective), lam, mean_of("nmpc_adaptive"),
-                         mean_of("nmpc_fixed"), f"`{src.run_id}` / `{src.config_hash}`"])
+        rows.append([terrain, kind, len(group), float(best.sweep_objective), lam, mean_of("nmpc_adaptive"),
+                     mean_of("nmpc_fixed"), f"`{src.run_id}` / `{src.config_hash}`"])
     s.table(["terrain", "search", "runs", "best objective", "best λ", "adaptive (language)", "fixed (paper λ)",
              "MLflow parent / config hash"], rows)
     return s
@@ -164,6 +178,36 @@ def imu(src: Source | None) -> Section:
     return s
 
 
+def comparison_jobs(src: Source) -> list[Path]:
+    """The job folders behind a comparison (a compare multirun's, or those a stage=compare re-tabulated)."""
+    import pandas as pd
+
+    staged = src.directory / "metrics.json"
+    root = Path(read_metrics(src.directory)["sweep_dir"]) if staged.exists() else src.directory.parent
+    return [root / str(job) for job in pd.read_csv(src.directory / "runs.csv")["job"]]
+
+
+def ledger_rows(sources: dict[str, Source | None], found_sweeps: list[Source]) -> list[dict]:
+    """One row per episode behind the report: the comparison's, the generalisation course's, and each
+    terrain's best sweep trial."""
+    rows = [episode_row(job, "comparison") for job in comparison_jobs(sources["compare"])] if sources["compare"] \
+        else []
+    if sources["generalize"] is not None:
+        rows.append(episode_row(sources["generalize"].directory, "generalization"))
+    rows += [episode_row(src.directory / str(best.job), "sweep") for src, _, best in best_trials(found_sweeps)]
+    return rows
+
+
+def commit_records(cfg: DictConfig, rows: list[dict]) -> tuple[int, int]:
+    """Export exactly the cache entries the ledger's episodes used into ``report.llm_records`` and delete
+    every other record there: the committed cache is what the report needs. (exported, pruned)"""
+    keys = [k for row in rows for k in str(row["llm_keys"]).split()]
+    records = Path(cfg.report.llm_records)
+    with LlmCache(Path(cfg.llm.cache.dir), "record", Path(cfg.llm.cache.records)) as cache:
+        written = cache.export(keys=keys, into=records)
+    return len(written), len(prune(records, set(keys)))
+
+
 def _commit(root: Path) -> str:
     try:
         return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True,
@@ -181,7 +225,8 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
                "imu": latest_stage(client, exp_id, "imu", "metrics.json")}
     paper = cfg.report.paper
     compare_section, summary = comparison(sources["compare"], paper, client, exp_id)
-    sections = [compare_section, sweep(sweeps(client, exp_id), sources["compare"]),
+    found_sweeps = sweeps(client, exp_id)
+    sections = [compare_section, sweep(found_sweeps, sources["compare"]),
                 generalization(sources["generalize"], paper), ablation(sources["ablation"], paper),
                 ppo(sources["train_ppo"]), imu(sources["imu"])]
     now = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
@@ -195,9 +240,13 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
         (report_dir / "comparison.json").unlink(missing_ok=True)  # never leave an older comparison behind
     paths = write(report_dir, "Language-guided terrain-adaptive neural MPC — reproduction report", [intro, *sections],
                   {"comparison.json": summary} if summary else {})
-    for path in paths[:3]:
+    rows = ledger_rows(sources, found_sweeps)
+    ledger = write_ledger(rows, report_dir / "runs.csv")
+    exported, pruned = commit_records(cfg, rows)
+    for path in [*paths[:3], ledger]:
         run.log_artifact(path)
-    metrics: dict[str, Scalar] = {"report_dir": str(report_dir), "figures": sum(p.suffix == ".png" for p in paths)}
+    metrics: dict[str, Scalar] = {"report_dir": str(report_dir), "figures": sum(p.suffix == ".png" for p in paths),
+                                  "ledger_rows": len(rows), "llm_records": exported, "llm_records_pruned": pruned}
     metrics |= {f"source.{k}": v.run_id if v else "missing" for k, v in sources.items()}
     metrics |= {f"aggregate.{k}": v for k, v in summary.get("aggregate", {}).items()}
     return metrics

@@ -1,0 +1,139 @@
+"""Stage ``verify``: re-run the rows of a ledger offline in strict replay and compare them exactly.
+
+``python -m pipeline stage=verify [verify.limit=N] [verify.section=comparison] [verify.controller=…]``
+(``make verify``). Each row of ``verify.ledger`` (``reports/runs.csv``) is composed again from its
+columns and overrides, with ``llm.cache.mode=replay`` over a fresh local cache that holds only the
+committed records ``verify.records`` — a recorded-but-uncommitted answer cannot hide a miss — and
+run in this process; models, datasets and policies it needs are rebuilt from config when the stores
+lack them. Every deterministic metric (``wall_…`` keys are never compared) and the sequence of cache
+keys must be identical to the ledger's text. A table (``verify.md``/``.csv``) lists each row as
+identical, differing (with the first differing metric) or missing a cache answer; any row that is not
+identical fails the job (exit 2), naming the command that regenerates the ledger.
+"""
+
+import logging
+from pathlib import Path
+
+from hydra import compose
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig
+from tqdm import tqdm
+
+from pipeline import stages
+from pipeline.adapt.cache import CacheMiss
+from pipeline.baselines.ppo import store_dir as policy_dir
+from pipeline.errors import PipelineError
+from pipeline.kinematics import dataset as ds
+from pipeline.kinematics.model import weights_path
+from pipeline.results import (
+    LEDGER_COLUMNS,
+    Scalar,
+    deterministic_part,
+    is_wall_clock,
+    ledger_cell,
+    read_ledger,
+    validate_metrics,
+    write_metrics,
+    write_table,
+)
+from pipeline.seeding import seed_everything
+from pipeline.tracking.ledger import SECTION_STAGE, llm_keys, rerun_overrides
+from pipeline.tracking.mlflow import MlflowRun
+
+log = logging.getLogger(__name__)
+# The verify job's own overrides that also hold for its rows: where things are stored and logged.
+_PASSED_ON = ("tracking.", "paths.")
+
+
+class VerificationFailed(PipelineError):
+    """Rows of the ledger did not reproduce."""
+
+
+def selected(rows: list[dict[str, str]], v: DictConfig) -> list[tuple[int, dict[str, str]]]:
+    """(ledger row number, row) of the rows ``verify.section``/``controller``/``limit`` select."""
+    picked = [(i, r) for i, r in enumerate(rows) if (not v.section or r["section"] == v.section)
+              and (not v.controller or r["controller"] == v.controller)]
+    return picked[: int(v.limit)] if v.limit is not None else picked
+
+
+def _stage(name: str, cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
+    """One stage as the runner runs it: seeded, its metrics validated and written."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    seed_everything(int(cfg.seed))
+    metrics = validate_metrics(stages.load(name).run(cfg, out_dir, run))
+    write_metrics(out_dir, metrics)
+    return metrics
+
+
+def ensure_inputs(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> list[str]:
+    """Rebuild from config whatever the row's controller needs and the stores lack; the stages run."""
+    built = []
+    needs_model = cfg.controller.name in ("nmpc_fixed", "nmpc_adaptive")
+    if needs_model and not weights_path(cfg).exists():
+        if not cfg.data.get("path") and not ds.store_path(cfg).exists():
+            built.append("datagen")
+        built.append("train")
+    if cfg.controller.name == "ppo" and not cfg.controller.checkpoint and not (policy_dir(cfg) / "ppo.zip").exists():
+        built.append("train_ppo")
+    for name in built:
+        log.info("verify: %s is not in the store; rebuilding it from config", name)
+        with run.child(f"verify/{name}") as child:
+            _stage(name, cfg, out_dir / name, child)
+    return built
+
+
+def differences(row: dict[str, str], metrics: dict[str, Scalar], keys: list[str]) -> list[str]:
+    """Every metric (and the cache key sequence) that is not what the ledger says, as 'name: old → new'."""
+    found = [] if " ".join(keys) == row["llm_keys"] else ["llm_keys: the cache keys differ"]
+    columns = [c for c in row if c not in LEDGER_COLUMNS and not is_wall_clock(c)]
+    found += [f"{c}: {row[c]} → {new}" for c in columns if row[c] != (new := ledger_cell(metrics.get(c)))]
+    found += [f"{c}: (not in the ledger) → {metrics[c]}" for c in deterministic_part(metrics) if c not in row]
+    return found
+
+
+def check(number: int, row: dict[str, str], cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
+    passed_on = [o for o in HydraConfig.get().overrides.task if o.lstrip("+").startswith(_PASSED_ON)]
+    overrides = [*rerun_overrides(row), *passed_on, "llm.cache.mode=replay", f"llm.cache.dir={out_dir / 'cache'}",
+                 f"llm.cache.records={cfg.verify.records}"]
+    row_cfg = compose(config_name="config", overrides=overrides)
+    stage = SECTION_STAGE[row["section"]]
+    result: dict[str, Scalar] = {"row": number, "section": row["section"], "terrain": row["terrain"],
+                                 "controller": row["controller"], "repeat": row["repeat"]}
+    with run.child(f"verify/{number}") as child:
+        ensure_inputs(row_cfg, out_dir, child)
+        try:
+            metrics = _stage(stage, row_cfg, out_dir, child)
+        except CacheMiss as miss:
+            return result | {"status": "cache miss", "detail": str(miss)[:300]}
+    found = differences(row, metrics, llm_keys(out_dir))
+    return result | {"status": "differs" if found else "identical", "detail": found[0][:300] if found else ""}
+
+
+def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
+    v = cfg.verify
+    rows = selected(read_ledger(Path(v.ledger)), v)
+    if not rows:
+        raise PipelineError(f"verify: no ledger rows in {v.ledger} match section={v.section} controller={v.controller}")
+    results = []
+    with tqdm(total=len(rows), desc="verify", unit="row") as bar:
+        for number, row in rows:
+            results.append(check(number, row, cfg, out_dir / "rows" / f"{number:03d}", run))
+            bar.set_postfix(identical=sum(r["status"] == "identical" for r in results))
+            bar.update()
+    tables = write_table(results, out_dir / "verify")
+    for path in tables:
+        run.log_artifact(path)
+    print(tables[1].read_text(), end="")
+    counts = {s: sum(r["status"] == s for r in results) for s in ("identical", "differs", "cache miss")}
+    metrics: dict[str, Scalar] = {"ledger": str(v.ledger), "rows_checked": len(results),
+                                  "rows_identical": counts["identical"], "rows_differing": counts["differs"],
+                                  "cache_misses": counts["cache miss"]}
+    if counts["identical"] < len(results):
+        write_metrics(out_dir, metrics)
+        first = next(r for r in results if r["status"] != "identical")
+        raise VerificationFailed(
+            f"verify: {counts['differs']} of {len(results)} row(s) of {v.ledger} differ and {counts['cache miss']} "
+            f"miss the cache (first: row {first['row']} {first['section']}/{first['terrain']}/{first['controller']} "
+            f"repeat {first['repeat']}: {first['detail']}); table in {tables[1]}. If the change is intended, "
+            f"regenerate the ledger with `{v.regenerate}`")
+    return metrics

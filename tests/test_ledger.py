@@ -1,0 +1,122 @@
+"""The committed report's promise: its ledger's episodes replay offline, bit for bit, from the committed
+LLM records alone. CI replays the smoke-scale golden (tests/golden/, `make golden`) in strict replay
+with the network unshared; the full ledger (reports/runs.csv) replays with `make verify`."""
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from pipeline.adapt.cache import LlmCache, read_record
+from pipeline.errors import InputError
+from pipeline.results import ledger_keys, read_ledger, write_ledger
+from tests.conftest import REPO, error_lines, offline_env, run_cli
+
+GOLDEN = REPO / "tests" / "golden"
+LEDGERS = ((REPO / "reports" / "runs.csv", REPO / "cache" / "llm"), (GOLDEN / "runs.csv", GOLDEN / "llm"))
+
+
+def _unshared() -> list[str]:
+    """A prefix that runs a command in a new network namespace (no interface but a down loopback)."""
+    ok = shutil.which("unshare") and subprocess.run(["unshare", "-rn", "true"], capture_output=True).returncode == 0
+    return ["unshare", "-rn"] if ok else []
+
+
+@pytest.mark.parametrize(("ledger", "records"), LEDGERS, ids=["reports", "golden"])
+def test_the_committed_records_are_exactly_what_the_ledger_uses(ledger: Path, records: Path) -> None:
+    keys = ledger_keys([ledger])
+    assert keys, f"{ledger} names no LLM cache key"
+    committed = {p.stem for p in records.glob("*.json")}
+    assert set(keys) <= committed, f"keys of {ledger} not committed in {records}: {sorted(set(keys) - committed)[:3]}"
+    assert committed <= set(keys), f"records no ledger uses: {sorted(committed - set(keys))[:3]}"
+    assert all(not read_record(p)[1] for p in records.glob("*.json"))
+
+
+def verify(*overrides: str, mlflow_uri: str, out: Path) -> subprocess.CompletedProcess:
+    return run_cli("stage=verify", *overrides, "verify.regenerate=make golden", mlflow_uri=mlflow_uri, out_dir=out,
+                   env=offline_env(), timeout=1500, prefix=_unshared())
+
+
+def test_the_golden_replays_offline_bit_for_bit(tmp_path, mlflow_db) -> None:
+    """Every golden row (comparison, generalisation course, best sweep trial) re-run in strict replay: the
+    models, data and policy rebuilt from config where absent, no network namespace, every metric identical."""
+    rows = read_ledger(GOLDEN / "runs.csv")
+    proc = verify(f"verify.ledger={GOLDEN / 'runs.csv'}", f"verify.records={GOLDEN / 'llm'}", mlflow_uri=mlflow_db,
+                  out=tmp_path)
+    assert proc.returncode == 0, "the golden no longer replays; if the change is intended, run `make golden` and " \
+        f"commit tests/golden/:\n{proc.stdout[-3000:]}\n{proc.stderr[-2000:]}"
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert metrics["rows_checked"] == metrics["rows_identical"] == len(rows) >= 14 and metrics["cache_misses"] == 0
+    assert {r["section"] for r in rows} == {"comparison", "generalization", "sweep"}
+    assert "| identical |" in proc.stdout
+
+
+def test_a_changed_number_or_a_missing_answer_fails_verify(tmp_path, mlflow_db) -> None:
+    rows = read_ledger(GOLDEN / "runs.csv")
+    geometric = next(r for r in rows if r["controller"] == "geometric")
+    write_ledger([geometric | {"max_abs_pitch": str(float(geometric["max_abs_pitch"]) + 1e-12)}], tmp_path / "l.csv")
+    proc = verify(f"verify.ledger={tmp_path / 'l.csv'}", f"verify.records={GOLDEN / 'llm'}", mlflow_uri=mlflow_db,
+                  out=tmp_path / "a")
+    err = error_lines(proc)
+    assert proc.returncode == 2 and len(err) == 1, proc.stderr[-2000:]
+    assert "1 of 1 row(s)" in err[0] and "max_abs_pitch" in err[0] and "make golden" in err[0]
+    adaptive = next(r for r in rows if r["controller"] == "nmpc_adaptive" and r["section"] == "comparison")
+    write_ledger([adaptive], tmp_path / "m.csv")
+    (tmp_path / "none").mkdir()
+    proc = verify(f"verify.ledger={tmp_path / 'm.csv'}", f"verify.records={tmp_path / 'none'}", mlflow_uri=mlflow_db,
+                  out=tmp_path / "b")
+    assert proc.returncode == 2 and "miss the cache" in error_lines(proc)[0]
+    assert json.loads((tmp_path / "b" / "metrics.json").read_text())["cache_misses"] == 1
+
+
+@pytest.mark.parametrize("tamper", ["answer", "prompt", "truncated", "schema", "renamed"])
+def test_a_tampered_record_is_refused_with_its_file_name(tmp_path, tamper: str) -> None:
+    source = sorted((GOLDEN / "llm").glob("*.json"))[0]
+    records = tmp_path / "llm"
+    records.mkdir()
+    path, text = records / source.name, source.read_text()
+    entry = json.loads(text)
+    if tamper == "answer":
+        entry["response"]["text"] = entry["response"]["text"].replace("0", "9", 1)
+    elif tamper == "prompt":
+        entry["request"]["messages"][-1]["content"] += " "
+    elif tamper == "schema":
+        entry["request"]["schema"] = 99
+    elif tamper == "renamed":
+        path = records / f"{'0' * 64}.json"
+    path.write_text(text[: len(text) // 2] if tamper == "truncated" else json.dumps(entry))
+    with pytest.raises(InputError, match=path.name) as err:
+        LlmCache(tmp_path, "replay", records).close()
+    expected = {"answer": "answer was edited", "prompt": "prompt or a setting was edited",
+                "truncated": "not a JSON cache record", "schema": "schema version 99", "renamed": "file name"}[tamper]
+    assert expected in str(err.value)
+
+
+def test_a_tampered_diskcache_entry_is_refused(tmp_path) -> None:
+    import diskcache
+
+    source = sorted((GOLDEN / "llm").glob("*.json"))[0]
+    with LlmCache(tmp_path, "replay", GOLDEN / "llm") as cache:
+        assert cache.get(source.stem) is not None
+    entry = json.loads(source.read_text())
+    entry["response"]["text"] = '{"v_ref": 0.45}'
+    with diskcache.Cache(str(tmp_path / ".diskcache" / "entries")) as db:
+        db.set(source.stem, json.dumps(entry))
+    with LlmCache(tmp_path, "off") as cache, pytest.raises(InputError, match="answer was edited"):
+        cache.get(source.stem)
+
+
+def test_prune_keeps_what_the_ledgers_name(tmp_path) -> None:
+    records = tmp_path / "llm"
+    shutil.copytree(GOLDEN / "llm", records)
+    (records / f"{'a' * 64}.json").write_text("{}")
+    rows = read_ledger(GOLDEN / "runs.csv")
+    write_ledger(rows[:1] + [r for r in rows if r["llm_keys"]][:1], tmp_path / "one.csv")
+    keep = set(ledger_keys([tmp_path / "one.csv"]))
+    proc = subprocess.run([sys.executable, "-m", "pipeline.adapt.cache", "--dir", str(tmp_path), "prune",
+                           "--keep", str(tmp_path / "one.csv")], capture_output=True, text=True, cwd=REPO)
+    assert proc.returncode == 0, proc.stderr
+    assert {p.stem for p in records.glob("*.json")} == keep and keep
