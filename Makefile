@@ -51,6 +51,7 @@ report: run
 
 test: $(STAMP)
 	$(PY) -m ruff check pipeline tests hydra_plugins
+	$(VENV)/bin/lint-imports
 	$(PY) -m pytest -m "not slow" -q
 
 test-slow: $(STAMP)

@@ -6,9 +6,10 @@ differently (NumPy's exp, torch's tanh and matmul gradients were seen to differ 
 so without the pin the same config trains another model and drives another trajectory on another
 CPU. With it, every x86-64-v3 machine (AVX2 + FMA) runs the same kernels. A variable already set in
 the environment is left as it is. It also registers the OmegaConf resolvers the configs in
-``conf/`` use.
+``conf/`` and ``experiments/`` use.
 """
 
+import hashlib
 import os
 import platform
 from pathlib import Path
@@ -29,3 +30,11 @@ from omegaconf import OmegaConf  # noqa: E402 — after the pins
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 OmegaConf.register_new_resolver("repo_root", lambda: str(REPO_ROOT), replace=True)
+
+
+def derived_seed(seed: int, name: str) -> int:
+    """A seed of its own for each ``name`` (a terrain's search, say), still driven by the one ``seed``."""
+    return (int(seed) * 1_000_003 + int(hashlib.sha256(str(name).encode()).hexdigest()[:8], 16)) % 2**31
+
+
+OmegaConf.register_new_resolver("derived_seed", derived_seed, replace=True)

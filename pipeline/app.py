@@ -10,29 +10,12 @@ from pathlib import Path
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from pipeline import stages
-from pipeline.results import Scalar, validate_metrics, write_metrics
-from pipeline.seeding import seed_everything
+from pipeline.results import Scalar
+from pipeline.stages import record, run_stage
 from pipeline.tracking.callbacks import sweep_dir_if_multirun
 from pipeline.tracking.mlflow import MlflowRun, config_hash, job_run
 
 log = logging.getLogger(__name__)
-
-
-def record(metrics: dict[str, object], out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
-    """The results contract: validated metrics to ``metrics.json`` and the same to MLflow."""
-    clean = validate_metrics(metrics)
-    path = write_metrics(out_dir, clean)
-    run.log_metrics(clean)
-    run.log_artifact(path)
-    return clean
-
-
-def run_stage(name: str, cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
-    module = stages.load(name)
-    seed_everything(int(cfg.seed))
-    log.info("stage %s → %s", name, out_dir)
-    return record(module.run(cfg, out_dir, run), out_dir, run)
 
 
 def run_all(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:

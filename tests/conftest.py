@@ -73,13 +73,13 @@ def no_network(monkeypatch):
 @pytest.fixture(scope="session")
 def trained_weights(tmp_path_factory) -> Path:
     """A small f_θ trained on block episodes (600 samples, seconds): weights.npz for closed loops."""
-    from pipeline.kinematics import dataset as ds
     from pipeline.kinematics.model import export
     from pipeline.kinematics.training import train
+    from pipeline.stages.datagen import generate
     from tests.test_sim import config
 
     cfg = config("controller=nmpc_fixed", "terrain=block", "data.samples=600", "data.max_episode_s=15")
-    tr, te = ds.generate(cfg).train_test()
+    tr, te = generate(cfg).train_test()
     model, result = train(config("model.train.max_epochs=300", "model.train.lr=1e-3").model, tr, te, seed=0,
                           loss_type=3)
     out = tmp_path_factory.mktemp("trained_model")

@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pipeline.adapt.gate import EditableSet, extract_edits, feasible, guarded_update
-from pipeline.control.nmpc import NmpcParams
+from pipeline.params import NmpcParams
 from tests.test_sim import config
 
 CFG = config("controller=nmpc_fixed")

@@ -8,9 +8,10 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from pipeline.adapt.adaptive import AdaptiveNmpc
 from pipeline.adapt.regulator import LanguageRegulator
-from pipeline.control.adaptive import AdaptiveNmpc
-from pipeline.control.nmpc import NeuralMpc, analytic_model
+from pipeline.control.model import analytic_model
+from pipeline.control.nmpc import NeuralMpc
 from pipeline.tracking.rerun import entity_paths
 from tests.conftest import REPO, mlflow_runs, offline_env, run_cli
 from tests.fake_llm import FakeLlm
@@ -23,7 +24,7 @@ def test_instructions_at_start_on_persistent_class_changes_and_on_schedule(tmp_p
     cfg = config("controller=nmpc_adaptive", f"llm.cache.dir={tmp_path}",
                  "+controller.guidance.schedule=[{at_s: 0.35, text: 'stop at the red line'}]")
     mpc = NeuralMpc(cfg.controller, cfg.robot, cfg.sim, analytic_model(32, 4, 0.1))
-    ctrl = AdaptiveNmpc(mpc, LanguageRegulator(cfg.llm, cfg.adapt), cfg.controller.guidance, cfg.adapt, 0.5)
+    ctrl = AdaptiveNmpc(mpc, LanguageRegulator(cfg.llm, cfg.adapt, 0.1, 1.0), cfg.controller.guidance, cfg.adapt, 0.5)
     classes = ["flat", "flat", "flat", "descend", "descend", "flat", "descend", "descend", "descend", "descend"]
     issued = [ctrl._instruction(SimpleNamespace(t=0.1 * i), c) for i, c in enumerate(classes)]
     on = cfg.controller.guidance.on_class
@@ -111,5 +112,5 @@ def test_guidance_needs_every_class_and_the_freeze_is_a_zero_command(tmp_path) -
     from pipeline.errors import ConfigError
 
     with pytest.raises(ConfigError, match="descend"):
-        AdaptiveNmpc(mpc, LanguageRegulator(cfg.llm, cfg.adapt), cfg.controller.guidance, cfg.adapt, 0.5)
+        AdaptiveNmpc(mpc, LanguageRegulator(cfg.llm, cfg.adapt, 0.1, 1.0), cfg.controller.guidance, cfg.adapt, 0.5)
     assert np.all(mpc.hold() == 0) and mpc.plan is None

@@ -11,7 +11,10 @@ from pipeline import REPO_ROOT
 
 CONF = REPO_ROOT / "conf"
 REQUIRED = ["stage", "terrain", "robot", "model", "controller", "llm", "tracking", "bench"]
-GROUPS = sorted(p.name for p in CONF.iterdir() if p.is_dir() and p.name != "hydra")
+# groups used only inside other configs (a package path: /flipper_rules@controller.flipper_reference), with
+# the overrides that select one of their options there
+NESTED = {"flipper_rules": ("controller=nmpc_fixed", "flipper_rules@controller.flipper_reference")}
+GROUPS = sorted(p.name for p in CONF.iterdir() if p.is_dir() and p.name not in ("hydra", *NESTED))
 
 
 def _options(folder: Path) -> list[str]:
@@ -27,6 +30,15 @@ def test_group_option_composes(group: str, option: str) -> None:
         cfg = compose("config", overrides=[f"{group}={option}"])
     OmegaConf.resolve(cfg)
     assert cfg[group] is not None
+
+
+@pytest.mark.parametrize(("group", "option"), [(g, o) for g in NESTED for o in _options(CONF / g)])
+def test_nested_group_option_composes(group: str, option: str) -> None:
+    selector, package = NESTED[group]
+    with initialize_config_dir(version_base="1.3", config_dir=str(CONF)):
+        cfg = compose("config", overrides=[selector, f"{package}={option}"])
+    OmegaConf.resolve(cfg)
+    assert OmegaConf.select(cfg, package.split("@")[1]) is not None
 
 
 def test_every_group_has_options() -> None:

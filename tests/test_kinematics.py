@@ -15,6 +15,7 @@ from pipeline.kinematics.features import n_inputs
 from pipeline.kinematics.losses import LossWeights, clip, loss_terms, total_loss
 from pipeline.kinematics.model import check_compatible, export, load_checkpoint
 from pipeline.kinematics.training import train
+from pipeline.stages.datagen import generate
 from tests.conftest import mlflow_runs, run_cli
 
 W = LossWeights(w_fit=(1.0, 1.0, 1.0, 1.0, 1.0), over=2.0, sm=3.0, mag=0.5, delta=3.0, reg=0.1)
@@ -109,14 +110,14 @@ def test_window_protocol_recovers_a_known_error() -> None:
 @pytest.fixture(scope="module")
 def small_dataset(tmp_path_factory):
     cfg = config("data.samples=400", "data.max_episode_s=12")
-    data = ds.generate(cfg)
+    data = generate(cfg)
     path = ds.save(data, tmp_path_factory.mktemp("data") / "small.npz")
     return cfg, data, path
 
 
 def test_generation_is_deterministic_and_split_by_episode(small_dataset) -> None:
     cfg, data, path = small_dataset
-    again = ds.generate(cfg)
+    again = generate(cfg)
     for k in ds.COLUMNS:
         assert np.array_equal(data.arrays[k], again.arrays[k]), k
     tr, te = data.train_test()

@@ -21,16 +21,17 @@ from pipeline.adapt.clients import (
     sampling_of,
 )
 from pipeline.adapt.gate import EditableSet, has_json_object
-from pipeline.adapt.prompt import TEMPLATE_VERSION, build_messages, context_of, terrain_summary
+from pipeline.adapt.prompt import TEMPLATE_VERSION, build_messages, context_of, system_message, terrain_summary
 from pipeline.adapt.regulator import LanguageRegulator
-from pipeline.control.nmpc import NmpcParams
 from pipeline.errors import ConfigError, InputError
+from pipeline.params import NmpcParams
 from tests.fake_llm import FakeLlm
 from tests.test_sim import config
 
 KEY = "sk-fake-test-0123456789abcdef"
 CFG = config("controller=nmpc_adaptive")
 S = EditableSet.from_config(CFG.adapt)
+SYSTEM = system_message(float(CFG.sim.control_dt), float(CFG.controller.terminal_scale))
 PAPER = NmpcParams.from_config(CFG.controller.params)
 STAIRS_DOWN = np.concatenate([np.zeros(40), np.full(25, -0.17)])  # a drop 0.5 m ahead (d_m = 0.0625)
 HISTORY = np.tile([0.0, 0.2, 0.0, 0.1, 0.1, 0.12, 0.0, 0.0], (4, 1))
@@ -125,7 +126,7 @@ def test_only_allow_listed_sampling_parameters() -> None:
 # ------------------------------------------------------------------- answers → extraction → guarded update
 def _update(fake: FakeLlm, provider: str, tmp_path: Path, content: str, instruction: str = "Descend gently."):
     fake.default = ("ok", content)
-    reg = LanguageRegulator(llm_config(provider, url_of(fake, provider), tmp_path), CFG.adapt)
+    reg = LanguageRegulator(llm_config(provider, url_of(fake, provider), tmp_path), CFG.adapt, 0.1, 1.0)
     terrain = terrain_summary(STAIRS_DOWN, 0.0625, 0.5, CFG.adapt.prompt)
     new, record = reg.update(instruction, 0.0, 0, np.array([0.0, 0.2, 0.0, 0.1, 0.1]), np.array([0.12, 0, 0]),
                              HISTORY, terrain, PAPER)
@@ -195,7 +196,7 @@ def _answer(text: str = '{"v_ref": 0.2}') -> Completion:
 
 def test_replay_miss_names_the_key_and_the_prompt(tmp_path, no_network) -> None:
     req = LlmRequest("dashscope", "qwen-plus", TEMPLATE_VERSION,
-                     build_messages("Descend the stairs gently.", np.zeros(5), np.zeros(3), HISTORY,
+                     build_messages(SYSTEM, "Descend the stairs gently.", np.zeros(5), np.zeros(3), HISTORY,
                                     terrain_summary(STAIRS_DOWN, 0.0625, 0.5, CFG.adapt.prompt), PAPER, S), {})
     with LlmCache(tmp_path, "replay") as c, pytest.raises(CacheMiss) as err:
         c.complete(req, _never, has_json_object)
@@ -287,7 +288,7 @@ def test_rules_is_labelled_and_keyed_by_its_table() -> None:
     rules = RulesClient(CFG.llm)
     changed = OmegaConf.merge(CFG.llm, {"rules": [{"name": "x", "terrain": ["flat"], "edits": {"v_ref": 0.1}}]})
     assert rules.model != RulesClient(changed).model
-    messages = build_messages("Descend the stairs gently, avoid impacts.", np.zeros(5), np.zeros(3), HISTORY,
+    messages = build_messages(SYSTEM, "Descend the stairs gently, avoid impacts.", np.zeros(5), np.zeros(3), HISTORY,
                               terrain_summary(STAIRS_DOWN, 0.0625, 0.5, CFG.adapt.prompt), PAPER, S)
     text = rules(LlmRequest("rules", rules.model, TEMPLATE_VERSION, messages), 1.0).text
     assert "not an LLM" in text and "descend-gently" in text and has_json_object(text)

@@ -10,34 +10,24 @@ import pytest
 import torch
 
 from pipeline.control import compiled_model
-from pipeline.control.nmpc import (
-    NeuralMpc,
-    NmpcParams,
-    Problem,
-    analytic_model,
-    l1_merit,
-    learned_model,
-    model_functions,
-    sqp_iteration,
-    vm_linearisation,
-)
+from pipeline.control.model import analytic_model, learned_model, model_functions, vm_linearisation
+from pipeline.control.nmpc import NeuralMpc
+from pipeline.control.ocp import Problem
+from pipeline.control.sqp import l1_merit, sqp_iteration
 from pipeline.errors import ConfigError, InputError
 from pipeline.kinematics.features import absolute_history, make_inputs, n_inputs, plan_columns, push_history
 from pipeline.kinematics.model import ResidualMLP, export
+from pipeline.params import NmpcParams
 from pipeline.sim.episode import Episode
+from pipeline.sim.loop import drive
 from pipeline.sim.terrain import build_terrain
 from tests.test_sim import D_M, config
 
 
 def run_closed_loop(cfg, mpc: NeuralMpc, steps: int | None = None):
+    commands = []
     with Episode(cfg.sim, cfg.robot, build_terrain(cfg.terrain, D_M), 0) as ep:
-        obs = ep.reset()
-        commands, n = [], 0
-        while not ep.done and (steps is None or n < steps):
-            u = mpc(obs)
-            commands.append(u)
-            obs = ep.step(u)
-            n += 1
+        drive(ep, mpc, ep.reset(), lambda _, u, __: commands.append(u), max_steps=steps)
         return ep, np.array(commands), ep.log.arrays()
 
 

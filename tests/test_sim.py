@@ -13,6 +13,7 @@ from pipeline import REPO_ROOT
 from pipeline.control.geometric import GeometricController
 from pipeline.errors import ConfigError
 from pipeline.imu.readers import read_log
+from pipeline.sim import loop
 from pipeline.sim.episode import Episode
 from pipeline.sim.sensors import HistoryBuffer, build_height_map, height_sequence
 from pipeline.sim.terrain import build_terrain
@@ -32,11 +33,7 @@ def drive(cfg, steps: int | None = None, seed: int = 0):
     terrain = build_terrain(cfg.terrain, D_M)
     ctrl = GeometricController.from_config(cfg.controller, cfg.robot, D_M)
     with Episode(cfg.sim, cfg.robot, terrain, seed) as ep:
-        obs = ep.reset()
-        n = 0
-        while not ep.done and (steps is None or n < steps):
-            obs = ep.step(ctrl(obs))
-            n += 1
+        loop.drive(ep, ctrl, ep.reset(), max_steps=steps)
         return ep, ep.log.arrays()
 
 
@@ -120,9 +117,7 @@ def test_history_buffer_is_map_attached() -> None:
 def test_imu_at_rest_reads_gravity() -> None:
     cfg = config("terrain=flat", "sim.imu.accel_noise_std=0.0", "sim.imu.gyro_noise_std=0.0")
     with Episode(cfg.sim, cfg.robot, build_terrain(cfg.terrain, D_M), 0) as ep:
-        ep.reset()
-        for _ in range(10):
-            obs = ep.step(np.zeros(3))
+        obs = loop.drive(ep, lambda _: np.zeros(3), ep.reset(), max_steps=10)
         f = obs.imu[:, :3].mean(0)
         np.testing.assert_allclose(f, [0.0, 0.0, 9.81], atol=0.05)
         np.testing.assert_allclose(obs.imu[:, 3:].mean(0), 0.0, atol=1e-3)

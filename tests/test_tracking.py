@@ -49,7 +49,7 @@ def test_crashed_job_ends_failed_and_parent_too(tmp_path, mlflow_db) -> None:
 
 
 def test_rerun_recording_verifies_and_holds_entities(tmp_path) -> None:
-    with recording(tmp_path, "episode") as rec:
+    with recording(tmp_path, "episode", "lgnmpc") as rec:
         for i in range(20):
             rec.set_time("sim_time", duration=0.1 * i)
             rec.log("imu/pitch", rr.Scalars(np.sin(0.1 * i)))

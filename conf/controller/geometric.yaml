@@ -1,11 +1,9 @@
-# Geometric flipper baseline / data-collection driver (pipeline/control/geometric.py).
+# Geometric flipper baseline / data-collection driver (pipeline/control/geometric.py): the flipper
+# rules' targets tracked by a P-law, at a fixed speed.
+defaults:
+  - /flipper_rules@rules: geometric
+  - _self_
+
 name: geometric
 v_ref: 0.30              # the paper's speed target (m/s)
 kp: 2.0                  # P-law on flipper rates (1/s)
-reach_margin: 0.10       # ground samples up to flipper length + this past a pivot count (m)
-clearance: 0.07          # tip wheel kept this far above the ground samples (m)
-drop_deg: 30.0           # front pair (tip down) before a drop while level
-flight_dip_deg: 10.0     # on a rising flight the front pair dips at most this below the chassis
-pitch_max_deg: 38.0      # pitch guard: rear pair pushes down beyond this
-level_tolerance_deg: 6.0
-edge_tolerance: 0.04     # height changes below this are flat (m)

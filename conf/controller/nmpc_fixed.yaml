@@ -1,6 +1,6 @@
 # Constrained neural MPC (Sec. III-C) with the paper's default parameters (Sec. V-A), λ held fixed.
 defaults:
-  - geometric@flipper_reference   # flipper reference angles: the geometric rules on M_t (see nmpc.py)
+  - /flipper_rules@flipper_reference: geometric   # flipper reference angles: the geometric rules on M_t (see nmpc.py)
   - _self_
 
 name: nmpc_fixed

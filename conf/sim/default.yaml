@@ -32,8 +32,3 @@ imu:
   accel_noise_std: 0.05    # m/s², white, per sample
   gyro_noise_std: 0.005    # rad/s
   lowpass_hz: 15.0         # first-order low-pass (raw contact spikes reach tens of m/s²)
-gym:                       # pipeline/sim/gym_env.py (RL baselines)
-  action: flippers         # flippers: [ω_f, ω_r] at a fixed speed (FTR-Bench) | full: [v, ω_f, ω_r]
-  speed: 0.30              # fixed forward speed in `flippers` mode (m/s)
-  reward: {progress: 10.0, stall: 0.1, stall_dx: 0.005, pitch: 1.0, roll: 1.0, rates: 0.05, goal: 100.0,
-           rollover: 50.0}

@@ -15,4 +15,4 @@ hydra:
       repeat: 0,1,2
   callbacks:
     comparison:
-      _target_: pipeline.tracking.callbacks.ComparisonCallback
+      _target_: pipeline.stages.compare.ComparisonCallback

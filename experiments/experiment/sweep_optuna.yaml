@@ -19,9 +19,9 @@ hydra:
     n_jobs: 1
     sampler:
       _target_: optuna.samplers.TPESampler
-      seed: ${seed}
+      seed: ${derived_seed:${seed},${terrain.name}}   # one sampler sequence per terrain, from the one seed
     params:
-      controller.params.v_ref: interval(0.1, 0.45)
+      controller.params.v_ref: interval(0.05, 0.45)
       controller.params.W_pitch: interval(1.0, 40.0)
       controller.params.W_z: interval(0.05, 5.0)
       controller.params.du_max: interval(0.05, 0.4)

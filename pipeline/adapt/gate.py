@@ -16,8 +16,8 @@ from dataclasses import asdict, dataclass, fields
 import numpy as np
 from omegaconf import DictConfig
 
-from pipeline.control.nmpc import NmpcParams
 from pipeline.errors import ConfigError
+from pipeline.params import NmpcParams
 
 FENCE = re.compile(r"```(?:json)?\s*(.*?)```", re.S | re.I)
 

@@ -12,8 +12,8 @@ from omegaconf import DictConfig
 from pipeline.adapt.cache import LlmCache
 from pipeline.adapt.clients import Client, LlmError, LlmRequest, complete, make_client, model_id, sampling_of
 from pipeline.adapt.gate import EditableSet, extract_edits, guarded_update, has_json_object
-from pipeline.adapt.prompt import TEMPLATE_VERSION, TerrainSummary, build_messages
-from pipeline.control.nmpc import NmpcParams
+from pipeline.adapt.prompt import TEMPLATE_VERSION, TerrainSummary, build_messages, system_message
+from pipeline.params import NmpcParams
 
 log = logging.getLogger(__name__)
 
@@ -45,8 +45,11 @@ class Update:
 
 
 class LanguageRegulator:
-    def __init__(self, llm: DictConfig, adapt: DictConfig):
+    """``control_dt`` and ``terminal_scale``: the controller's cycle and W_e, as the prompt states them."""
+
+    def __init__(self, llm: DictConfig, adapt: DictConfig, control_dt: float, terminal_scale: float):
         self.llm, self.editable = llm, EditableSet.from_config(adapt)
+        self.system = system_message(control_dt, terminal_scale)
         self.model, self.sampling = model_id(llm), sampling_of(llm)
         self.cache = LlmCache(Path(llm.cache.dir), str(llm.cache.mode), Path(llm.cache.records))
         self._client: Client | None = None  # built on the first miss: replay needs no key and no SDK
@@ -63,7 +66,7 @@ class LanguageRegulator:
                terrain: TerrainSummary, params: NmpcParams) -> tuple[NmpcParams, Update]:
         before = self.editable.values(params)
         record = Update(t, cycle, instruction, terrain.as_dict(), before=before, after=before)
-        messages = build_messages(instruction, state, u, history, terrain, params, self.editable)
+        messages = build_messages(self.system, instruction, state, u, history, terrain, params, self.editable)
         request = LlmRequest(str(self.llm.provider), self.model, TEMPLATE_VERSION, messages, self.sampling)
         try:
             completion, record.key, record.cached = self.cache.complete(request, lambda: self._call(request),

@@ -2,29 +2,28 @@
 
 Training: one env per terrain of ``ppo.terrains`` (geometry randomised as in data generation) in a
 ``DummyVecEnv``; FTR-Bench's action (flipper-pair rates at a fixed speed), observation and reward
-(``sim.gym``); the learning curve (mean episode return, length, success) goes to MLflow at every
+(``ppo.gym``); the learning curve (mean episode return, length, success) goes to MLflow at every
 rollout; checkpoints every ``ppo.checkpoint_every`` steps. The policy is stored by config hash so
 ``controller=ppo`` finds it, like the kinematics model store.
 """
 
-import hashlib
 import json
 from pathlib import Path
 
 import numpy as np
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
 from pipeline.errors import InputError
 from pipeline.sim.episode import Observation
 from pipeline.sim.gym_env import PolicyInterface, TrackedRobotEnv
+from pipeline.sim.loop import Controller
+from pipeline.tracking.content import content_hash
 from pipeline.tracking.mlflow import MlflowRun
 
 
 def policy_hash(cfg: DictConfig) -> str:
-    """What determines the policy: ppo, sim, robot and the seed."""
-    keys = {k: OmegaConf.to_container(cfg[k], resolve=True) for k in ("ppo", "sim", "robot")}
-    keys["seed"] = int(cfg.seed)
-    return hashlib.sha256(json.dumps(keys, sort_keys=True, separators=(",", ":")).encode()).hexdigest()[:12]
+    """What determines the policy: ppo (its env included), sim, robot and the seed."""
+    return content_hash(cfg, ("ppo", "sim", "robot", "seed"))
 
 
 def store_dir(cfg: DictConfig) -> Path:
@@ -93,7 +92,7 @@ def train(cfg: DictConfig, run: MlflowRun) -> dict[str, float | int]:
             "store": str(store), "curve": curve}
 
 
-class PpoController:
+class PpoController(Controller):
     """A trained policy as a controller: observation → action → u (``PolicyInterface``)."""
 
     def __init__(self, ctrl: DictConfig, cfg: DictConfig):

@@ -17,8 +17,8 @@ from pipeline.adapt.clients import LlmRequest, complete, make_client
 from pipeline.adapt.gate import has_json_object
 from pipeline.adapt.prompt import TEMPLATE_VERSION, build_messages, terrain_summary
 from pipeline.adapt.regulator import LanguageRegulator
-from pipeline.control.nmpc import NmpcParams
 from pipeline.errors import ConfigError
+from pipeline.params import NmpcParams
 
 Row = tuple[str, float | int | str, str]
 
@@ -32,7 +32,7 @@ def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int], list[Ro
     if cfg.llm.provider != "rules":
         raise ConfigError(f"bench=cache records through llm=rules (never a network LLM), not llm={cfg.llm.provider}")
     llm = OmegaConf.merge(cfg.llm, {"cache": {"mode": "record", "dir": str(out_dir / "cache")}})
-    regulator = LanguageRegulator(llm, cfg.adapt)
+    regulator = LanguageRegulator(llm, cfg.adapt, float(cfg.sim.control_dt), float(cfg.controller.terminal_scale))
     client, params = make_client(llm), NmpcParams.from_config(cfg.controller.params)
     n_m, d_m = int(cfg.sim.sensing.n_m), float(cfg.sim.sensing.d_m)
     contexts = []
@@ -45,7 +45,8 @@ def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int], list[Ro
         contexts.append((state, u, history, terrain))
     instruction = "Descend the stairs gently, avoid impacts."
     requests = [LlmRequest("rules", client.model, TEMPLATE_VERSION,
-                           build_messages(instruction, *c, params, regulator.editable), {}) for c in contexts]
+                           build_messages(regulator.system, instruction, *c, params, regulator.editable), {})
+                for c in contexts]
     cache = regulator.cache
     miss, key_t, hit, update_t = [], [], [], []
     for req in requests:

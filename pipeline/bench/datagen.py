@@ -8,14 +8,14 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
-from pipeline.kinematics import dataset as ds
+from pipeline.stages.datagen import generate
 
 Row = tuple[str, float | int | str, str]
 
 
 def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int | bool], list[Row]]:
     t0 = time.perf_counter()
-    data = ds.generate(cfg)
+    data = generate(cfg)
     wall = time.perf_counter() - t0
     target = float(cfg.bench.target_s)
     metrics = {"samples": data.n, "episodes": data.card["episodes"], "workers": int(cfg.data.workers),

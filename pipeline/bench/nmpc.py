@@ -19,8 +19,8 @@ f_θ, so a plan whose dynamics gaps are still open is scored by what it would re
 gap of the fast path against the converged SQP is reported per problem (open loop) and over whole
 episodes, fast path and converged SQP each closing the loop (``bench.closed_loop``: terrains ×
 repeats, the closed-loop cost: the realised stage costs summed over each episode, with a paired
-bootstrap interval — on one seed the two controllers' episode costs differ by up to a factor of 3
-(contact makes episodes chaotic), so 72 episodes pin the gap to about ±12 %).
+bootstrap interval — on one seed the two controllers' episode costs can differ severalfold (contact
+makes episodes chaotic), hence many episodes and the interval).
 Finally the fast path's cycle time for hidden widths 64/128/256 (random weights: timing only).
 """
 
@@ -35,11 +35,13 @@ import torch
 from omegaconf import DictConfig
 from tqdm import tqdm
 
-from pipeline.control.nmpc import NeuralMpc, learned_model
-from pipeline.control.runner import neural_mpc
+from pipeline.control.model import learned_model
+from pipeline.control.nmpc import NeuralMpc, neural_mpc
+from pipeline.control.ocp import stacked_references
 from pipeline.kinematics.features import absolute_history, n_inputs
 from pipeline.kinematics.model import ResidualMLP, export, weights_path
 from pipeline.sim.episode import Episode, Observation
+from pipeline.sim.loop import drive
 from pipeline.sim.terrain import build_terrain
 
 Row = tuple[str, float | int | str, str]
@@ -47,7 +49,7 @@ Problem = tuple[Observation, tuple]
 
 
 def fast_path(cfg: DictConfig, weights: Path, backend: str = "compiled", **solver: float | bool) -> NeuralMpc:
-    """The configured NMPC (``runner.neural_mpc``) on ``weights``, with the model backend and
+    """The configured NMPC (``nmpc.neural_mpc``) on ``weights``, with the model backend and
     ``controller.solver`` entries replaced."""
     variant = copy.deepcopy(cfg)
     variant.model.weights = str(weights)
@@ -61,18 +63,21 @@ def closed_loop(cfg: DictConfig, mpc: NeuralMpc, terrain_cfg: DictConfig, seed: 
                 desc: str) -> tuple[list[Problem], np.ndarray, bool]:
     """Run at most ``cycles`` cycles: the (observation, controller state) before each, the realised
     stage costs ‖s_{t+1} − s_ref,1(t)‖²_W + ‖u_t − u_ff,0(t)‖²_R with cycle t's references, success."""
-    problems, costs = [], []
-    with Episode(cfg.sim, cfg.robot, build_terrain(terrain_cfg, float(cfg.sim.sensing.d_m)), seed) as ep:
-        obs = ep.reset()
-        for _ in tqdm(range(cycles), desc=desc):
-            if ep.done:
-                break
-            problems.append((obs, copy.deepcopy((mpc.u_prev, mpc.plan, mpc.predicted))))
-            s_ref, u_ff = mpc.references(obs)
-            u = mpc(obs)
-            obs = ep.step(u)
-            p = mpc.params
-            costs.append(float(np.sum(p.W * (obs.state - s_ref[1]) ** 2) + np.sum(p.R * (u - u_ff[0]) ** 2)))
+    problems, references, costs = [], [], []
+
+    def recorded(obs: Observation) -> np.ndarray:
+        problems.append((obs, copy.deepcopy((mpc.u_prev, mpc.plan, mpc.predicted))))
+        references.append(mpc.references(obs))
+        return mpc(obs)
+
+    def stage_cost(_: Observation, u: np.ndarray, nxt: Observation) -> None:
+        (s_ref, u_ff), p = references[-1], mpc.params
+        costs.append(float(np.sum(p.W * (nxt.state - s_ref[1]) ** 2) + np.sum(p.R * (u - u_ff[0]) ** 2)))
+        bar.update()
+
+    with Episode(cfg.sim, cfg.robot, build_terrain(terrain_cfg, float(cfg.sim.sensing.d_m)), seed) as ep, \
+            tqdm(total=cycles, desc=desc) as bar:
+        drive(ep, recorded, ep.reset(), stage_cost, max_steps=cycles)
         return problems, np.array(costs), ep.success
 
 
@@ -130,7 +135,7 @@ def plan_cost(mpc: NeuralMpc, obs: Observation, s_ref: np.ndarray, u_ff: np.ndar
     S = mpc.problem.rollout(U, obs.state, history_abs, obs.height_sequence)
     weights, _, _ = mpc.solver_vectors()
     w = np.concatenate([S.ravel(), U.ravel()])
-    return float(np.sum(weights * (w - mpc.stacked_references(s_ref, u_ff)) ** 2))
+    return float(np.sum(weights * (w - stacked_references(s_ref, u_ff)) ** 2))
 
 
 def replay(mpc: NeuralMpc, problems: list[Problem], desc: str) -> tuple[np.ndarray, np.ndarray]:
@@ -183,7 +188,7 @@ def run_ipopt(mpc: NeuralMpc, problems: list[Problem], every: int) -> tuple[np.n
         history_abs = absolute_history(obs.history[None], obs.state[None])[0]
         args = (obs.state, history_abs, obs.height_sequence)
         weights, lbw, ubw = mpc.solver_vectors()
-        p = np.concatenate([mpc.problem.measurement(*args), mpc.stacked_references(s_ref, u_ff), weights])
+        p = np.concatenate([mpc.problem.measurement(*args), stacked_references(s_ref, u_ff), weights])
         t0 = time.perf_counter()
         sol = solver(x0=np.clip(mpc.warm_start(*args), lbw, ubw), p=p, lbx=lbw, ubx=ubw, lbg=0, ubg=0)
         times.append((time.perf_counter() - t0) * 1e3)

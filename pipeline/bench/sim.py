@@ -14,6 +14,7 @@ from tqdm import tqdm
 
 from pipeline.control.geometric import GeometricController
 from pipeline.sim.episode import Episode
+from pipeline.sim.loop import drive
 from pipeline.sim.terrain import build_terrain
 
 Row = tuple[str, float | int | str, str]
@@ -30,8 +31,7 @@ def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int | bool], 
         with Episode(cfg.sim, cfg.robot, terrain, int(cfg.seed) + k) as ep:
             obs = ep.reset()
             t0 = time.process_time()
-            while not ep.done:
-                obs = ep.step(controller(obs))
+            drive(ep, controller, obs)
             cpu_s += time.process_time() - t0
             sim_s += ep.t
             successes += ep.success

@@ -13,6 +13,7 @@ from omegaconf import DictConfig
 from pipeline.errors import InputError
 from pipeline.kinematics import dataset as ds
 from pipeline.kinematics.training import train
+from pipeline.stages.datagen import generate
 
 Row = tuple[str, float | int | str, str]
 
@@ -24,7 +25,7 @@ def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int | bool], 
     except InputError:
         path = ds.store_path(cfg)
         path.parent.mkdir(parents=True, exist_ok=True)
-        data = ds.load(ds.save(ds.generate(cfg), path))
+        data = ds.load(ds.save(generate(cfg), path))
     tr, te = data.train_test()
     t0 = time.perf_counter()
     _, result = train(cfg.model, tr, te, int(cfg.seed), int(cfg.model.loss_type))

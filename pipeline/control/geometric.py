@@ -9,8 +9,9 @@ yields the classic rules: the front pair rises before a rising edge and rides th
 aligned with the chassis once pitched (on a rising flight dipping at most ``flight_dip`` onto the
 next nose: more would lift the weight off the tracks); it folds down onto the landing at a crest;
 before a drop it is lowered (``drop``) to touch down first. A pitch guard pushes the rear pair down when the nose
-rises beyond ``pitch_max``. Targets are tracked by a P-law on the flipper rates,
-ω = clip(K_p (θ_target − θ)); the robot drives at ``v_ref``.
+rises beyond ``pitch_max``. ``FlipperRules`` computes these targets (the NMPC's flipper references
+use them too); ``GeometricController`` tracks them by a P-law on the flipper rates,
+ω = clip(K_p (θ_target − θ)), and drives at ``v_ref``.
 """
 
 from dataclasses import dataclass
@@ -19,13 +20,11 @@ import numpy as np
 from omegaconf import DictConfig
 
 from pipeline.sim.episode import Observation
+from pipeline.sim.loop import Controller
 
 
 @dataclass
-class GeometricController:
-    v_ref: float
-    kp: float
-    rate_limit: float
+class FlipperRules:
     angle_limit: float
     reach: float            # ground samples within this distance past a pivot count (m)
     pivot_x: float
@@ -39,14 +38,13 @@ class GeometricController:
     d_m: float
 
     @classmethod
-    def from_config(cls, ctrl: DictConfig, robot: DictConfig, d_m: float) -> "GeometricController":
+    def from_config(cls, rules: DictConfig, robot: DictConfig, d_m: float) -> "FlipperRules":
+        """``rules``: a ``conf/flipper_rules`` entry."""
         deg = np.radians
-        return cls(float(ctrl.v_ref), float(ctrl.kp), float(robot.limits.flipper_rate),
-                   float(robot.limits.flipper_angle), float(robot.flipper.length + ctrl.reach_margin),
-                   float(robot.flipper.pivot_x), float(robot.chassis.z_offset), float(ctrl.clearance),
-                   float(deg(ctrl.drop_deg)), float(deg(ctrl.flight_dip_deg)), float(deg(ctrl.pitch_max_deg)),
-                   float(deg(ctrl.level_tolerance_deg)),
-                   float(ctrl.edge_tolerance), d_m)
+        return cls(float(robot.limits.flipper_angle), float(robot.flipper.length + rules.reach_margin),
+                   float(robot.flipper.pivot_x), float(robot.chassis.z_offset), float(rules.clearance),
+                   float(deg(rules.drop_deg)), float(deg(rules.flight_dip_deg)), float(deg(rules.pitch_max_deg)),
+                   float(deg(rules.level_tolerance_deg)), float(rules.edge_tolerance), d_m)
 
     def _pivots(self, state: np.ndarray) -> list[tuple[float, float]]:
         """(x offset from the COM, z) of the front and rear pivot axes."""
@@ -84,7 +82,22 @@ class GeometricController:
         lim = self.angle_limit
         return min(max(float(theta_f), -lim), lim), min(max(float(theta_r), -lim), lim)
 
+
+
+@dataclass
+class GeometricController(Controller):
+    rules: FlipperRules
+    v_ref: float
+    kp: float
+    rate_limit: float
+
+    @classmethod
+    def from_config(cls, ctrl: DictConfig, robot: DictConfig, d_m: float) -> "GeometricController":
+        """``ctrl``: ``conf/controller/geometric.yaml`` (its ``rules``, ``v_ref``, ``kp``)."""
+        return cls(FlipperRules.from_config(ctrl.rules, robot, d_m), float(ctrl.v_ref), float(ctrl.kp),
+                   float(robot.limits.flipper_rate))
+
     def __call__(self, obs: Observation) -> np.ndarray:
-        tf, tr = self.targets(obs)
+        tf, tr = self.rules.targets(obs)
         w = np.clip(self.kp * (np.array([tf, tr]) - obs.state[3:5]), -self.rate_limit, self.rate_limit)
         return np.array([self.v_ref, w[0], w[1]])

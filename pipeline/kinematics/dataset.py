@@ -1,31 +1,26 @@
 """Data generation and the on-disk dataset (paper Sec. V-B).
 
-Episodes drive the simulator with the geometric controller plus temporally correlated
-perturbations (an Ornstein–Uhlenbeck process per input) over terrains drawn from the configured
-ranges, so the data covers the state–input space the MPC visits. Each 10 Hz step records
-M_t (absolute heights), B_t (map-attached, oldest first), u_t, s_t and s_{t+1}, with episode,
-terrain and seed ids.
+The episodes that fill it (``stage=datagen``, ``pipeline.stages.datagen``) drive the simulator with
+the geometric controller plus temporally correlated perturbations over terrains drawn from the
+configured ranges. Each 10 Hz step records M_t (absolute heights), B_t (map-attached, oldest first),
+u_t, s_t and s_{t+1}, with episode, terrain and seed ids.
 
 File format (``.npz``, schema ``SCHEMA``): the arrays of ``COLUMNS`` plus ``card`` — a JSON string
 with the schema version, n_m, d_m, k, the config hash, seeds, samples per terrain and value ranges.
 """
 
-import hashlib
 import json
-import multiprocessing as mp
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
-from pipeline.control.geometric import GeometricController
 from pipeline.errors import InputError
-from pipeline.sim.episode import Episode
-from pipeline.sim.terrain import build_terrain
+from pipeline.params import STATE_NAMES
+from pipeline.tracking.content import content_hash
 
 SCHEMA = 1
-STATE_NAMES = ("x", "z", "pitch", "front_flipper", "rear_flipper")
 COLUMNS = {  # name → trailing shape (None: from the card)
     "height_sequence": ("2n_m+1",), "history": ("k", 8), "u": (3,), "state": (5,), "next_state": (5,),
     "episode": (), "step": (), "terrain_id": (), "seed": (), "is_test": (),
@@ -60,10 +55,7 @@ def split_by_episode(episode: np.ndarray, test_fraction: float, rng: np.random.G
 
 def dataset_hash(cfg: DictConfig) -> str:
     """What determines the data: the data (terrains, driver, perturbation), sim, robot config and the seed."""
-    keys = {k: OmegaConf.to_container(cfg[k], resolve=True) for k in ("data", "sim", "robot")}
-    keys["seed"] = int(cfg.seed)
-    text = json.dumps(keys, sort_keys=True, separators=(",", ":"))
-    return hashlib.sha256(text.encode()).hexdigest()[:12]
+    return content_hash(cfg, ("data", "sim", "robot", "seed"))
 
 
 def store_path(cfg: DictConfig) -> Path:
@@ -77,78 +69,6 @@ def for_config(cfg: DictConfig) -> Dataset:
     if not path.exists():
         raise InputError(f"no dataset at {path}: run stage=datagen with this config first, or set data.path")
     return load(path)
-
-
-# ------------------------------------------------------------------------------------------ generation
-def _ou(rng: np.random.Generator, n: int, sigma: np.ndarray, tau: float, dt: float) -> np.ndarray:
-    """An Ornstein–Uhlenbeck path (n × dims): stationary std ``sigma``, correlation time ``tau``."""
-    a = np.exp(-dt / tau)
-    out = np.zeros((n, len(sigma)))
-    x = rng.normal(0.0, sigma)
-    for i in range(n):
-        x = a * x + np.sqrt(1 - a * a) * rng.normal(0.0, sigma)
-        out[i] = x
-    return out
-
-
-def run_episode(job: tuple[DictConfig, int, str, int]) -> dict[str, np.ndarray]:
-    """One perturbed episode on a randomised terrain; returns its per-step records."""
-    cfg, episode_id, terrain_name, seed = job
-    rng = np.random.default_rng(seed)
-    tcfg = cfg.data.terrains[terrain_name]
-    d_m = float(cfg.sim.sensing.d_m)
-    terrain = build_terrain(tcfg, d_m, rng)
-    driver = GeometricController.from_config(cfg.data.driver, cfg.robot, d_m)
-    pert = cfg.data.perturbation
-    dt = float(cfg.sim.control_dt)
-    steps = round(float(cfg.data.max_episode_s) / dt)
-    noise = _ou(rng, steps, np.array(pert.sigma, float), float(pert.tau_s), dt)
-    records: dict[str, list] = {k: [] for k in COLUMNS}
-    with Episode(cfg.sim, cfg.robot, terrain, seed) as ep:
-        obs = ep.reset()
-        for i in range(steps):
-            if ep.done:
-                break
-            u = np.clip(driver(obs) + noise[i], -ep.u_max, ep.u_max)
-            u[0] = max(u[0], float(pert.min_speed))
-            nxt = ep.step(u)
-            for key, value in (("height_sequence", obs.height_sequence), ("history", obs.history), ("u", u),
-                               ("state", obs.state), ("next_state", nxt.state), ("episode", episode_id),
-                               ("step", i), ("terrain_id", list(cfg.data.terrains).index(terrain_name)),
-                               ("seed", seed), ("is_test", False)):
-                records[key].append(value)
-            obs = nxt
-    return {k: np.asarray(v) for k, v in records.items()}
-
-
-def generate(cfg: DictConfig, progress=None) -> Dataset:
-    """Episodes in parallel processes until ``data.samples`` steps are recorded (then truncated)."""
-    d = cfg.data
-    names = list(d.terrains)
-    rng = np.random.default_rng(int(cfg.seed))
-    per_episode = float(d.max_episode_s) / float(cfg.sim.control_dt)
-    # a generous cap: episodes that reach their goal early are short; the loop stops once enough are in
-    n_jobs = 4 * int(np.ceil(int(d.samples) / per_episode)) + 2 * int(d.workers)
-    jobs = [(cfg, i, names[i % len(names)], int(rng.integers(2**31 - 1))) for i in range(n_jobs)]
-    parts: list[dict[str, np.ndarray]] = []
-    ctx = mp.get_context("spawn")
-    total = 0
-    with ctx.Pool(int(d.workers)) as pool:
-        for part in pool.imap(run_episode, jobs):  # ordered: the result does not depend on timing
-            if len(part["u"]):
-                parts.append(part)
-                total += len(part["u"])
-            if progress is not None:
-                progress(len(part["u"]))
-            if total >= int(d.samples):
-                pool.terminate()
-                break
-    if total < int(d.samples):
-        raise InputError(f"data.samples={d.samples}: only {total} steps from {n_jobs} episodes; "
-                         "raise data.max_episode_s")
-    arrays = {k: np.concatenate([p[k] for p in parts])[: int(d.samples)] for k in COLUMNS}
-    arrays["is_test"] = split_by_episode(arrays["episode"], float(d.test_fraction), rng)
-    return Dataset(arrays, make_card(cfg, arrays))
 
 
 def make_card(cfg: DictConfig, arrays: dict[str, np.ndarray]) -> dict:

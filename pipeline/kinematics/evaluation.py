@@ -11,8 +11,9 @@ from collections.abc import Callable
 
 import numpy as np
 
-from pipeline.kinematics.dataset import STATE_NAMES, Dataset
+from pipeline.kinematics.dataset import Dataset
 from pipeline.kinematics.features import absolute_history, make_inputs, push_history
+from pipeline.params import STATE_NAMES
 
 Predictor = Callable[[np.ndarray], np.ndarray]  # model inputs (N, n_in) → Δŝ (N, 5)
 

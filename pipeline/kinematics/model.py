@@ -10,16 +10,16 @@ Export for the MPC (no training code needed to load it), written by ``export``:
   Δŝ = (W_head h + b_head) ⊙ out_std + out_mean.
 """
 
-import hashlib
 import json
 from pathlib import Path
 
 import numpy as np
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 from torch import nn
 
 from pipeline.errors import InputError
+from pipeline.tracking.content import content_hash
 
 
 class ResidualMLP(nn.Module):
@@ -82,12 +82,7 @@ def load_checkpoint(path: Path) -> tuple[ResidualMLP, dict]:
 
 def model_hash(cfg: DictConfig) -> str:
     """What determines a trained model: the model config, the dataset it was trained on, the seed."""
-    from pipeline.kinematics.dataset import dataset_hash
-
-    model = {k: v for k, v in OmegaConf.to_container(cfg.model, resolve=True).items() if k != "weights"}
-    text = json.dumps({"model": model, "dataset": dataset_hash(cfg),
-                       "seed": int(cfg.seed)}, sort_keys=True)
-    return hashlib.sha256(text.encode()).hexdigest()[:12]
+    return content_hash(cfg, ("model", "data", "sim", "robot", "seed"), exclude=("model.weights",))
 
 
 def store_dir(cfg: DictConfig) -> Path:

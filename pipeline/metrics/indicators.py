@@ -8,8 +8,6 @@ IMU model's low-pass. Impacts: control steps whose chassis–terrain contact imp
 
 import numpy as np
 
-from pipeline.sim.episode import EpisodeLog
-
 
 def indicator_signals(a: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """|φ|, |θ_p|, |φ̇|, |θ̇_p|, |a_x|, |a_z| at IMU rate from an episode log's arrays, named by their maxima."""
@@ -19,8 +17,9 @@ def indicator_signals(a: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
             "max_abs_pitch_rate": np.abs(imu[:, 4]), "max_abs_ax": np.abs(lin[:, 0]), "max_abs_az": np.abs(lin[:, 2])}
 
 
-def raw_indicators(log: EpisodeLog, impact_impulse: float) -> dict[str, float | int]:
-    a = log.arrays()
+def raw_indicators(a: dict[str, np.ndarray], impact_impulse: float) -> dict[str, float | int]:
+    """The indicators' maxima, impacts and the largest impulse from an episode log's arrays
+    (``EpisodeLog.arrays()``)."""
     if len(a["imu"]) == 0:
         raise ValueError("episode has no IMU samples: step() was never called")
     impulses = a["chassis_impulse"]

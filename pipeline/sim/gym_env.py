@@ -1,11 +1,11 @@
 """Gymnasium env over the same episode runner, for RL baselines (FTR-Bench style).
 
 Registered as ``lgnmpc/TrackedRobot-v0`` when this module is imported. Action: the two flipper-pair
-rates in [-1, 1] × the rate limit at a fixed forward speed (``sim.gym.action=flippers``, as
+rates in [-1, 1] × the rate limit at a fixed forward speed (``ppo.gym.action=flippers``, as
 FTR-Bench), or the full u = [v, ω_f, ω_r] (``full``). Observation (float32): the height sequence
 relative to the chassis z, then [roll, pitch, roll rate, pitch rate, θ_f, θ_r, v].
 
-Reward per control step, after FTR-Bench (weights in ``sim.gym.reward``):
+Reward per control step, after FTR-Bench (weights in ``ppo.gym.reward``):
   + progress · Δx                       (forward progress, m)
   − stall        if Δx < stall_dx       (not moving)
   − pitch · max(|θ_p| − 30°, 0)²        (excess pitch)
@@ -43,7 +43,7 @@ class PolicyInterface:
     """What a policy sees and how its action becomes u — shared by the env and ``controller=ppo``."""
 
     def __init__(self, cfg: DictConfig):
-        g = cfg.sim.gym
+        g = cfg.ppo.gym
         self.full = g.action == "full"
         self.speed = float(g.speed)
         lim = cfg.robot.limits
@@ -54,8 +54,7 @@ class PolicyInterface:
         self.observation_space = spaces.Box(-high, high, dtype=np.float32)
 
     def observe(self, obs: Observation) -> np.ndarray:
-        r = obs.rates
-        proprio = [r[3], obs.state[2], r[4], r[5], obs.state[3], obs.state[4], r[0]]
+        proprio = [obs.roll, obs.state[2], obs.roll_rate, obs.pitch_rate, obs.state[3], obs.state[4], obs.speed]
         o = np.concatenate([obs.height_sequence - obs.state[1], proprio]).astype(np.float32)
         return np.clip(o, self.observation_space.low, self.observation_space.high)
 
@@ -71,7 +70,7 @@ class TrackedRobotEnv(gym.Env):
         self.cfg = cfg if cfg is not None else compose_config(list(overrides))
         self.policy = PolicyInterface(self.cfg)
         self.action_space, self.observation_space = self.policy.action_space, self.policy.observation_space
-        self.reward_weights = {k: float(v) for k, v in self.cfg.sim.gym.reward.items()}
+        self.reward_weights = {k: float(v) for k, v in self.cfg.ppo.gym.reward.items()}
         self.episode: Episode | None = None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -92,7 +91,7 @@ class TrackedRobotEnv(gym.Env):
         dx = obs.state[0] - x_before
         excess_pitch = max(abs(obs.state[2]) - np.radians(30.0), 0.0)
         reward = (w["progress"] * dx - w["stall"] * (dx < w["stall_dx"]) - w["pitch"] * excess_pitch**2
-                  - w["roll"] * obs.rates[3] ** 2 - w["rates"] * (obs.rates[4] ** 2 + obs.rates[5] ** 2))
+                  - w["roll"] * obs.roll ** 2 - w["rates"] * (obs.roll_rate ** 2 + obs.pitch_rate ** 2))
         terminated = self.episode.success or self.episode.tipped
         if self.episode.success:
             reward += w["goal"]

@@ -7,11 +7,10 @@ import pybullet as p
 import rerun as rr
 import rerun.blueprint as rrb
 
+from pipeline.params import INPUT_NAMES, STATE_NAMES
 from pipeline.sim.episode import Episode, EpisodeLog, Observation
 from pipeline.tracking.rerun import SIM_TIME
 
-STATE_NAMES = ("x", "z", "pitch", "front_flipper", "rear_flipper")
-COMMAND_NAMES = ("v", "front_rate", "rear_rate")
 _WHEEL_AXIS = [np.sin(np.pi / 4), 0.0, 0.0, np.cos(np.pi / 4)]  # cylinder z-axis onto the y axle
 
 
@@ -62,12 +61,12 @@ def log_step(rec: rr.RecordingStream, episode: Episode, obs: Observation, u: np.
     rec.log("world/lidar", rr.Points3D(obs.points, radii=0.01, colors=[(30, 144, 255)]))
     n_m = (len(obs.height_sequence) - 1) // 2
     xs = obs.state[0] + np.arange(-n_m, n_m + 1) * float(episode.sim.sensing.d_m)
-    rec.log("world/height_sequence", rr.LineStrips3D([np.stack([xs, np.full_like(xs, obs.rates[6]),
+    rec.log("world/height_sequence", rr.LineStrips3D([np.stack([xs, np.full_like(xs, obs.y),
                                                                 obs.height_sequence], -1)],
                                                      colors=[(255, 215, 0)], radii=0.01))
     for name, value in zip(STATE_NAMES, obs.state, strict=True):
         rec.log(f"state/{name}", rr.Scalars(float(value)))
-    for name, value in zip(COMMAND_NAMES, u, strict=True):
+    for name, value in zip(INPUT_NAMES, u, strict=True):
         rec.log(f"command/{name}", rr.Scalars(float(value)))
     rec.log("contact/chassis_impulse", rr.Scalars(obs.chassis_impulse))
 

@@ -1,13 +1,23 @@
 """One module per Hydra stage. Each exposes ``run(cfg, out_dir, run) -> metrics``.
 
 A stage takes the composed config, writes its artifacts under ``out_dir`` and returns its headline
-numbers; the runner (``pipeline.app``) writes them to ``metrics.json`` and MLflow.
+numbers; ``run_stage`` seeds it and keeps the results contract (``metrics.json`` and MLflow), for the
+job runner (``pipeline.app``) and for the stages that run others (``verify``).
 """
 
 import importlib
+import logging
+from pathlib import Path
 from types import ModuleType
 
+from omegaconf import DictConfig
+
 from pipeline.errors import ConfigError
+from pipeline.results import Scalar, validate_metrics, write_metrics
+from pipeline.seeding import seed_everything
+from pipeline.tracking.mlflow import MlflowRun
+
+log = logging.getLogger(__name__)
 
 STAGES: dict[str, str] = {
     "bench": "pipeline.stages.bench",
@@ -28,3 +38,21 @@ def load(name: str) -> ModuleType:
     if name not in STAGES:
         raise ConfigError(f"stage {name!r} is not implemented; available: {', '.join(sorted(STAGES))}")
     return importlib.import_module(STAGES[name])
+
+
+def record(metrics: dict[str, object], out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
+    """The results contract: validated metrics to ``metrics.json`` and the same to MLflow."""
+    clean = validate_metrics(metrics)
+    path = write_metrics(out_dir, clean)
+    run.log_metrics(clean)
+    run.log_artifact(path)
+    return clean
+
+
+def run_stage(name: str, cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
+    """Stage ``name`` seeded from ``cfg.seed`` into ``out_dir``, its metrics recorded."""
+    module = load(name)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    seed_everything(int(cfg.seed))
+    log.info("stage %s → %s", name, out_dir)
+    return record(module.run(cfg, out_dir, run), out_dir, run)

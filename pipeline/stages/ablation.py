@@ -14,10 +14,11 @@ import torch
 from omegaconf import DictConfig
 from tqdm import tqdm
 
-from pipeline.kinematics.dataset import STATE_NAMES, for_config
+from pipeline.kinematics.dataset import for_config
 from pipeline.kinematics.evaluation import per_step_rmse, rollout, windows
 from pipeline.kinematics.figures import plot_rmse, plot_trajectories
 from pipeline.kinematics.training import train
+from pipeline.params import STATE_NAMES
 from pipeline.results import Scalar
 from pipeline.tracking.mlflow import MlflowRun
 

@@ -6,14 +6,20 @@ Shock and the aggregate under the paper's and the physical normalisation (eq. 20
 of each method over each other → comparison.{csv,md,json}, figures.
 """
 
+import logging
 from pathlib import Path
+from typing import Any
 
+from hydra.experimental.callback import Callback
 from omegaconf import DictConfig
 
 from pipeline.errors import InputError
 from pipeline.metrics.comparison import runs_of, write_comparison
 from pipeline.results import Scalar
+from pipeline.tracking import mlflow as tracking
 from pipeline.tracking.mlflow import MlflowRun
+
+log = logging.getLogger(__name__)
 
 
 def latest_sweep(root: Path) -> Path:
@@ -37,3 +43,16 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     metrics |= {f"success_rate.{t}.{m}": r["success_rate"] for t, rows in summary["terrains"].items()
                 for m, r in rows.items()}
     return metrics
+
+
+class ComparisonCallback(Callback):
+    """At the end of a controller multirun (``+experiment=compare``): the Table II analogue in
+    ``<sweep dir>/comparison/``, logged on the parent run (this callback ends before the parent's)."""
+
+    def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
+        sweep_dir = Path(config.hydra.sweep.dir)
+        summary, paths = write_comparison(runs_of(sweep_dir), dict(config.compare.scales), sweep_dir / "comparison")
+        parent = tracking.parent_run_id_for(sweep_dir)
+        if parent is not None:
+            tracking.log_artifacts(config, parent, paths)
+        log.info("comparison: %s; aggregate penalty (paper normalisation) %s", paths[1], summary["aggregate"])

@@ -10,11 +10,10 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
-from pipeline.control.runner import run_episode
 from pipeline.results import Scalar
+from pipeline.stages.episode import run_episode
 from pipeline.tracking.mlflow import MlflowRun
 
 
 def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
-    metrics, _, _ = run_episode(cfg, out_dir, run)
-    return metrics
+    return run_episode(cfg, out_dir, run).metrics

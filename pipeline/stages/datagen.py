@@ -1,26 +1,112 @@
 """Stage ``datagen``: perturbed geometric-controller episodes → the kinematics dataset (Sec. V-B).
 
+Episodes drive the simulator with the geometric controller plus temporally correlated
+perturbations (an Ornstein–Uhlenbeck process per input) over terrains drawn from the configured
+ranges, so the data covers the state–input space the MPC visits; the format is
+``pipeline.kinematics.dataset``'s.
+
 Writes ``dataset.npz`` and ``dataset_card.json`` to the job directory and the same file into the
 dataset store (``data.store/<hash>.npz``), where ``stage=train`` and ``stage=ablation`` find the
 dataset their config describes.
 """
 
 import json
+import multiprocessing as mp
 import time
 from pathlib import Path
 
+import numpy as np
 from omegaconf import DictConfig
 from tqdm import tqdm
 
+from pipeline.control.geometric import GeometricController
+from pipeline.errors import InputError
 from pipeline.kinematics import dataset as ds
+from pipeline.kinematics.dataset import Dataset
 from pipeline.results import Scalar
+from pipeline.sim.episode import Episode, Observation
+from pipeline.sim.loop import drive
+from pipeline.sim.terrain import build_terrain
 from pipeline.tracking.mlflow import MlflowRun
+
+
+def _ou(rng: np.random.Generator, n: int, sigma: np.ndarray, tau: float, dt: float) -> np.ndarray:
+    """An Ornstein–Uhlenbeck path (n × dims): stationary std ``sigma``, correlation time ``tau``."""
+    a = np.exp(-dt / tau)
+    out = np.zeros((n, len(sigma)))
+    x = rng.normal(0.0, sigma)
+    for i in range(n):
+        x = a * x + np.sqrt(1 - a * a) * rng.normal(0.0, sigma)
+        out[i] = x
+    return out
+
+
+def perturbed_episode(job: tuple[DictConfig, int, str, int]) -> dict[str, np.ndarray]:
+    """One perturbed episode on a randomised terrain; returns its per-step records."""
+    cfg, episode_id, terrain_name, seed = job
+    rng = np.random.default_rng(seed)
+    tcfg = cfg.data.terrains[terrain_name]
+    d_m = float(cfg.sim.sensing.d_m)
+    terrain = build_terrain(tcfg, d_m, rng)
+    driver = GeometricController.from_config(cfg.data.driver, cfg.robot, d_m)
+    pert = cfg.data.perturbation
+    dt = float(cfg.sim.control_dt)
+    steps = round(float(cfg.data.max_episode_s) / dt)
+    noise = _ou(rng, steps, np.array(pert.sigma, float), float(pert.tau_s), dt)
+    records: dict[str, list] = {k: [] for k in ds.COLUMNS}
+    with Episode(cfg.sim, cfg.robot, terrain, seed) as ep:
+
+        def perturbed(obs: Observation) -> np.ndarray:
+            u = np.clip(driver(obs) + noise[len(records["u"])], -ep.u_max, ep.u_max)
+            u[0] = max(u[0], float(pert.min_speed))
+            return u
+
+        def record(obs: Observation, u: np.ndarray, nxt: Observation) -> None:
+            for key, value in (("height_sequence", obs.height_sequence), ("history", obs.history), ("u", u),
+                               ("state", obs.state), ("next_state", nxt.state), ("episode", episode_id),
+                               ("step", len(records["step"])),
+                               ("terrain_id", list(cfg.data.terrains).index(terrain_name)),
+                               ("seed", seed), ("is_test", False)):
+                records[key].append(value)
+
+        drive(ep, perturbed, ep.reset(), record, max_steps=steps)
+    return {k: np.asarray(v) for k, v in records.items()}
+
+
+def generate(cfg: DictConfig, progress=None) -> Dataset:
+    """Episodes in parallel processes until ``data.samples`` steps are recorded (then truncated)."""
+    d = cfg.data
+    names = list(d.terrains)
+    rng = np.random.default_rng(int(cfg.seed))
+    per_episode = float(d.max_episode_s) / float(cfg.sim.control_dt)
+    # a generous cap: episodes that reach their goal early are short; the loop stops once enough are in
+    n_jobs = 4 * int(np.ceil(int(d.samples) / per_episode)) + 2 * int(d.workers)
+    jobs = [(cfg, i, names[i % len(names)], int(rng.integers(2**31 - 1))) for i in range(n_jobs)]
+    parts: list[dict[str, np.ndarray]] = []
+    ctx = mp.get_context("spawn")
+    total = 0
+    with ctx.Pool(int(d.workers)) as pool:
+        for part in pool.imap(perturbed_episode, jobs):  # ordered: the result does not depend on timing
+            if len(part["u"]):
+                parts.append(part)
+                total += len(part["u"])
+            if progress is not None:
+                progress(len(part["u"]))
+            if total >= int(d.samples):
+                pool.terminate()
+                break
+    if total < int(d.samples):
+        raise InputError(f"data.samples={d.samples}: only {total} steps from {n_jobs} episodes; "
+                         "raise data.max_episode_s")
+    arrays = {k: np.concatenate([p[k] for p in parts])[: int(d.samples)] for k in ds.COLUMNS}
+    arrays["is_test"] = ds.split_by_episode(arrays["episode"], float(d.test_fraction), rng)
+    return Dataset(arrays, ds.make_card(cfg, arrays))
 
 
 def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     t0 = time.perf_counter()
     with tqdm(total=int(cfg.data.samples), desc="datagen", unit="sample") as bar:
-        data = ds.generate(cfg, progress=bar.update)
+        data = generate(cfg, progress=bar.update)
     wall = time.perf_counter() - t0
     path = ds.save(data, out_dir / "dataset.npz")
     (out_dir / "dataset_card.json").write_text(json.dumps(data.card, indent=2, sort_keys=True) + "\n")

@@ -20,11 +20,11 @@ import matplotlib.pyplot as plt
 import numpy as np
 from omegaconf import DictConfig
 
-from pipeline.control.runner import run_episode
 from pipeline.metrics.indicators import indicator_signals
 from pipeline.metrics.penalties import physical_terms
 from pipeline.results import Scalar
 from pipeline.sim.terrain import Terrain
+from pipeline.stages.episode import run_episode
 from pipeline.tracking.mlflow import MlflowRun
 
 
@@ -83,11 +83,11 @@ def figure(log: dict, terrain: Terrain, rows: list[dict], updates: list[dict], p
 
 
 def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
-    metrics, log, terrain = run_episode(cfg, out_dir, run, cfg.generalize.course)
+    result = run_episode(cfg, out_dir, run, cfg.generalize.course)
+    metrics, log, terrain = result.metrics, result.log, result.terrain
     rows = per_height(log, terrain, float(cfg.generalize.margin_m), dict(cfg.compare.scales))
     (out_dir / "per_height.json").write_text(json.dumps(rows, indent=1))
-    adaptation = out_dir / "adaptation.jsonl"
-    updates = [json.loads(line) for line in adaptation.read_text().splitlines()] if adaptation.exists() else []
+    updates = [u.as_dict() for u in getattr(result.controller, "updates", [])]  # the language-guided λ, if any
     figure(log, terrain, rows, updates, out_dir / "generalize.png",
            f"{cfg.controller.name} on the multi-height course (no retraining, initial λ as for every terrain)")
     for name in ("per_height.json", "generalize.png"):

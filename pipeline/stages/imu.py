@@ -32,6 +32,6 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
         w = csv.writer(f)
         w.writerow(["start_s", "end_s", "peak_abs_residual_g"])
         w.writerows(result.impacts)
-    with recording(out_dir, "imu", run, views=rerun_views()) as rec:
+    with recording(out_dir, "imu", str(cfg.tracking.rerun.app_id), run, views=rerun_views()) as rec:
         log_signals(rec, imu, result)
     return {"log": Path(opts.log).name, **summary_metrics(imu, result), "wall_analysis_s": wall_analysis}

@@ -10,172 +10,18 @@ the command that produces it.
 """
 
 import datetime as dt
-import json
 import subprocess
 from pathlib import Path
-from typing import Any
 
 from omegaconf import DictConfig
 
 from pipeline.adapt.cache import LlmCache, prune
-from pipeline.metrics.penalties import TERMS
-from pipeline.report import Section, Source, child_runs, latest_comparison, latest_stage, sweeps, write
+from pipeline.report import sections as report_sections
+from pipeline.report.page import Section, write
 from pipeline.results import Scalar, read_metrics, write_ledger
+from pipeline.tracking.discovery import Source, latest_comparison, latest_stage, sweeps
 from pipeline.tracking.ledger import episode_row
 from pipeline.tracking.mlflow import MlflowRun, ensure_experiment
-
-COMPONENTS = ("x", "z", "pitch", "front_flipper", "rear_flipper")
-
-
-def _missing(section: Section, command: str) -> Section:
-    section.text(f"Not run yet: `{command}`.")
-    return section
-
-
-def comparison(src: Source | None, paper: DictConfig, client, exp_id: str) -> tuple[Section, dict]:
-    s = Section("Comparison across terrains (Sec. V-D, Table II, eq. 20)")
-    if src is None:
-        return _missing(s, "python -m pipeline +experiment=compare"), {}
-    summary = json.loads((src.directory / "comparison.json").read_text())
-    s.text(f"Source: {src.line()}. Penalties are means over repeats; lower is better. *paper*: each indicator "
-           "min–max normalised across the compared methods within a terrain (the paper's reading; a tie is 0); "
-           "*physical*: each indicator divided by a fixed reference scale (`compare.scales`), comparable when "
-           "methods change. The paper's Table II values stand beside ours (its PPO and NMPCs, its simulator).")
-    rows = []
-    for terrain, methods in summary["terrains"].items():
-        for method, r in methods.items():
-            theirs = paper.table_ii.get(terrain, {}).get(method)
-            rows.append([terrain, method, *[r[f"{t}_paper"] for t in TERMS],
-                         " / ".join(f"{v:.3g}" for v in theirs) if theirs is not None else "–",
-                         r["aggregate_physical"], r["success_rate"], r["repeats"]])
-    s.table(["terrain", "method", "Stability", "Swing", "Shock", "aggregate", "paper S / Sw / Sh",
-             "aggregate (physical)", "success", "repeats"], rows)
-    imp = summary["improvement_pct"].get("nmpc_adaptive", {})
-    if imp:
-        claims = [f"{imp[m]:+.0f} % over {m} (paper: {paper.improvement_pct[m]:+d} %)" if m in paper.improvement_pct
-                  else f"{imp[m]:+.0f} % over {m}" for m in imp if imp[m] is not None]
-        s.text("The adaptive NMPC's mean aggregate penalty (paper normalisation) changes by " + "; ".join(claims)
-               + " — positive is an improvement.")
-    s.table(["method", "mean aggregate (paper)", "mean aggregate (physical)", "adaptive's improvement over it",
-             "paper's improvement"],
-            [[m, v, summary["aggregate_physical"][m], f"{imp[m]:.0f} %" if imp.get(m) is not None else "–",
-              f"{paper.improvement_pct[m]} %" if m in paper.improvement_pct else "–"]
-             for m, v in summary["aggregate"].items()])
-    s.figures_present(src.directory, (("penalties_paper.png", "Penalties per terrain, paper normalisation"),
-                                      ("penalties_physical.png", "Penalties per terrain, physical normalisation"),
-                                      ("raw_indicators.png", "Raw indicators (means over repeats)")))
-    jobs = child_runs(client, exp_id, src.run_id)
-    runs_csv = src.directory / "runs.csv"
-    provenance: dict = {"run_id": src.run_id, "config_hash": src.config_hash, "directory": str(src.directory)}
-    if jobs and runs_csv.exists():
-        import pandas as pd
-
-        per: dict = {}
-        for _, r in pd.read_csv(runs_csv).iterrows():
-            run_id, chash = jobs.get(str(src.directory.parent / str(r["job"])), ("?", "?"))
-            per.setdefault(r["terrain"], {}).setdefault(r["method"], []).append(
-                {"run_id": run_id, "config_hash": chash, "repeat": int(r["repeat"])})
-        provenance["runs"] = per
-    return s, {**summary, "provenance": provenance}
-
-
-def best_trials(found: list[Source]) -> list[tuple[Source, Any, Any]]:
-    """(sweep, its jobs on the terrain, the best job) per terrain, from the newest sweep of each terrain."""
-    import pandas as pd
-
-    best, seen = [], set()
-    for src in found:
-        jobs = pd.read_csv(src.directory / "summary.csv")
-        for terrain, group in jobs.groupby("terrain"):
-            if terrain not in seen:
-                seen.add(terrain)
-                best.append((src, group, group.loc[group.sweep_objective.idxmin()]))
-    return best
-
-
-def sweep(found: list[Source], compare_src: Source | None) -> Section:
-    s = Section("λ sweeps: the black-box upper bound for adaptation (grid and Optuna)")
-    if not found:
-        return _missing(s, "python -m pipeline +experiment=sweep_optuna terrain=stairs_down")
-    import pandas as pd
-
-    s.text("Each sweep holds one λ per run (the fixed NMPC) and minimises `sweep_objective` = the run's physical "
-           "penalty + `compare.failure_cost` if it fails. Beside the best λ: the language-guided controller's and "
-           "the paper-default fixed NMPC's mean objective on the same terrain (from the comparison).")
-    runs = pd.read_csv(compare_src.directory / "runs.csv") if compare_src else pd.DataFrame()
-    rows = []
-    for src, group, best in best_trials(found):
-        terrain = best.terrain
-        lam = ", ".join(f"{k}={float(v):.3g}" for k, v in (o.removeprefix("controller.params.").split("=")
-                                                           for o in str(best.overrides).split()
-                                                           if o.startswith("controller.params.")))
-        kind = "optuna" if (src.directory / "optimization_results.yaml").exists() else "grid"
-
-        def mean_of(method: str, terrain=terrain) -> float | None:
-            sel = runs[(runs.method == method) & (runs.terrain == terrain)] if len(runs) else runs
-            return float(sel.sweep_objective.mean()) if len(sel) and "sweep_objective" in sel else None
-
-        rows.append([terrain, kind, len(group), float(best.sweep_objective), lam, mean_of("nmpc_adaptive"),
-                     mean_of("nmpc_fixed"), f"`{src.run_id}` / `{src.config_hash}`"])
-    s.table(["terrain", "search", "runs", "best objective", "best λ", "adaptive (language)", "fixed (paper λ)",
-             "MLflow parent / config hash"], rows)
-    return s
-
-
-def generalization(src: Source | None, paper: DictConfig) -> Section:
-    s = Section("Generalisation: one course, several heights (Sec. V-E, Fig. 7)")
-    if src is None:
-        return _missing(s, "python -m pipeline stage=generalize")
-    rows = json.loads((src.directory / "per_height.json").read_text())
-    m = read_metrics(src.directory)
-    s.text(f"Source: {src.line()}. Controller `{m.get('controller')}`, success {m.get('success')}, "
-           f"{m.get('heights_passed')} of {len(rows)} heights passed. Paper: {paper.generalize}.")
-    s.table(["height (m)", "passed", "Stability", "Swing", "Shock", "aggregate", "max |pitch| (rad)",
-             "max |a_z| (m/s²)"],
-            [[r["height_m"], r["passed"], r["stability_physical"], r["swing_physical"], r["shock_physical"],
-              r["aggregate_physical"], r["max_abs_pitch"], r["max_abs_az"]] for r in rows])
-    s.figure(src.directory / "generalize.png", "Trajectory, flipper angles, pitch and λ per height (Fig. 7)")
-    return s
-
-
-def ablation(src: Source | None, paper: DictConfig) -> Section:
-    s = Section("Neural kinematics: loss ablation (Sec. V-C, Table I, Figs. 4–5)")
-    if src is None:
-        return _missing(s, "python -m pipeline stage=ablation")
-    m = read_metrics(src.directory)
-    s.text(f"Source: {src.line()}. RMSE at step 10 of open-loop windows (mean over seeds). Paper: {paper.ablation}.")
-    s.table(["component", "Type 1", "Type 2", "Type 3", "commanded kinematics"],
-            [[c, *[m.get(f"rmse_{c}_step10_type{t}") for t in (1, 2, 3)], m.get(f"rmse_{c}_step10_kinematic")]
-             for c in COMPONENTS])
-    s.figures_present(src.directory, (("rmse_per_step.png", "Per-step RMSE ± std by loss type (Fig. 5)"),
-                                      ("trajectories_3x3.png", "Predicted vs. ground truth, three windows per type "
-                                                               "(Fig. 4)")))
-    return s
-
-
-def ppo(src: Source | None) -> Section:
-    s = Section("PPO baseline training (stable-baselines3, FTR-Bench reward)")
-    if src is None:
-        return _missing(s, "python -m pipeline stage=train_ppo")
-    m = read_metrics(src.directory)
-    s.text(f"Source: {src.line()}. {m.get('timesteps')} environment steps; last 20 episodes: mean return "
-           f"{m.get('ppo.ep_return_mean', float('nan')):.3g}, success {m.get('ppo.success_rate', float('nan')):.2f}.")
-    s.figures_present(src.directory, (("learning_curve.png", "PPO learning curve"),))
-    return s
-
-
-def imu(src: Source | None) -> Section:
-    s = Section("Real-log IMU analysis (Sec. V-F, Fig. 8)")
-    if src is None:
-        return _missing(s, "python -m pipeline stage=imu")
-    m = read_metrics(src.directory)
-    s.text(f"Source: {src.line()}. Log `{m.get('log')}`; the speed is a qualitative indicator, as in the paper.")
-    keys = ("duration_s", "impact_count", "residual_rms_g", "residual_smoothed_max_g", "speed_mean_ms",
-            "speed_rmse_vs_reference_ms")
-    s.table(["quantity", "value"], [[k, m.get(k)] for k in keys if k in m])
-    for png in sorted(src.directory.glob("*.png")):
-        s.figure(png, "Acceleration-magnitude residual and IMU-integrated speed (Fig. 8)")
-    return s
 
 
 def comparison_jobs(src: Source) -> list[Path]:
@@ -194,7 +40,8 @@ def ledger_rows(sources: dict[str, Source | None], found_sweeps: list[Source]) -
         else []
     if sources["generalize"] is not None:
         rows.append(episode_row(sources["generalize"].directory, "generalization"))
-    rows += [episode_row(src.directory / str(best.job), "sweep") for src, _, best in best_trials(found_sweeps)]
+    best = report_sections.best_trials(found_sweeps)
+    rows += [episode_row(src.directory / str(trial.job), "sweep") for src, _, trial in best]
     return rows
 
 
@@ -206,6 +53,16 @@ def commit_records(cfg: DictConfig, rows: list[dict]) -> tuple[int, int]:
     with LlmCache(Path(cfg.llm.cache.dir), "record", Path(cfg.llm.cache.records)) as cache:
         written = cache.export(keys=keys, into=records)
     return len(written), len(prune(records, set(keys)))
+
+
+def regulators(rows: list[dict]) -> str:
+    """Who answered the adaptive episodes' prompts, in plain words (from the ledger)."""
+    named = sorted({(str(r["llm"]), str(r["llm_model"])) for r in rows if r["llm_model"]})
+    if not named:
+        return "no adaptive episode in this report"
+    return "; ".join(f"`llm={group}` — a deterministic rule table (`conf/llm/rules.yaml`, model id `{model}`), "
+                     "not a language model" if group == "rules" else f"`llm={group}`, the model `{model}`"
+                     for group, model in named)
 
 
 def _commit(root: Path) -> str:
@@ -224,23 +81,26 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
                "train_ppo": latest_stage(client, exp_id, "train_ppo", "metrics.json"),
                "imu": latest_stage(client, exp_id, "imu", "metrics.json")}
     paper = cfg.report.paper
-    compare_section, summary = comparison(sources["compare"], paper, client, exp_id)
     found_sweeps = sweeps(client, exp_id)
-    sections = [compare_section, sweep(found_sweeps, sources["compare"]),
-                generalization(sources["generalize"], paper), ablation(sources["ablation"], paper),
-                ppo(sources["train_ppo"]), imu(sources["imu"])]
+    rows = ledger_rows(sources, found_sweeps)
+    regulator = regulators(rows)
+    compare_section, summary = report_sections.comparison(sources["compare"], paper, client, exp_id, regulator)
+    sections = [compare_section, report_sections.sweep(found_sweeps, sources["compare"]),
+                report_sections.generalization(sources["generalize"], paper),
+                report_sections.ablation(sources["ablation"], paper),
+                report_sections.ppo(sources["train_ppo"]), report_sections.imu(sources["imu"])]
     now = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
     intro = Section("About this report")
     intro.text(f"Generated {now} from commit `{_commit(Path(cfg.paths.root))}` by `python -m pipeline stage=report` "
-               "(`make report` reruns every experiment first). Simulation: PyBullet; LLM: the configured "
-               "regulator through the replayable cache.")
+               f"(`make report` reruns every experiment first). Simulation: PyBullet. Every number of the "
+               f"language-guided controller comes from {regulator}, through the replayable cache. Each episode "
+               "behind a number is a row of the ledger `runs.csv` (`make verify` re-runs them).")
     report_dir = Path(cfg.report.dir)
     report_dir.mkdir(parents=True, exist_ok=True)
     if not summary:
         (report_dir / "comparison.json").unlink(missing_ok=True)  # never leave an older comparison behind
     paths = write(report_dir, "Language-guided terrain-adaptive neural MPC — reproduction report", [intro, *sections],
                   {"comparison.json": summary} if summary else {})
-    rows = ledger_rows(sources, found_sweeps)
     ledger = write_ledger(rows, report_dir / "runs.csv")
     exported, pruned = commit_records(cfg, rows)
     for path in [*paths[:3], ledger]:

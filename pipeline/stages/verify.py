@@ -19,7 +19,6 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 from tqdm import tqdm
 
-from pipeline import stages
 from pipeline.adapt.cache import CacheMiss
 from pipeline.baselines.ppo import store_dir as policy_dir
 from pipeline.errors import PipelineError
@@ -32,11 +31,10 @@ from pipeline.results import (
     is_wall_clock,
     ledger_cell,
     read_ledger,
-    validate_metrics,
     write_metrics,
     write_table,
 )
-from pipeline.seeding import seed_everything
+from pipeline.stages import run_stage
 from pipeline.tracking.ledger import SECTION_STAGE, llm_keys, rerun_overrides
 from pipeline.tracking.mlflow import MlflowRun
 
@@ -56,15 +54,6 @@ def selected(rows: list[dict[str, str]], v: DictConfig) -> list[tuple[int, dict[
     return picked[: int(v.limit)] if v.limit is not None else picked
 
 
-def _stage(name: str, cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
-    """One stage as the runner runs it: seeded, its metrics validated and written."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    seed_everything(int(cfg.seed))
-    metrics = validate_metrics(stages.load(name).run(cfg, out_dir, run))
-    write_metrics(out_dir, metrics)
-    return metrics
-
-
 def ensure_inputs(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> list[str]:
     """Rebuild from config whatever the row's controller needs and the stores lack; the stages run."""
     built = []
@@ -78,7 +67,7 @@ def ensure_inputs(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> list[str]:
     for name in built:
         log.info("verify: %s is not in the store; rebuilding it from config", name)
         with run.child(f"verify/{name}") as child:
-            _stage(name, cfg, out_dir / name, child)
+            run_stage(name, cfg, out_dir / name, child)
     return built
 
 
@@ -102,7 +91,7 @@ def check(number: int, row: dict[str, str], cfg: DictConfig, out_dir: Path, run:
     with run.child(f"verify/{number}") as child:
         ensure_inputs(row_cfg, out_dir, child)
         try:
-            metrics = _stage(stage, row_cfg, out_dir, child)
+            metrics = run_stage(stage, row_cfg, out_dir, child)
         except CacheMiss as miss:
             return result | {"status": "cache miss", "detail": str(miss)[:300]}
     found = differences(row, metrics, llm_keys(out_dir))

@@ -1,4 +1,5 @@
-"""Hydra callbacks: one MLflow parent run per multirun, created in the launcher process.
+"""Hydra callbacks: one MLflow parent run per multirun, created in the launcher process (the
+comparison's callback lives with its stage, ``pipeline.stages.compare``).
 
 Creating the parent (and with it the SQLite schema and the experiment) before any worker starts
 means parallel workers never race on first-time database initialisation. Workers find the parent
@@ -41,21 +42,6 @@ class MlflowMultirunCallback(Callback):
             log.info("multirun summary: %s", paths[1])
         if self._parent is not None:
             tracking.end_parent_run(config, self._parent)
-
-
-class ComparisonCallback(Callback):
-    """At the end of a controller multirun (``+experiment=compare``): the Table II analogue in
-    ``<sweep dir>/comparison/``, logged on the parent run (this callback ends before the parent's)."""
-
-    def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
-        from pipeline.metrics.comparison import runs_of, write_comparison
-
-        sweep_dir = Path(config.hydra.sweep.dir)
-        summary, paths = write_comparison(runs_of(sweep_dir), dict(config.compare.scales), sweep_dir / "comparison")
-        parent = tracking.parent_run_id_for(sweep_dir)
-        if parent is not None:
-            tracking.log_artifacts(config, parent, paths)
-        log.info("comparison: %s; aggregate penalty (paper normalisation) %s", paths[1], summary["aggregate"])
 
 
 def sweep_dir_if_multirun() -> Path | None:

@@ -6,7 +6,6 @@ at a team's server instead. Everything goes through ``MlflowClient`` with explic
 several runs (a stage=all parent and its stage children) can be open in one process.
 """
 
-import hashlib
 import logging
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
@@ -16,6 +15,7 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 
 from pipeline.results import Scalar
+from pipeline.tracking.content import content_hash
 
 log = logging.getLogger(__name__)
 
@@ -65,9 +65,9 @@ def ensure_experiment(cfg: DictConfig) -> tuple[Any, str]:
 
 
 def config_hash(cfg: DictConfig) -> str:
-    """SHA-256 (first 12 hex) of the resolved config without the hydra node: what produced a number."""
-    text = OmegaConf.to_yaml(OmegaConf.create(resolved_without_hydra(cfg)), sort_keys=True)
-    return hashlib.sha256(text.encode()).hexdigest()[:12]
+    """What produced a number: the whole config without the hydra node, by ``content_hash`` (storage
+    locations, worker and thread counts left out, paths relative to the checkout)."""
+    return content_hash(cfg, [k for k in cfg if k != "hydra"])
 
 
 def resolved_without_hydra(cfg: DictConfig) -> dict[str, Any]:

@@ -23,9 +23,10 @@ def default_blueprint(views: Sequence[rrb.View] | None = None) -> rrb.Blueprint:
 
 
 @contextmanager
-def recording(out_dir: Path, name: str, run: MlflowRun | None = None,
-              views: Sequence[rrb.View] | None = None, app_id: str = "lgnmpc") -> Iterator[rr.RecordingStream]:
-    """Open ``out_dir/name.rrd``; on exit flush it, tag its path on the MLflow run and upload it."""
+def recording(out_dir: Path, name: str, app_id: str, run: MlflowRun | None = None,
+              views: Sequence[rrb.View] | None = None) -> Iterator[rr.RecordingStream]:
+    """Open ``out_dir/name.rrd`` for the application ``app_id`` (``tracking.rerun.app_id``); on exit
+    flush it, tag its path on the MLflow run and upload it."""
     path = Path(out_dir) / f"{name}.rrd"
     rec_id = f"{name}-{run.run_id}" if run is not None else name
     rec = rr.RecordingStream(app_id, recording_id=rec_id, send_properties=False)

@@ -7,20 +7,29 @@ runs synchronously within ``llm.deadline_s``, so in simulated time a freeze last
 λ persists until the next instruction.
 """
 
+import json
+from pathlib import Path
+from typing import Any
+
 import numpy as np
 from omegaconf import DictConfig
 
 from pipeline.adapt.prompt import terrain_summary
 from pipeline.adapt.regulator import LanguageRegulator, Update
-from pipeline.control.nmpc import NeuralMpc
 from pipeline.errors import ConfigError
+from pipeline.results import Scalar
+from pipeline.sim import recording
 from pipeline.sim.episode import Observation
+from pipeline.sim.loop import Controller
+from pipeline.tracking.mlflow import MlflowRun
 
 CLASSES = ("flat", "ascend", "descend")
 
 
-class AdaptiveNmpc:
-    def __init__(self, mpc: NeuralMpc, regulator: LanguageRegulator, guidance: DictConfig, adapt: DictConfig,
+class AdaptiveNmpc(Controller):
+    """``mpc``: the fixed NMPC (``pipeline.control.nmpc.NeuralMpc``), whose λ the regulator edits."""
+
+    def __init__(self, mpc: Any, regulator: LanguageRegulator, guidance: DictConfig, adapt: DictConfig,
                  track_length: float):
         missing = set(CLASSES) - set(guidance.on_class)
         if missing:
@@ -63,3 +72,30 @@ class AdaptiveNmpc:
         self.mpc.set_params(params)
         self.updates.append(update)
         return self.mpc.hold()
+
+    def log(self, rec: Any) -> None:
+        """A frozen cycle's update (instruction, answer, gate outcome, λ), else the NMPC's cycle."""
+        if self.frozen:
+            recording.log_update(rec, self.updates[-1])
+        else:
+            self.mpc.log(rec)
+
+    def metrics(self, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
+        """Every pass to ``adaptation.jsonl``, every λ change to MLflow (step = control cycle); the counts,
+        the model and the final λ, then the NMPC's own numbers."""
+        self.regulator.close()
+        updates = self.updates
+        path = out_dir / "adaptation.jsonl"
+        path.write_text("".join(json.dumps(u.as_dict(), ensure_ascii=False) + "\n" for u in updates))
+        run.log_artifact(path)
+        for u in updates:
+            if u.changed:
+                run.log_metrics({f"lambda.{k}": v for k, v in u.changed.items()}, step=u.cycle)
+        # how many answers came from the cache is bookkeeping, not a result: a first run records, a second replays
+        run.set_tags({"llm.cache_hits": sum(u.cached for u in updates), "llm.model": self.regulator.model})
+        final = self.regulator.editable.values(self.mpc.params)
+        return {"adapt_instructions": len(updates), "adapt_applied": sum(bool(u.changed) for u in updates),
+                "adapt_rejected": sum(bool(u.gate.get("rejected")) for u in updates),
+                "adapt_errors": sum(u.error is not None for u in updates),
+                "adapt_dropped_keys": sum(len(u.dropped) for u in updates), "llm_model": self.regulator.model,
+                **{f"lambda_final.{n}": v for n, v in final.items()}, **self.mpc.metrics(out_dir, run)}

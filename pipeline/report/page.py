@@ -1,13 +1,12 @@
-"""The report: the latest finished outputs of each experiment, found through MLflow, as one Markdown
-and one static HTML page with every figure, the paper's numbers beside ours, and for each section
-the MLflow run id and config hash that produced its numbers.
-
-A page is a list of ``Section``s of blocks (text, table, figure); ``markdown`` and ``html`` render
-the same blocks, so the two pages never disagree.
+"""The report's page: a list of ``Section``s of blocks (text, table, figure), rendered by ``markdown``
+and ``to_html`` from the same blocks, so the two pages never disagree; ``write`` puts both, the
+figures and the JSON documents into the report folder. The sections themselves are in
+``pipeline.report.sections``; where their numbers come from (MLflow) is ``pipeline.tracking.discovery``.
 """
 
 import html
 import json
+import re
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,81 +36,12 @@ class Section:
                 self.figure(directory / name, caption)
 
 
-@dataclass(frozen=True)
-class Source:
-    """Where a section's numbers come from."""
-
-    run_id: str
-    config_hash: str
-    directory: Path
-    started: int
-
-    def line(self) -> str:
-        from pipeline import REPO_ROOT
-
-        where = self.directory.relative_to(REPO_ROOT) if self.directory.is_relative_to(REPO_ROOT) else self.directory
-        return f"MLflow run `{self.run_id}`, config hash `{self.config_hash}`, output `{where}`"
-
-
 def fmt(v: Any) -> str:
     if isinstance(v, bool) or v is None:
         return {True: "yes", False: "no", None: "–"}[v]
     if isinstance(v, float):
         return f"{v:.3g}"
     return str(v)
-
-
-# ----------------------------------------------------------------------------------------- sources
-def latest_stage(client: Any, exp_id: str, stage: str, needs: str) -> Source | None:
-    """The newest FINISHED run of ``stage`` whose output folder still holds ``needs``."""
-    runs = client.search_runs([exp_id], filter_string=f"tags.stage = '{stage}' and attributes.status = 'FINISHED'",
-                              order_by=["attributes.start_time DESC"], max_results=50)
-    for r in runs:
-        out = Path(r.data.tags.get("hydra.output_dir", ""))
-        if (out / needs).exists():
-            return Source(r.info.run_id, r.data.tags.get("config_hash", "?"), out, r.info.start_time)
-    return None
-
-
-def control_multiruns(client: Any, exp_id: str) -> list:
-    """Finished ``stage=control`` multirun parents, newest first (comparisons and λ sweeps)."""
-    return client.search_runs([exp_id], filter_string="tags.`mlflow.runName` = 'multirun:control' and "
-                                                      "attributes.status = 'FINISHED'",
-                              order_by=["attributes.start_time DESC"], max_results=200)
-
-
-def latest_comparison(client: Any, exp_id: str) -> Source | None:
-    """The newest comparison: a ``+experiment=compare`` multirun parent or a ``stage=compare`` run."""
-    parents = control_multiruns(client, exp_id)
-    found = [Source(r.info.run_id, r.data.tags.get("config_hash", "?"), Path(r.data.tags["hydra.sweep_dir"]) /
-                    "comparison", r.info.start_time) for r in parents
-             if (Path(r.data.tags.get("hydra.sweep_dir", "")) / "comparison" / "comparison.json").exists()]
-    staged = latest_stage(client, exp_id, "compare", "comparison.json")
-    candidates = [s for s in [*found[:1], staged] if s is not None]
-    return max(candidates, key=lambda s: s.started) if candidates else None
-
-
-def sweeps(client: Any, exp_id: str) -> list[Source]:
-    """Finished λ sweeps (multiruns over ``controller.params``), newest first."""
-    import csv
-
-    parents = control_multiruns(client, exp_id)
-    found = []
-    for r in parents:
-        summary = Path(r.data.tags.get("hydra.sweep_dir", "")) / "summary.csv"
-        if summary.exists():
-            with summary.open() as f:
-                if any("controller.params." in row.get("overrides", "") for row in csv.DictReader(f)):
-                    found.append(Source(r.info.run_id, r.data.tags.get("config_hash", "?"), summary.parent,
-                                        r.info.start_time))
-    return found
-
-
-def child_runs(client: Any, exp_id: str, parent: str) -> dict[str, tuple[str, str]]:
-    """output folder → (run id, config hash) of a multirun's jobs."""
-    runs = client.search_runs([exp_id], filter_string=f"tags.mlflow.parentRunId = '{parent}'", max_results=10000)
-    return {r.data.tags.get("hydra.output_dir", ""): (r.info.run_id, r.data.tags.get("config_hash", "?"))
-            for r in runs}
 
 
 # ---------------------------------------------------------------------------------------- rendering
@@ -137,9 +67,10 @@ def markdown(title: str, sections: list[Section], figures: dict[Path, str]) -> s
 
 
 def _inline(text: str) -> str:
-    """`code` spans of the Markdown text as <code> in HTML."""
+    """The Markdown text's `code` spans as <code> and *emphasis* as <em> in HTML."""
     parts = html.escape(text).split("`")
-    return "".join(f"<code>{p}</code>" if i % 2 else p for i, p in enumerate(parts))
+    return "".join(f"<code>{p}</code>" if i % 2 else re.sub(r"\*([^*\s][^*]*)\*", r"<em>\1</em>", p)
+                   for i, p in enumerate(parts))
 
 
 def to_html(title: str, sections: list[Section], figures: dict[Path, str]) -> str:

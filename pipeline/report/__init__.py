@@ -1,0 +1,1 @@
+"""The report: its page model and renderers (``page``) and its sections (``sections``)."""

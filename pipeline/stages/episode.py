@@ -1,0 +1,100 @@
+"""One episode of any controller, as ``stage=control``, ``stage=generalize`` and ``stage=verify`` run it:
+build the controller and the terrain, reset, drive the loop (``pipeline.sim.loop.drive``) with the
+Rerun recording next to it, then the raw indicators (Sec. V-D) and the controller's own numbers."""
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from omegaconf import DictConfig
+from tqdm import tqdm
+
+from pipeline.adapt.adaptive import AdaptiveNmpc
+from pipeline.adapt.regulator import LanguageRegulator
+from pipeline.control.geometric import GeometricController
+from pipeline.control.nmpc import neural_mpc
+from pipeline.errors import ConfigError
+from pipeline.imu.readers import write_sim_log
+from pipeline.metrics.indicators import raw_indicators
+from pipeline.metrics.penalties import run_penalty
+from pipeline.results import Scalar
+from pipeline.sim import recording
+from pipeline.sim.episode import Episode
+from pipeline.sim.loop import Controller, drive
+from pipeline.sim.terrain import Terrain, build_terrain
+from pipeline.tracking.mlflow import MlflowRun
+from pipeline.tracking.rerun import recording as rerun_recording
+
+
+def make_controller(cfg: DictConfig) -> Controller:
+    name = cfg.controller.name
+    if name == "geometric":
+        return GeometricController.from_config(cfg.controller, cfg.robot, float(cfg.sim.sensing.d_m))
+    if name == "nmpc_fixed":
+        return neural_mpc(cfg)
+    if name == "ppo":
+        from pipeline.baselines.ppo import PpoController
+
+        return PpoController(cfg.controller, cfg)
+    if name == "nmpc_adaptive":
+        regulator = LanguageRegulator(cfg.llm, cfg.adapt, float(cfg.sim.control_dt),
+                                      float(cfg.controller.terminal_scale))
+        return AdaptiveNmpc(neural_mpc(cfg), regulator, cfg.controller.guidance, cfg.adapt,
+                            float(cfg.robot.track.wheel_base))
+    raise ConfigError(f"controller={name!r} is not a controller; available: geometric, nmpc_fixed, "
+                      "nmpc_adaptive, ppo")
+
+
+@dataclass
+class EpisodeResult:
+    metrics: dict[str, Scalar]
+    log: dict[str, np.ndarray]  # the episode log's arrays
+    terrain: Terrain
+    controller: Controller
+
+
+def run_episode(cfg: DictConfig, out_dir: Path, run: MlflowRun, terrain_cfg: DictConfig | None = None) -> EpisodeResult:
+    """The episode on ``terrain_cfg`` (default ``cfg.terrain``); writes episode.npz, imu.npz, episode.rrd and
+    what the controller writes (the adaptive one: adaptation.jsonl)."""
+    episode_seed = int(cfg.seed) + int(cfg.repeat)  # a repeat varies sensor noise and start pose, not the model
+    terrain = build_terrain(terrain_cfg if terrain_cfg is not None else cfg.terrain, float(cfg.sim.sensing.d_m),
+                            np.random.default_rng(episode_seed))
+    controller = make_controller(cfg)
+    steps = round(float(cfg.sim.timeout_s) / float(cfg.sim.control_dt))
+    with Episode(cfg.sim, cfg.robot, terrain, episode_seed) as episode, \
+            rerun_recording(out_dir, "episode", str(cfg.tracking.rerun.app_id), run, views=recording.views()) as rec, \
+            tqdm(total=steps, desc=f"{cfg.controller.name} on {terrain.name}", unit="step") as bar:
+        obs = episode.reset()
+        recording.log_scene(rec, episode)
+        t0 = time.process_time()
+
+        def logged(_, u: np.ndarray, nxt) -> None:
+            recording.log_step(rec, episode, nxt, u)
+            controller.log(rec)
+            bar.update()
+
+        drive(episode, controller, obs, logged)
+        cpu = time.process_time() - t0
+        recording.log_imu(rec, episode.log)
+        log = episode.log.arrays()
+        np.savez_compressed(out_dir / "episode.npz", **{k: log[k] for k in (
+            "t", "state", "command", "height_sequence", "history", "rates", "chassis_impulse")})
+        write_sim_log(out_dir / "imu.npz", log["imu_t"], log["imu"][:, :3], log["imu"][:, 3:], log["true_speed"])
+        success, tipped, sim_t = episode.success, episode.tipped, episode.t
+    metrics: dict[str, Scalar] = {
+        "controller": cfg.controller.name, "terrain": terrain.name, "seed": int(cfg.seed), "repeat": int(cfg.repeat),
+        "success": success,
+        "tipped": tipped,
+        "sim_time_s": sim_t,
+        "final_x": float(log["state"][-1, 0]), "goal_x": terrain.goal_x,
+        **{f"terrain_{k}": v for k, v in terrain.params.items()},
+        **raw_indicators(log, float(cfg.sim.impact_impulse)),
+        "wall_real_time_factor": sim_t / max(cpu, 1e-9),
+    }
+    if success:
+        metrics["time_to_goal_s"] = sim_t
+    metrics["penalty_physical"] = run_penalty(metrics, dict(cfg.compare.scales))
+    metrics["sweep_objective"] = metrics["penalty_physical"] + float(cfg.compare.failure_cost) * (not success)
+    metrics |= controller.metrics(out_dir, run)
+    return EpisodeResult(metrics, log, terrain, controller)

@@ -1,0 +1,74 @@
+"""Where the report's numbers come from: the newest finished runs of each experiment in MLflow, and
+the output folders they name (``Source``)."""
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+
+@dataclass(frozen=True)
+class Source:
+    """Where a section's numbers come from."""
+
+    run_id: str
+    config_hash: str
+    directory: Path
+    started: int
+
+    def line(self) -> str:
+        from pipeline import REPO_ROOT
+
+        where = self.directory.relative_to(REPO_ROOT) if self.directory.is_relative_to(REPO_ROOT) else self.directory
+        return f"MLflow run `{self.run_id}`, config hash `{self.config_hash}`, output `{where}`"
+
+
+def latest_stage(client: Any, exp_id: str, stage: str, needs: str) -> Source | None:
+    """The newest FINISHED run of ``stage`` whose output folder still holds ``needs``."""
+    runs = client.search_runs([exp_id], filter_string=f"tags.stage = '{stage}' and attributes.status = 'FINISHED'",
+                              order_by=["attributes.start_time DESC"], max_results=50)
+    for r in runs:
+        out = Path(r.data.tags.get("hydra.output_dir", ""))
+        if (out / needs).exists():
+            return Source(r.info.run_id, r.data.tags.get("config_hash", "?"), out, r.info.start_time)
+    return None
+
+
+def control_multiruns(client: Any, exp_id: str) -> list:
+    """Finished ``stage=control`` multirun parents, newest first (comparisons and λ sweeps)."""
+    return client.search_runs([exp_id], filter_string="tags.`mlflow.runName` = 'multirun:control' and "
+                                                      "attributes.status = 'FINISHED'",
+                              order_by=["attributes.start_time DESC"], max_results=200)
+
+
+def latest_comparison(client: Any, exp_id: str) -> Source | None:
+    """The newest comparison: a ``+experiment=compare`` multirun parent or a ``stage=compare`` run."""
+    parents = control_multiruns(client, exp_id)
+    found = [Source(r.info.run_id, r.data.tags.get("config_hash", "?"), Path(r.data.tags["hydra.sweep_dir"]) /
+                    "comparison", r.info.start_time) for r in parents
+             if (Path(r.data.tags.get("hydra.sweep_dir", "")) / "comparison" / "comparison.json").exists()]
+    staged = latest_stage(client, exp_id, "compare", "comparison.json")
+    candidates = [s for s in [*found[:1], staged] if s is not None]
+    return max(candidates, key=lambda s: s.started) if candidates else None
+
+
+def sweeps(client: Any, exp_id: str) -> list[Source]:
+    """Finished λ sweeps (multiruns over ``controller.params``), newest first."""
+    import csv
+
+    parents = control_multiruns(client, exp_id)
+    found = []
+    for r in parents:
+        summary = Path(r.data.tags.get("hydra.sweep_dir", "")) / "summary.csv"
+        if summary.exists():
+            with summary.open() as f:
+                if any("controller.params." in row.get("overrides", "") for row in csv.DictReader(f)):
+                    found.append(Source(r.info.run_id, r.data.tags.get("config_hash", "?"), summary.parent,
+                                        r.info.start_time))
+    return found
+
+
+def child_runs(client: Any, exp_id: str, parent: str) -> dict[str, tuple[str, str]]:
+    """output folder → (run id, config hash) of a multirun's jobs."""
+    runs = client.search_runs([exp_id], filter_string=f"tags.mlflow.parentRunId = '{parent}'", max_results=10000)
+    return {r.data.tags.get("hydra.output_dir", ""): (r.info.run_id, r.data.tags.get("config_hash", "?"))
+            for r in runs}
