@@ -24,6 +24,8 @@ PINNED_ISA = {
 if platform.machine().lower() in ("x86_64", "amd64"):
     for _name, _value in PINNED_ISA.items():
         os.environ.setdefault(_name, _value)
+# MLflow's usage telemetry looks its endpoint up on every run: an offline run makes no network attempt
+os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
 
 from omegaconf import OmegaConf  # noqa: E402 — after the pins
 

@@ -10,6 +10,7 @@ from pathlib import Path
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
+from pipeline.checks import check
 from pipeline.results import Scalar
 from pipeline.stages import record, run_stage
 from pipeline.tracking.callbacks import sweep_dir_if_multirun
@@ -31,6 +32,7 @@ def run_all(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]
 
 
 def run_job(cfg: DictConfig) -> dict[str, Scalar]:
+    check(cfg)  # before any run is opened: a bad value ends here, in one line naming its key
     out_dir = Path(HydraConfig.get().runtime.output_dir)
     name = cfg.stage.name
     with job_run(cfg, out_dir, name, sweep_dir_if_multirun()) as run:
@@ -40,6 +42,14 @@ def run_job(cfg: DictConfig) -> dict[str, Scalar]:
             else:
                 metrics = run_stage(name, cfg, out_dir, run)
         except Exception:
-            log.exception("stage %s failed", name)  # full traceback into the job's log file
+            log_traceback(f"stage {name} failed")
             raise
     return metrics
+
+
+def log_traceback(message: str) -> None:
+    """The current exception's traceback into the job's log file only: the terminal gets one line."""
+    files = [h for h in logging.getLogger().handlers if isinstance(h, logging.FileHandler)]
+    tb = logging.getLogger("pipeline.traceback")
+    tb.handlers, tb.propagate = files, False
+    tb.exception(message)

@@ -7,7 +7,11 @@ determinism checks can drop those keys and compare the rest exactly.
 
 import json
 import math
-from collections.abc import Mapping
+import os
+import shutil
+import uuid
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -41,9 +45,45 @@ def validate_metrics(metrics: Mapping[str, object]) -> dict[str, Scalar]:
     return clean
 
 
+@contextmanager
+def atomic_path(path: Path) -> Iterator[Path]:
+    """A temporary file beside ``path`` (same suffix, so writers that add one do not) that replaces
+    ``path`` only once written whole: a reader sees the old file or the new one, never part of one.
+    A failed write (a full disk, say) leaves nothing behind and is one error naming ``path``."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}-{uuid.uuid4().hex[:8]}.tmp{path.suffix}")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        yield tmp
+        os.replace(tmp, path)
+    except OSError as exc:
+        raise PipelineError(f"{path}: could not be written ({exc.strerror or exc})") from exc
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def replace_dir(src: Path, dest: Path) -> Path:
+    """``dest`` becomes a copy of the folder ``src``, swapped in whole (a store entry is never half there)."""
+    dest = Path(dest)
+    tag = f"{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    tmp, old = dest.with_name(f".{dest.name}.{tag}.tmp"), dest.with_name(f".{dest.name}.{tag}.old")
+    try:
+        shutil.copytree(src, tmp)
+        if dest.exists():
+            os.replace(dest, old)
+        os.replace(tmp, dest)
+    except OSError as exc:
+        raise PipelineError(f"{dest}: could not be written ({exc.strerror or exc})") from exc
+    finally:
+        for leftover in (tmp, old):
+            shutil.rmtree(leftover, ignore_errors=True)
+    return dest
+
+
 def write_metrics(out_dir: Path, metrics: Mapping[str, object]) -> Path:
     path = Path(out_dir) / METRICS_FILE
-    path.write_text(json.dumps(validate_metrics(metrics), indent=2, sort_keys=True) + "\n")
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(validate_metrics(metrics), indent=2, sort_keys=True) + "\n")
     return path
 
 
@@ -103,18 +143,13 @@ def ledger_cell(value: object) -> str:
 def write_ledger(rows: list[dict[str, object]], path: Path) -> Path:
     """The ledger columns, then the union of the rows' metric keys (sorted); written atomically."""
     import csv
-    import os
-    import tempfile
 
     metric_columns = sorted({k for row in rows for k in row} - set(LEDGER_COLUMNS))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    with os.fdopen(fd, "w", newline="") as f:
+    with atomic_path(path) as tmp, tmp.open("w", newline="") as f:
         writer = csv.writer(f, lineterminator="\n")
         writer.writerow([*LEDGER_COLUMNS, *metric_columns])
         writer.writerows([[ledger_cell(row.get(c)) for c in (*LEDGER_COLUMNS, *metric_columns)] for row in rows])
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, path)
+    os.chmod(path, 0o644)
     return path
 
 

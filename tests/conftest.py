@@ -45,9 +45,11 @@ def error_lines(proc: subprocess.CompletedProcess) -> list[str]:
 NETGUARD = REPO / "tests" / "netguard"
 
 
-def offline_env() -> dict[str, str]:
-    """Environment for a CLI subprocess that must not touch the network (see tests/netguard)."""
-    return {"PYTHONPATH": os.pathsep.join(filter(None, [str(NETGUARD), os.environ.get("PYTHONPATH", "")]))}
+def offline_env(log: Path | None = None) -> dict[str, str]:
+    """Environment for a CLI subprocess that must not touch the network (see tests/netguard); with
+    ``log``, every attempt is also written there."""
+    env = {"PYTHONPATH": os.pathsep.join(filter(None, [str(NETGUARD), os.environ.get("PYTHONPATH", "")]))}
+    return env | ({"NETGUARD_LOG": str(log)} if log is not None else {})
 
 
 @pytest.fixture

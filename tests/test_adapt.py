@@ -88,3 +88,27 @@ def test_any_json_gives_a_bounded_rate_limited_feasible_update(obj) -> None:
 def test_any_text_gives_a_safe_update(text) -> None:
     new, _ = guarded_update(PAPER, extract_edits(text, S)[0], S)
     _assert_safe(PAPER, new)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.dictionaries(st.sampled_from(S.names), finite, min_size=1, max_size=6),
+       st.dictionaries(st.sampled_from(S.names), finite, max_size=8))
+def test_from_a_lambda_outside_the_bounds_the_update_lands_inside_them(start, edits) -> None:
+    """The gate's output is inside Table III's bounds whatever λ_{t−1} was (eq. 19 then a clip)."""
+    prev = NmpcParams(**{**PAPER.__dict__, **start})
+    try:
+        prev.validated()
+    except Exception:
+        return  # not an NMPC parameter set at all (W ≤ 0, v_min ≥ v_max, …): nothing to update
+    new, report = guarded_update(prev, edits, S)
+    if not report["rejected"]:
+        b = S.vector(new)
+        assert np.all(b >= S.lb) and np.all(b <= S.ub), dict(zip(S.names, b, strict=True))
+
+
+def test_a_lambda_0_outside_the_bounds_is_refused_at_start() -> None:
+    from pipeline.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"controller.params.v_ref=5 lies outside its bounds \[0.05, 0.45\]"):
+        S.check(NmpcParams(**{**PAPER.__dict__, "v_ref": 5.0, "v_max": 6.0}))
+    S.check(PAPER)

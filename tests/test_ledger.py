@@ -120,3 +120,70 @@ def test_prune_keeps_what_the_ledgers_name(tmp_path) -> None:
                            "--keep", str(tmp_path / "one.csv")], capture_output=True, text=True, cwd=REPO)
     assert proc.returncode == 0, proc.stderr
     assert {p.stem for p in records.glob("*.json")} == keep and keep
+
+
+def test_an_offline_run_makes_no_network_attempt(tmp_path) -> None:
+    """A whole stage (MLflow on SQLite, the simulator, Rerun) with every connect and name lookup logged."""
+    log = tmp_path / "attempts.txt"
+    proc = run_cli("stage=control", "controller=geometric", "terrain=flat", "sim.timeout_s=1",
+                   mlflow_uri=f"sqlite:///{tmp_path / 'mlflow.db'}", out_dir=tmp_path / "run", env=offline_env(log))
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert not log.exists(), log.read_text()
+
+
+def test_a_corrupt_local_cache_database_is_one_clear_error(tmp_path) -> None:
+    store = tmp_path / ".diskcache" / "entries"
+    store.mkdir(parents=True)
+    (store / "cache.db").write_bytes(b"this is not an SQLite database" * 100)
+    with pytest.raises(InputError, match=r"entries: not a readable cache database .*delete the folder"):
+        LlmCache(tmp_path, "replay", GOLDEN / "llm")
+
+
+def test_recording_many_keys_leaves_a_bounded_number_of_lock_files(tmp_path) -> None:
+    from pipeline.adapt.clients import Completion, LlmRequest
+
+    with LlmCache(tmp_path, "record", tmp_path / "llm") as cache:
+        for i in range(300):
+            request = LlmRequest("rules", "m", "t", [{"role": "user", "content": f"prompt {i}"}])
+            cache.complete(request, lambda: Completion('{"v_ref": 0.2}', "m", "stop", {}, 0.0, "test"),
+                           lambda text: True)
+        assert len(cache.stored_keys()) == 300
+    assert 0 < len(list((tmp_path / ".diskcache" / "locks").iterdir())) <= 256
+
+
+@pytest.mark.slow
+def test_the_committed_report_replays_offline(tmp_path, mlflow_db) -> None:
+    """A sample of reports/runs.csv (the adaptive comparison rows) in strict replay, the paper-scale model
+    rebuilt from config where the store lacks it (~5 min); `make verify` checks every row."""
+    proc = verify(f"verify.ledger={REPO / 'reports' / 'runs.csv'}", f"verify.records={REPO / 'cache' / 'llm'}",
+                  "verify.controller=nmpc_adaptive", "verify.limit=3", mlflow_uri=mlflow_db, out=tmp_path)
+    assert proc.returncode == 0, f"{proc.stdout[-3000:]}\n{proc.stderr[-2000:]}"
+    assert json.loads((tmp_path / "metrics.json").read_text())["rows_identical"] == 3
+
+
+def test_a_record_edited_after_import_is_refused_and_cache_verify_names_it(tmp_path) -> None:
+    """The committed records are checked on every open, not only when diskcache lacks their key."""
+    from pipeline.adapt import cache as llm_cache
+
+    records = tmp_path / "llm"
+    shutil.copytree(GOLDEN / "llm", records)
+    LlmCache(tmp_path, "replay", records).close()  # imported
+    path = sorted(records.glob("*.json"))[0]
+    entry = json.loads(path.read_text())
+    entry["response"]["text"] = '{"v_ref": 0.45}'
+    path.write_text(json.dumps(entry))
+    with pytest.raises(InputError, match=f"{path.name}: response_sha256 is not the hash of its response"):
+        LlmCache(tmp_path, "replay", records)
+    assert llm_cache.main(["--dir", str(tmp_path), "verify"]) == 1
+
+
+def test_a_secret_in_a_config_file_is_refused_without_echoing_it() -> None:
+    from omegaconf import OmegaConf
+
+    from pipeline.checks import check
+    from pipeline.errors import ConfigError
+
+    secret = "sk-IN-A-CONFIG-FILE-0123456789abcdef"
+    with pytest.raises(ConfigError, match=r"llm\.api_key_env holds something shaped like an API key") as err:
+        check(OmegaConf.create({"llm": {"api_key_env": secret}}))
+    assert secret not in str(err.value)

@@ -34,6 +34,7 @@ class AdaptiveNmpc(Controller):
         missing = set(CLASSES) - set(guidance.on_class)
         if missing:
             raise ConfigError(f"controller.guidance.on_class: no instruction for {sorted(missing)}")
+        regulator.editable.check(mpc.params)
         self.mpc, self.regulator = mpc, regulator
         self.on_class = {c: str(guidance.on_class[c]) for c in CLASSES}
         self.schedule = sorted((float(e.at_s), str(e.text)) for e in guidance.schedule)

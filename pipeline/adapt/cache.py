@@ -28,7 +28,7 @@ import hashlib
 import json
 import math
 import os
-import re
+import sqlite3
 import sys
 import tempfile
 from collections.abc import Callable
@@ -37,13 +37,12 @@ from typing import Any
 
 from pipeline import REPO_ROOT
 from pipeline.adapt.clients import SAMPLING_KEYS, Completion, LlmRequest
-from pipeline.errors import ConfigError, InputError, PipelineError
+from pipeline.errors import SECRET, ConfigError, InputError, PipelineError
 
 KEY_SCHEMA = 2  # 2: records carry response_sha256
 MODES = ("replay", "record", "refresh", "off")
 # what must never be stored: credentials, headers, endpoints
 _FORBIDDEN_FIELDS = {"api_key", "authorization", "headers", "base_url", "base_http_api_url"}
-_SECRET = re.compile(r"\b(sk-[A-Za-z0-9_-]{12,}|Bearer\s+\S{12,})")
 
 
 class CacheMiss(PipelineError):
@@ -145,7 +144,7 @@ def problems(entry: Any, parseable: Callable[[str], bool]) -> list[str]:
         elif isinstance(node, list):
             for i, v in enumerate(node):
                 walk(v, f"{where}[{i}]")
-        elif isinstance(node, str) and _SECRET.search(node):
+        elif isinstance(node, str) and SECRET.search(node):
             found.append(f"something like a credential in {where}")
     walk(entry, "entry")
     return found
@@ -187,7 +186,13 @@ class LlmCache:
         self.committed = Path(records) if records is not None else self.dir / "llm"
         self._locks = self.dir / ".diskcache" / "locks"
         self._locks.mkdir(parents=True, exist_ok=True)
-        self.db = diskcache.Cache(str(self.dir / ".diskcache" / "entries"))
+        store = self.dir / ".diskcache" / "entries"
+        try:
+            self.db = diskcache.Cache(str(store))
+            self.db.get("")  # a corrupt SQLite file fails here, not at the first lookup
+        except sqlite3.DatabaseError as exc:
+            raise InputError(f"{store}: not a readable cache database ({exc}); delete the folder to rebuild it from "
+                             f"{self.committed}") from exc
         if mode != "off":
             self.import_committed()
 
@@ -245,7 +250,8 @@ class LlmCache:
             return call(), key, False
         from filelock import FileLock
 
-        with FileLock(self._locks / f"{key}.lock"):
+        # one lock per key prefix (256 files at most): the same key always takes the same lock
+        with FileLock(self._locks / f"{key[:2]}.lock"):
             if self.mode == "record" and (entry := self.get(key)) is not None:  # another worker was faster
                 return completion_of(entry), key, True
             completion = call()

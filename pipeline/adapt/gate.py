@@ -4,8 +4,10 @@
 fence, or with prose around it) and keeps only numeric entries of the editable set S (eq. 16b);
 ``guarded_update`` clips to the bounds (eq. 17), projects onto the per-parameter rate cap around
 λ_{t−1} (eq. 18, cap = rate_fraction × range — see ``conf/adapt``), smooths with α_sm of λ_{t−1}
-(eq. 19) and checks feasibility (v_min < v_ref ≤ v_max, W, R ≻ 0) before applying; any failure keeps
-λ_{t−1}. Every dropped key or value is reported with its reason.
+(eq. 19), clips to the bounds once more (so the output is inside them even from a λ_{t−1} that is
+not, and whatever the rounding of eq. 19) and checks feasibility (v_min < v_ref ≤ v_max, W, R ≻ 0)
+before applying; any failure keeps λ_{t−1}. Every dropped key or value is reported with its reason.
+``EditableSet.check`` refuses a λ_0 outside the bounds at start.
 """
 
 import json
@@ -48,6 +50,13 @@ class EditableSet:
 
     def vector(self, params: NmpcParams) -> np.ndarray:
         return np.array([getattr(params, n) for n in self.names])
+
+    def check(self, params: NmpcParams) -> None:
+        """λ_0 inside Table III's bounds, or a ConfigError naming the first parameter outside them."""
+        for name, value, lo, hi in zip(self.names, self.vector(params), self.lb, self.ub, strict=True):
+            if not lo <= value <= hi:
+                raise ConfigError(f"controller.params.{name}={value:g} lies outside its bounds [{lo:g}, {hi:g}] "
+                                  "(adapt.editable): the regulator could never bring it back")
 
     def values(self, params: NmpcParams) -> dict[str, float]:
         return {n: float(getattr(params, n)) for n in self.names}
@@ -125,7 +134,8 @@ def guarded_update(prev: NmpcParams, edits: dict[str, float], editable: Editable
     clipped = np.clip(proposed, editable.lb, editable.ub)                       # eq. 17
     cap = editable.rate_fraction * (editable.ub - editable.lb)
     projected = np.clip(clipped, lam_prev - cap, lam_prev + cap)                # eq. 18 (ℓ∞ ball, per parameter)
-    lam = (1 - prev.alpha_sm) * lam_prev + prev.alpha_sm * projected            # eq. 19
+    lam = np.clip((1 - prev.alpha_sm) * lam_prev + prev.alpha_sm * projected,  # eq. 19, then inside the bounds
+                  editable.lb, editable.ub)
     candidate = NmpcParams(**{**asdict(prev), **dict(zip(editable.names, lam.tolist(), strict=True))})
     reason = feasible(candidate)
     report = {"clipped": [n for n, a, b in zip(editable.names, proposed, clipped, strict=True) if a != b],

@@ -14,6 +14,7 @@ import numpy as np
 from omegaconf import DictConfig
 
 from pipeline.errors import InputError
+from pipeline.results import atomic_path
 from pipeline.sim.episode import Observation
 from pipeline.sim.gym_env import PolicyInterface, TrackedRobotEnv
 from pipeline.sim.loop import Controller
@@ -85,7 +86,8 @@ def train(cfg: DictConfig, run: MlflowRun) -> dict[str, float | int]:
     model.learn(total_timesteps=int(p.total_steps), callback=CallbackList([LearningCurve(), checkpoints]),
                 progress_bar=True)
     envs.close()
-    model.save(store / "ppo.zip")
+    with atomic_path(store / "ppo.zip") as tmp:  # the policy controller=ppo loads: whole or absent
+        model.save(tmp)
     (store / "curve.json").write_text(json.dumps(curve, indent=1))
     return {"timesteps": int(model.num_timesteps), "rollouts": len(curve),
             **({k: v for k, v in curve[-1].items() if k != "timesteps"} if curve else {}),
@@ -102,7 +104,11 @@ class PpoController(Controller):
         if not path.exists():
             raise InputError(f"controller.checkpoint: {path} does not exist (run stage=train_ppo first)")
         self.policy = PolicyInterface(cfg)
-        self.model = PPO.load(path, device="cpu")
+        try:
+            self.model = PPO.load(path, device="cpu")
+        except Exception as exc:
+            first = next((line for line in str(exc).splitlines() if line.strip()), "")
+            raise InputError(f"{path}: not a readable PPO policy ({type(exc).__name__}: {first[:120]})") from None
         if self.model.observation_space.shape != self.policy.observation_space.shape:
             raise InputError(f"{path}: a policy for observations of shape {self.model.observation_space.shape}, "
                              f"this config gives {self.policy.observation_space.shape}")

@@ -8,11 +8,11 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pybullet as p
 from omegaconf import DictConfig
 from tqdm import tqdm
 
 from pipeline.control.geometric import GeometricController
+from pipeline.sim.bullet import p
 from pipeline.sim.episode import Episode
 from pipeline.sim.loop import drive
 from pipeline.sim.terrain import build_terrain

@@ -45,6 +45,7 @@ import casadi as ca
 import numpy as np
 
 from pipeline.errors import InputError
+from pipeline.kinematics.weights import read_weights
 
 SOURCE_VERSION = "f_theta_lin-v7"
 
@@ -150,10 +151,7 @@ def build(weights_path: Path, horizon: int, varying: np.ndarray, build_dir: Path
           march: str = "native") -> tuple[ca.Function, ca.Function]:
     """Generate, compile (once) and load ``f_theta_lin`` and ``f_theta_fwd`` (X → F alone) for the model
     in ``weights_path``."""
-    import json
-
-    w = dict(np.load(weights_path))
-    meta = json.loads(str(w.pop("meta")))
+    w, meta = read_weights(weights_path)
     lib = str(_library(source(w, meta, horizon, np.asarray(varying, int)), "f_theta_lin", build_dir, march))
     return ca.external("f_theta_lin", lib), ca.external("f_theta_fwd", lib)
 

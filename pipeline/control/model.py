@@ -10,19 +10,15 @@ import casadi as ca
 import numpy as np
 from omegaconf import DictConfig
 
-from pipeline.errors import ConfigError, InputError
+from pipeline.errors import ConfigError
 from pipeline.kinematics.features import n_inputs, plan_columns
+from pipeline.kinematics.weights import read_weights
 
 
 def learned_model(weights_path: Path) -> tuple[ca.Function, ca.Function, dict]:
     """f_θ from ``weights.npz`` (format: ``pipeline.kinematics.model``) as dense MX matrix operations,
     with its Jacobian accumulated from the 5 outputs backwards (cheaper than ``ca.jacobian``'s)."""
-    import json
-
-    if not Path(weights_path).exists():
-        raise InputError(f"model.weights: {weights_path} does not exist (run stage=train first)")
-    w = np.load(weights_path)
-    meta = json.loads(str(w["meta"]))
+    w, meta = read_weights(weights_path)
     x = ca.MX.sym("x", meta["n_in"])
     h = ca.tanh(ca.mtimes(ca.DM(w["W0"]), (x - ca.DM(w["in_mean"])) / ca.DM(w["in_std"])) + ca.DM(w["b0"]))
     slopes = [1 - h**2]  # tanh' of each layer, for the Jacobian

@@ -147,6 +147,7 @@ def summary_metrics(imu: ImuLog, res: ImuAnalysis) -> dict[str, float | int | bo
         "time_units": imu.units["time"],
         "samples": len(imu.t),
         "dropped_rows": imu.dropped_rows,
+        "truncated_bytes": imu.truncated_bytes,
         "duration_s": duration,
         "rate_hz": (len(imu.t) - 1) / duration,
         "accel_norm_mean_ms2": float(np.linalg.norm(imu.accel, axis=1).mean()),

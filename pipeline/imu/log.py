@@ -25,6 +25,9 @@ class SpeedReference:
     source: str
 
 
+MAX_ACCEL, MAX_GYRO = 1e4, 1e3  # m/s² (~1000 g), rad/s: no IMU measures beyond these
+
+
 @dataclass
 class ImuLog:
     t: np.ndarray       # s; raw stamps from a reader, from 0 after clean_timebase
@@ -36,6 +39,7 @@ class ImuLog:
     dropped_rows: int = 0
     reference: SpeedReference | None = None
     timebase: dict[str, float | int | bool] = field(default_factory=dict)
+    truncated_bytes: int = 0  # a capture cut off inside a record: the partial record's bytes, ignored
 
     def __post_init__(self) -> None:
         n = len(self.t)
@@ -47,6 +51,11 @@ class ImuLog:
         bad = ~(np.isfinite(self.t) & np.isfinite(self.accel).all(1) & np.isfinite(self.gyro).all(1))
         if bad.any():
             raise InputError(f"{self.source}: {int(bad.sum())} samples hold NaN/inf after reading")
+        wild = (np.abs(self.accel) > MAX_ACCEL).any(1) | (np.abs(self.gyro) > MAX_GYRO).any(1)
+        if wild.any():
+            raise InputError(f"{self.source}: {int(wild.sum())} samples beyond any IMU's range (|a| > {MAX_ACCEL:g} "
+                             f"m/s² or |ω| > {MAX_GYRO:g} rad/s; max |a| {np.abs(self.accel).max():.3g}): check the "
+                             "log and its units (imu.units)")
 
 
 @dataclass(frozen=True)
@@ -100,4 +109,4 @@ def clean_timebase(imu: ImuLog, policy: TimebasePolicy) -> ImuLog:
     if ref is not None:
         ref = SpeedReference(ref.t - t0, ref.speed, ref.source)
     return ImuLog(t - t0, imu.accel[order], imu.gyro[order], imu.source, imu.format, imu.units,
-                  imu.dropped_rows, ref, report)
+                  imu.dropped_rows, ref, report, imu.truncated_bytes)

@@ -270,8 +270,9 @@ _PCAP_MAGIC = {b"\xd4\xc3\xb2\xa1": ("<", 1e-6), b"\xa1\xb2\xc3\xd4": (">", 1e-6
 OUSTER_IMU_PACKET = struct.Struct("<QQQ3f3f")  # sys/accel/gyro time (ns), accel (g), gyro (deg/s)
 
 
-def udp_payloads(path: Path, port: int) -> list[bytes]:
-    """UDP payloads to ``port`` in a classic pcap (Ethernet, Linux SLL or raw IPv4 link types).
+def udp_payloads(path: Path, port: int) -> tuple[list[bytes], int]:
+    """UDP payloads to ``port`` in a classic pcap (Ethernet, Linux SLL or raw IPv4 link types), and the
+    bytes of a last record cut off by a truncated capture (0 for a whole file).
 
     A documented minimal parser: IPv4 only, fragments skipped (Ouster IMU packets are 48 bytes).
     """
@@ -287,6 +288,8 @@ def udp_payloads(path: Path, port: int) -> list[bytes]:
     out, off, rec = [], 24, struct.Struct(endian + "IIII")
     while off + 16 <= len(data):
         _, _, incl, _ = rec.unpack_from(data, off)
+        if off + 16 + incl > len(data):
+            break  # the capture ends inside this record
         pkt = data[off + 16: off + 16 + incl]
         off += 16 + incl
         ip = pkt[l2[linktype]:]
@@ -301,7 +304,7 @@ def udp_payloads(path: Path, port: int) -> list[bytes]:
         udp = ip[(ip[0] & 0xF) * 4:]
         if struct.unpack("!H", udp[2:4])[0] == port:
             out.append(bytes(udp[8:]))
-    return out
+    return out, len(data) - off
 
 
 def read_ouster_pcap(path: Path, opts: Mapping) -> ImuLog:
@@ -314,13 +317,16 @@ def read_ouster_pcap(path: Path, opts: Mapping) -> ImuLog:
         except (OSError, json.JSONDecodeError) as exc:
             raise InputError(f"imu.metadata: {meta_path} is not readable sensor metadata JSON ({exc})") from exc
         port = int(meta.get("udp_port_imu") or meta.get("config_params", {}).get("udp_port_imu", port))
-    payloads = [p for p in udp_payloads(path, port) if len(p) >= OUSTER_IMU_PACKET.size]
+    payloads, truncated = udp_payloads(path, port)
+    payloads = [p for p in payloads if len(p) >= OUSTER_IMU_PACKET.size]
     if not payloads:
         raise InputError(f"{path}: no Ouster IMU packets on UDP port {port}")
+    if truncated:
+        log.warning("%s is truncated: its last %d bytes are part of a record, ignored", path, truncated)
     rows = np.array([OUSTER_IMU_PACKET.unpack_from(p) for p in payloads], dtype=float)
     return ImuLog(rows[:, 1] * 1e-9, rows[:, 3:6] * G0, np.radians(rows[:, 6:9]), str(path), "ouster_pcap",
                   {"accel": "g (Ouster IMU packet)", "gyro": "deg/s (Ouster IMU packet)",
-                   "time": "ns (accelerometer read time)"})
+                   "time": "ns (accelerometer read time)"}, truncated_bytes=truncated)
 
 
 def _sibling_metadata(path: Path) -> Path | None:
@@ -345,12 +351,15 @@ def write_sim_log(path: Path, t: np.ndarray, accel: np.ndarray, gyro: np.ndarray
 
 def read_sim(path: Path, opts: Mapping) -> ImuLog:
     try:
-        z = np.load(path)
-    except (OSError, ValueError) as exc:
-        raise InputError(f"{path}: not a simulator IMU log (.npz) ({exc})") from exc
-    missing = [k for k in ("t", "accel", "gyro") if k not in z.files]
+        with np.load(path, allow_pickle=False) as npz:
+            z = {k: npz[k] for k in npz.files}  # read every member now: a truncated file fails here
+    except Exception as exc:
+        first = next((line for line in str(exc).splitlines() if line.strip()), type(exc).__name__)
+        raise InputError(f"{path}: not a readable simulator IMU log (.npz) ({type(exc).__name__}: {first[:120]})") \
+            from None
+    missing = [k for k in ("t", "accel", "gyro") if k not in z]
     if missing:
-        raise InputError(f"{path}: simulator IMU log lacks {missing} (has {z.files})")
+        raise InputError(f"{path}: simulator IMU log lacks {missing} (has {sorted(z)})")
     t, acc, gyr = z["t"], z["accel"], z["gyro"]
     if acc.ndim != 2 or gyr.ndim != 2 or acc.shape[1:] != (3,) or gyr.shape[1:] != (3,):
         raise InputError(f"{path}: accel {acc.shape} / gyro {gyr.shape} must be N×3")
@@ -358,7 +367,7 @@ def read_sim(path: Path, opts: Mapping) -> ImuLog:
         raise InputError(f"{path}: t, accel, gyro lengths differ ({len(t)}, {len(acc)}, {len(gyr)})")
     ok = np.isfinite(t) & np.isfinite(acc).all(1) & np.isfinite(gyr).all(1)
     ref = None
-    if "speed" in z.files and opts.get("reference", "auto") != "none":
+    if "speed" in z and opts.get("reference", "auto") != "none":
         ref = SpeedReference(t[ok], np.abs(z["speed"][ok]), "simulator (true speed)")
     return ImuLog(t[ok], acc[ok], gyr[ok], str(path), "sim", {"accel": "m/s^2 (sim)", "gyro": "rad/s (sim)",
                   "time": "s (sim)"}, int((~ok).sum()), ref)

@@ -18,6 +18,7 @@ from omegaconf import DictConfig
 
 from pipeline.errors import InputError
 from pipeline.params import STATE_NAMES
+from pipeline.results import atomic_path
 from pipeline.tracking.content import content_hash
 
 SCHEMA = 1
@@ -88,8 +89,10 @@ def make_card(cfg: DictConfig, arrays: dict[str, np.ndarray]) -> dict:
 
 # ---------------------------------------------------------------------------------------------- files
 def save(dataset: Dataset, path: Path) -> Path:
-    np.savez_compressed(path, card=json.dumps(dataset.card, sort_keys=True), **dataset.arrays)
-    return path
+    """Written whole or not at all (``atomic_path``)."""
+    with atomic_path(Path(path)) as tmp:
+        np.savez_compressed(tmp, card=json.dumps(dataset.card, sort_keys=True), **dataset.arrays)
+    return Path(path)
 
 
 def load(path: Path) -> Dataset:

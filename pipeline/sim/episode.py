@@ -9,10 +9,10 @@ reached within ``sim.timeout_s`` without tipping (|roll| or |pitch| ≥ ``sim.ti
 from dataclasses import dataclass, field
 
 import numpy as np
-import pybullet as p
 from omegaconf import DictConfig
 
 from pipeline.errors import ConfigError
+from pipeline.sim.bullet import p
 from pipeline.sim.robot import Robot, build_model
 from pipeline.sim.sensors import (
     GRAVITY,

@@ -3,11 +3,11 @@ sequence, task state, commands and IMU. Logged next to the episode loop (``log_s
 at the end at IMU rate (``log_imu``)."""
 
 import numpy as np
-import pybullet as p
 import rerun as rr
 import rerun.blueprint as rrb
 
 from pipeline.params import INPUT_NAMES, STATE_NAMES
+from pipeline.sim.bullet import p
 from pipeline.sim.episode import Episode, EpisodeLog, Observation
 from pipeline.tracking.rerun import SIM_TIME
 

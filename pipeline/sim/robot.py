@@ -12,10 +12,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import pybullet as p
 from omegaconf import DictConfig
 
 from pipeline.errors import ConfigError
+from pipeline.sim.bullet import p
 
 _COUNTER = itertools.count()
 

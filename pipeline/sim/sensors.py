@@ -7,10 +7,10 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
-import pybullet as p
 from omegaconf import DictConfig
 
 from pipeline.errors import InputError
+from pipeline.sim.bullet import p
 
 GRAVITY = 9.81
 

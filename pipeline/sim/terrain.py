@@ -8,10 +8,10 @@ static boxes: true vertical risers, and about twice as fast as a heightfield.
 from dataclasses import dataclass
 
 import numpy as np
-import pybullet as p
 from omegaconf import DictConfig
 
 from pipeline.errors import ConfigError
+from pipeline.sim.bullet import p
 
 KINDS = ("flat", "block", "stairs_up", "stairs_down", "multi_height")
 

@@ -83,6 +83,10 @@ def generate(cfg: DictConfig, progress=None) -> Dataset:
     n_jobs = 4 * int(np.ceil(int(d.samples) / per_episode)) + 2 * int(d.workers)
     jobs = [(cfg, i, names[i % len(names)], int(rng.integers(2**31 - 1))) for i in range(n_jobs)]
     parts: list[dict[str, np.ndarray]] = []
+    if mp.get_start_method(allow_none=True) not in (None, "spawn", "fork", "forkserver"):
+        # a joblib (loky) worker: spawned children inherit its start method 'loky', which plain
+        # multiprocessing cannot find, and the pool respawns them forever
+        mp.set_start_method("spawn", force=True)
     ctx = mp.get_context("spawn")
     total = 0
     with ctx.Pool(int(d.workers)) as pool:

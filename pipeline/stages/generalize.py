@@ -41,9 +41,15 @@ def per_height(log: dict, terrain: Terrain, margin: float, scales: dict[str, flo
     rows = []
     for h, end, lo, hi in segments(terrain):
         inside = (x_imu >= lo) & (x_imu < hi)
-        row = {"height_m": h, "passed": bool(log["state"][:, 0].max() > end + margin), "samples": int(inside.sum())}
-        row |= {k: float(v[inside].max()) if inside.any() else float("nan") for k, v in raw.items()}
-        rows.append(row | physical_terms(row, scales))
+        row = {"height_m": h, "passed": bool(log["state"][:, 0].max() > end + margin), "samples": int(inside.sum()),
+               "reached": bool(inside.any())}
+        if row["reached"]:
+            row |= {k: float(v[inside].max()) for k, v in raw.items()}
+            row |= physical_terms(row, scales)
+        else:  # the robot never got there: no indicator to report (null in per_height.json, "–" in the report)
+            row |= dict.fromkeys([*raw, "stability_physical", "swing_physical", "shock_physical",
+                                  "aggregate_physical"])
+        rows.append(row)
     return rows
 
 
@@ -86,7 +92,7 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     result = run_episode(cfg, out_dir, run, cfg.generalize.course)
     metrics, log, terrain = result.metrics, result.log, result.terrain
     rows = per_height(log, terrain, float(cfg.generalize.margin_m), dict(cfg.compare.scales))
-    (out_dir / "per_height.json").write_text(json.dumps(rows, indent=1))
+    (out_dir / "per_height.json").write_text(json.dumps(rows, indent=1, allow_nan=False))
     updates = [u.as_dict() for u in getattr(result.controller, "updates", [])]  # the language-guided λ, if any
     figure(log, terrain, rows, updates, out_dir / "generalize.png",
            f"{cfg.controller.name} on the multi-height course (no retraining, initial λ as for every terrain)")
@@ -94,6 +100,9 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
         run.log_artifact(out_dir / name)
     for row in rows:
         key = f"height_{round(100 * row['height_m'])}cm"
+        if not row["reached"]:
+            metrics |= {f"{key}.passed": False, f"{key}.reached": False}
+            continue
         metrics |= {f"{key}.passed": row["passed"], f"{key}.aggregate_physical": row["aggregate_physical"],
                     **{f"{key}.{k}": row[k] for k in ("stability_physical", "swing_physical", "shock_physical",
                                                       "max_abs_pitch", "max_abs_az")}}

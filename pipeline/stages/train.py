@@ -6,7 +6,6 @@ logs every epoch to MLflow.
 """
 
 import json
-import shutil
 import time
 from pathlib import Path
 
@@ -18,7 +17,7 @@ from pipeline.kinematics import dataset as ds
 from pipeline.kinematics.evaluation import per_step_rmse
 from pipeline.kinematics.model import export, model_hash, store_dir
 from pipeline.kinematics.training import train
-from pipeline.results import Scalar
+from pipeline.results import Scalar, replace_dir
 from pipeline.tracking.mlflow import MlflowRun
 
 
@@ -39,7 +38,7 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     card = {**result["meta"], **result["summary"], "model_hash": model_hash(cfg)}
     (out_dir / "model" / "card.json").write_text(json.dumps(card, indent=2, sort_keys=True) + "\n")
     store = store_dir(cfg)
-    shutil.copytree(out_dir / "model", store, dirs_exist_ok=True)
+    replace_dir(out_dir / "model", store)  # swapped in whole: a reader never sees half a model
     for f in [*files, out_dir / "model" / "card.json"]:
         run.log_artifact(f, "model")
     horizon = int(cfg.ablation.horizon)

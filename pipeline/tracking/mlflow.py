@@ -7,6 +7,8 @@ several runs (a stage=all parent and its stage children) can be open in one proc
 """
 
 import logging
+import os
+import socket
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
@@ -14,6 +16,7 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
+from pipeline.errors import InputError, redact
 from pipeline.results import Scalar
 from pipeline.tracking.content import content_hash
 
@@ -37,18 +40,33 @@ def tracking_uri(cfg: DictConfig) -> str:
     return uri
 
 
+# A tracking server that does not answer fails a job in seconds, not minutes (MLflow's own defaults:
+# 120 s a request, 7 retries with backoff); the environment may still set other values.
+HTTP_LIMITS = {"MLFLOW_HTTP_REQUEST_TIMEOUT": "10", "MLFLOW_HTTP_REQUEST_MAX_RETRIES": "1",
+               "MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR": "1"}
+
+
 def _client(cfg: DictConfig):
+    for name, value in HTTP_LIMITS.items():
+        os.environ.setdefault(name, value)
     # Imported here: `import mlflow` costs seconds and only jobs that log need it.
     from mlflow.tracking import MlflowClient
 
+    logging.getLogger("mlflow").setLevel(logging.WARNING)  # its INFO lines (schema creation) on stderr are noise
     return MlflowClient(tracking_uri=tracking_uri(cfg))
 
 
 def ensure_experiment(cfg: DictConfig) -> tuple[Any, str]:
-    """Create the database (schema) and the experiment once; return (client, experiment id)."""
+    """Create the database (schema) and the experiment once; return (client, experiment id). A store that
+    cannot be reached is one ``InputError`` naming the URI."""
     client = _client(cfg)
     name = cfg.tracking.mlflow.experiment
-    exp = client.get_experiment_by_name(name)
+    try:
+        exp = client.get_experiment_by_name(name)
+    except Exception as exc:
+        first = next((line for line in str(exc).splitlines() if line.strip()), type(exc).__name__)
+        raise InputError(f"tracking.mlflow.uri={tracking_uri(cfg)}: the tracking store does not answer "
+                         f"({type(exc).__name__}: {first[:160]})") from None
     if exp is not None:
         return client, exp.experiment_id
     uri = tracking_uri(cfg)
@@ -127,11 +145,40 @@ class MlflowRun:
             yield run
 
 
+def _owner() -> dict[str, str]:
+    """Who holds a run while it is RUNNING: this host and process (``mark_stale_runs`` reads them)."""
+    return {"host": socket.gethostname(), "pid": str(os.getpid())}
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process: alive
+        return True
+    return True
+
+
+def mark_stale_runs(client: Any, experiment_id: str) -> list[str]:
+    """Runs left RUNNING by a process of this host that no longer exists (SIGKILL, a crash, a killed
+    worker) end KILLED, with a note; runs of other hosts and of live processes are left alone."""
+    host, stale = socket.gethostname(), []
+    for r in client.search_runs([experiment_id], filter_string="attributes.status = 'RUNNING'", max_results=1000):
+        pid = r.data.tags.get("pid", "")
+        if r.data.tags.get("host") == host and pid.isdigit() and not _alive(int(pid)):
+            client.set_tag(r.info.run_id, "killed_note", f"found RUNNING with its process {pid} on {host} gone "
+                                                         "(SIGKILL, a crash or a killed worker): ended KILLED")
+            client.set_terminated(r.info.run_id, status="KILLED")
+            stale.append(r.info.run_id)
+    return stale
+
+
 @contextmanager
 def open_run(client: Any, experiment_id: str, name: str, parent_run_id: str | None = None,
              tags: Mapping[str, str] | None = None) -> Iterator[MlflowRun]:
     """A run that always ends: FINISHED on success, KILLED on Ctrl-C/SIGTERM, FAILED otherwise."""
-    all_tags = {"mlflow.runName": name, **(tags or {})}
+    all_tags = {"mlflow.runName": name, **_owner(), **(tags or {})}
     if parent_run_id:
         all_tags["mlflow.parentRunId"] = parent_run_id
     run = client.create_run(experiment_id, tags=all_tags, run_name=name)
@@ -142,7 +189,7 @@ def open_run(client: Any, experiment_id: str, name: str, parent_run_id: str | No
         client.set_terminated(handle.run_id, status="KILLED")
         raise
     except BaseException as exc:
-        client.set_tag(handle.run_id, "error", f"{type(exc).__name__}: {exc}"[:5000])
+        client.set_tag(handle.run_id, "error", redact(f"{type(exc).__name__}: {exc}")[:5000])
         client.set_terminated(handle.run_id, status="FAILED")
         raise
     client.set_terminated(handle.run_id, status="FINISHED")
@@ -161,6 +208,8 @@ def job_run(cfg: DictConfig, out_dir: Path, name: str, sweep_dir: Path | None) -
     the output dir and config hash.
     """
     client, exp_id = ensure_experiment(cfg)
+    for run_id in mark_stale_runs(client, exp_id):
+        log.warning("MLflow run %s was left RUNNING by a process that is gone: marked KILLED", run_id)
     parent = parent_run_id_for(sweep_dir) if sweep_dir is not None else None
     tags = {"hydra.output_dir": str(out_dir), "config_hash": config_hash(cfg), "stage": name,
             "seed": str(cfg.seed)}
@@ -177,7 +226,7 @@ def start_parent_run(cfg: DictConfig, sweep_dir: Path, name: str) -> str:
     """Create the DB, experiment and the multirun's parent run before any worker starts."""
     client, exp_id = ensure_experiment(cfg)
     run = client.create_run(exp_id, tags={"mlflow.runName": name, "hydra.sweep_dir": str(sweep_dir),
-                                          "config_hash": config_hash(cfg)}, run_name=name)
+                                          "config_hash": config_hash(cfg), **_owner()}, run_name=name)
     sweep_dir.mkdir(parents=True, exist_ok=True)
     (sweep_dir / PARENT_RUN_FILE).write_text(run.info.run_id)
     log.info("MLflow parent run %s (%s)", run.info.run_id, tracking_uri(cfg))
@@ -191,12 +240,19 @@ def log_artifacts(cfg: DictConfig, run_id: str, paths: list[Path]) -> None:
 
 
 def end_parent_run(cfg: DictConfig, run_id: str) -> None:
-    """FINISHED when every child finished, FAILED otherwise; a no-op for a parent already ended."""
+    """End the multirun's parent (a no-op for one already ended): children still RUNNING here lost their
+    worker (an interrupt, or a failed job that stopped the others) and end KILLED; then the parent is
+    FINISHED when every child finished, FAILED when one failed (or none started), else KILLED."""
     client = _client(cfg)
     if client.get_run(run_id).info.status != "RUNNING":
         return
     children = client.search_runs([client.get_run(run_id).info.experiment_id],
                                   filter_string=f"tags.mlflow.parentRunId = '{run_id}'")
-    ok = children and all(c.info.status == "FINISHED" for c in children)
-    client.set_terminated(run_id, status="FINISHED" if ok else "FAILED")
-
+    for child in children:
+        if child.info.status == "RUNNING":
+            client.set_tag(child.info.run_id, "killed_note", "its worker was stopped before the job ended")
+            client.set_terminated(child.info.run_id, status="KILLED")
+    statuses = {c.info.status for c in children}
+    status = ("FINISHED" if children and statuses == {"FINISHED"}
+              else "FAILED" if not children or "FAILED" in statuses else "KILLED")
+    client.set_terminated(run_id, status=status)
