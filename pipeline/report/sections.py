@@ -57,7 +57,7 @@ def comparison(src: Source | None, paper: DictConfig, client, exp_id: str, regul
                                       ("raw_indicators.png", "Raw indicators (means over repeats)")))
     jobs = child_runs(client, exp_id, src.run_id)
     runs_csv = src.directory / "runs.csv"
-    provenance: dict = {"run_id": src.run_id, "config_hash": src.config_hash, "directory": str(src.directory)}
+    provenance: dict = {"run_id": src.run_id, "config_hash": src.config_hash, "directory": src.where}
     if jobs and runs_csv.exists():
         import pandas as pd
 

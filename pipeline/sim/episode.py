@@ -28,8 +28,6 @@ from pipeline.sim.sensors import (
 from pipeline.sim.terrain import Terrain, load_into
 
 SETTLE_S = 0.5  # zero-command settling before the clock starts
-# Observation.rates, in order (the properties of Observation read them by these names)
-RATE_NAMES = ("speed", "front_rate", "rear_rate", "roll", "roll_rate", "pitch_rate", "y", "yaw")
 
 
 @dataclass
@@ -38,49 +36,21 @@ class Observation:
     state: np.ndarray            # s_t = [x, z, θ_p, θ_f, θ_r]
     height_sequence: np.ndarray  # M_t, 2 n_m + 1 absolute ground heights (m)
     history: np.ndarray          # B_t, k × [x̃, z, θ_p, θ_f, θ_r, v, ω_f, ω_r]
-    rates: np.ndarray            # RATE_NAMES, as logged (episode.npz "rates"); read them by name below
-    # (the properties return NumPy scalars, so arithmetic on them rounds exactly as on the array)
+    rates: np.ndarray            # [speed, front_rate, rear_rate, roll, roll_rate, pitch_rate, y, yaw], as logged
+                                 # (episode.npz "rates"); read them by name below
     imu: np.ndarray              # IMU samples of the last control step, n × [ax, ay, az, wx, wy, wz]
     chassis_impulse: float       # Σ normal impulse chassis–terrain over the last control step (N·s)
     points: np.ndarray           # the lidar point cloud (world frame)
 
-    @property
-    def speed(self) -> float:
-        """The measured forward speed (m/s)."""
-        return self.rates[0]
-
-    @property
-    def front_rate(self) -> float:
-        """θ̇_f (rad/s)."""
-        return self.rates[1]
-
-    @property
-    def rear_rate(self) -> float:
-        """θ̇_r (rad/s)."""
-        return self.rates[2]
-
-    @property
-    def roll(self) -> float:
-        return self.rates[3]
-
-    @property
-    def roll_rate(self) -> float:
-        return self.rates[4]
-
-    @property
-    def pitch_rate(self) -> float:
-        """θ̇_p, positive nose-up (rad/s)."""
-        return self.rates[5]
-
-    @property
-    def y(self) -> float:
-        """The lateral position (m): the 2-D model's x–z plane is offset by it."""
-        return self.rates[6]
-
-    @property
-    def yaw(self) -> float:
-        """Heading relative to the start (rad)."""
-        return self.rates[7]
+    # the rates by name (NumPy scalars, so arithmetic on them rounds exactly as on the array)
+    speed = property(lambda self: self.rates[0], doc="The measured forward speed (m/s).")
+    front_rate = property(lambda self: self.rates[1], doc="θ̇_f (rad/s).")
+    rear_rate = property(lambda self: self.rates[2], doc="θ̇_r (rad/s).")
+    roll = property(lambda self: self.rates[3], doc="φ (rad).")
+    roll_rate = property(lambda self: self.rates[4], doc="φ̇ (rad/s).")
+    pitch_rate = property(lambda self: self.rates[5], doc="θ̇_p, positive nose-up (rad/s).")
+    y = property(lambda self: self.rates[6], doc="The lateral position (m): the 2-D model's x–z plane is offset by it.")
+    yaw = property(lambda self: self.rates[7], doc="Heading relative to the start (rad).")
 
 
 @dataclass

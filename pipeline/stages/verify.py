@@ -88,12 +88,12 @@ def check(number: int, row: dict[str, str], cfg: DictConfig, out_dir: Path, run:
     stage = SECTION_STAGE[row["section"]]
     result: dict[str, Scalar] = {"row": number, "section": row["section"], "terrain": row["terrain"],
                                  "controller": row["controller"], "repeat": row["repeat"]}
-    with run.child(f"verify/{number}") as child:
-        ensure_inputs(row_cfg, out_dir, child)
-        try:
+    try:
+        with run.child(f"verify/{number}") as child:  # a miss ends the row's run FAILED, with the key
+            ensure_inputs(row_cfg, out_dir, child)
             metrics = run_stage(stage, row_cfg, out_dir, child)
-        except CacheMiss as miss:
-            return result | {"status": "cache miss", "detail": str(miss)[:300]}
+    except CacheMiss as miss:
+        return result | {"status": "cache miss", "detail": str(miss)[:300]}
     found = differences(row, metrics, llm_keys(out_dir))
     return result | {"status": "differs" if found else "identical", "detail": found[0][:300] if found else ""}
 

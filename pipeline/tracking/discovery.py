@@ -15,11 +15,16 @@ class Source:
     directory: Path
     started: int
 
-    def line(self) -> str:
+    @property
+    def where(self) -> str:
+        """The output folder, relative to the checkout when inside it (a report names no machine paths)."""
         from pipeline import REPO_ROOT
 
-        where = self.directory.relative_to(REPO_ROOT) if self.directory.is_relative_to(REPO_ROOT) else self.directory
-        return f"MLflow run `{self.run_id}`, config hash `{self.config_hash}`, output `{where}`"
+        inside = self.directory.is_relative_to(REPO_ROOT)
+        return str(self.directory.relative_to(REPO_ROOT) if inside else self.directory)
+
+    def line(self) -> str:
+        return f"MLflow run `{self.run_id}`, config hash `{self.config_hash}`, output `{self.where}`"
 
 
 def latest_stage(client: Any, exp_id: str, stage: str, needs: str) -> Source | None:
