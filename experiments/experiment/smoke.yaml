@@ -16,6 +16,9 @@ ppo:
   n_steps: 256
   batch_size: 128
   checkpoint_every: 1024
+tracking:
+  mlflow:
+    local_dir: ${paths.root}/.mlflow/smoke  # a database of its own: the paper report never finds a smoke run, nor the reverse
 report:
   dir: ${paths.root}/outputs/report_smoke   # the committed reports/ come from the full chain only
   llm_records: ${report.dir}/llm            # its LLM records beside it (`make golden` copies both to tests/golden/)
