@@ -73,6 +73,8 @@ def replace_dir(src: Path, dest: Path) -> Path:
             os.replace(dest, old)
         os.replace(tmp, dest)
     except OSError as exc:
+        if old.exists() and not dest.exists():
+            os.replace(old, dest)  # the previous entry stays
         raise PipelineError(f"{dest}: could not be written ({exc.strerror or exc})") from exc
     finally:
         for leftover in (tmp, old):
