@@ -11,7 +11,7 @@ import yaml
 from pipeline.results import read_ledger
 from pipeline.sim.terrain import build_terrain
 from pipeline.stages.generalize import segments
-from tests.conftest import mlflow_runs, run_cli
+from tests.conftest import REPO, mlflow_runs, run_cli
 from tests.test_sim import config
 
 
@@ -76,8 +76,12 @@ def test_optuna_sweep_finds_the_best_trial_and_the_report_shows_it(tmp_path, tra
     jobs = [json.loads((tmp_path / str(i) / "metrics.json").read_text()) for i in range(2)]
     assert best["best_value"] == pytest.approx(min(j["sweep_objective"] for j in jobs))
     assert set(best["best_params"]) >= {"controller.params.v_ref", "controller.params.W_pitch"}
+    committed = sorted(p.name for p in (REPO / "cache" / "llm").glob("*.json"))
     proc = run_cli("stage=report", f"report.dir={tmp_path / 'report'}", mlflow_uri=mlflow_db, out_dir=tmp_path / "r")
     assert proc.returncode == 0, proc.stderr[-3000:]
+    # a report written elsewhere keeps its records beside it: the committed cache is untouched
+    assert sorted(p.name for p in (REPO / "cache" / "llm").glob("*.json")) == committed
+    assert (tmp_path / "cache" / "llm").is_dir()
     page = (tmp_path / "report" / "report.md").read_text()
     assert f"| block | optuna | 2 | {best['best_value']:.3g} |" in page
 

@@ -20,6 +20,7 @@ paper:
     ppo: 67
   ablation: "Type 3 (full loss) gives the most accurate and stable rollouts for every component"
   generalize: "feasible configurations and bounded pitch at every height, no retraining"
-# Where the LLM cache records of the ledger's episodes are committed: the report stage exports exactly
-# those from the local cache and deletes every other record there.
-llm_records: ${paths.root}/cache/llm
+# Where the LLM cache records of the ledger's episodes go, beside the report: the report stage exports
+# exactly those from the local cache and deletes every other record there. For reports/ that is the
+# committed cache/llm/; a report written elsewhere (report.dir=…) keeps its records beside it too.
+llm_records: ${report.dir}/../cache/llm
