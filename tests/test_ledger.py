@@ -187,3 +187,18 @@ def test_a_secret_in_a_config_file_is_refused_without_echoing_it() -> None:
     with pytest.raises(ConfigError, match=r"llm\.api_key_env holds something shaped like an API key") as err:
         check(OmegaConf.create({"llm": {"api_key_env": secret}}))
     assert secret not in str(err.value)
+
+
+def test_a_row_keeps_the_overrides_that_re_run_it_and_only_those() -> None:
+    from pipeline.tracking.ledger import further_overrides, rerun_overrides
+
+    task = ["+experiment=[compare,smoke]", "terrain=block", "controller=nmpc_adaptive", "repeat=1",
+            "llm.cache.mode=record", "tracking.mlflow.uri=sqlite:///x.db", "~controller.guidance.schedule",
+            "controller.params.v_ref=0.2"]
+    further = further_overrides(task)
+    assert further == {"+experiment": "smoke", "~controller.guidance.schedule": None, "controller.params.v_ref": "0.2"}
+    row = {"section": "comparison", "controller": "nmpc_adaptive", "llm": "rules", "seed": "0", "repeat": "1",
+           "terrain": "block", "overrides": json.dumps(further)}
+    assert rerun_overrides(row) == ["stage=control", "controller=nmpc_adaptive", "llm=rules", "seed=0", "repeat=1",
+                                    "terrain=block", "+experiment=smoke", "~controller.guidance.schedule",
+                                    "controller.params.v_ref=0.2"]

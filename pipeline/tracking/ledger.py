@@ -28,11 +28,12 @@ def _driver(experiment: str) -> bool:
     return (doc or {}).get("hydra", {}).get("mode") == "MULTIRUN"
 
 
-def further_overrides(task_overrides: list[str]) -> dict[str, str]:
-    """The overrides a row needs beyond its columns: drivers, storage and logging settings left out."""
-    out: dict[str, str] = {}
+def further_overrides(task_overrides: list[str]) -> dict[str, str | None]:
+    """The overrides a row needs beyond its columns: drivers, storage and logging settings left out (a
+    deletion, ``~key``, is kept as ``key: null``)."""
+    out: dict[str, str | None] = {}
     for override in task_overrides:
-        key, _, value = override.partition("=")
+        key, has_value, value = override.partition("=")
         if key.lstrip("+~") in _COLUMN_KEYS or key.lstrip("+~").startswith(_NOT_RESULTS):
             continue
         if key.lstrip("+") == "experiment":
@@ -40,7 +41,7 @@ def further_overrides(task_overrides: list[str]) -> dict[str, str]:
             if not kept:
                 continue
             value = kept[0] if len(kept) == 1 else f"[{','.join(kept)}]"
-        out[key] = value
+        out[key] = value if has_value else None
     return out
 
 
@@ -79,4 +80,4 @@ def rerun_overrides(row: dict[str, str]) -> list[str]:
            f"repeat={row['repeat']}"]
     if stage == "control":
         out.append(f"terrain={row['terrain']}")
-    return out + [f"{k}={v}" for k, v in json.loads(row["overrides"]).items()]
+    return out + [k if v is None else f"{k}={v}" for k, v in json.loads(row["overrides"]).items()]
