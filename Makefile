@@ -50,7 +50,7 @@ smoke:
 report: run
 
 test: $(STAMP)
-	$(PY) -m ruff check pipeline tests hydra_plugins
+	$(PY) -m ruff check pipeline tests
 	$(VENV)/bin/lint-imports
 	$(PY) -m pytest -m "not slow" -q
 

@@ -5,16 +5,18 @@ For each stage: seed every RNG from ``cfg.seed``, open its MLflow run, call the 
 """
 
 import logging
+import os
+import time
 from pathlib import Path
 
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 from pipeline.checks import check
-from pipeline.results import Scalar
+from pipeline.results import METRICS_FILE, Scalar, headline_keys, is_wall_clock
 from pipeline.stages import record, run_stage
 from pipeline.tracking.callbacks import sweep_dir_if_multirun
-from pipeline.tracking.mlflow import MlflowRun, config_hash, job_run
+from pipeline.tracking.mlflow import MlflowRun, config_hash, git_state, job_run, tracking_uri
 
 log = logging.getLogger(__name__)
 
@@ -25,8 +27,9 @@ def run_all(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]
     for name in cfg.stage.stages:
         sub = out_dir / name
         sub.mkdir(parents=True, exist_ok=True)
-        with run.child(name) as child:
-            child.set_tags({"hydra.output_dir": str(sub), "stage": name, "config_hash": config_hash(cfg)})
+        tags = {"hydra.output_dir": str(sub), "stage": name, "config_hash": config_hash(cfg),
+                **git_state()}
+        with run.child(f"{name}/s{cfg.seed}", tags) as child:
             merged.update({f"{name}.{k}": v for k, v in run_stage(name, cfg, sub, child).items()})
     return merged
 
@@ -34,8 +37,8 @@ def run_all(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]
 def run_job(cfg: DictConfig) -> dict[str, Scalar]:
     check(cfg)  # before any run is opened: a bad value ends here, in one line naming its key
     out_dir = Path(HydraConfig.get().runtime.output_dir)
-    name = cfg.stage.name
-    with job_run(cfg, out_dir, name, sweep_dir_if_multirun()) as run:
+    name, sweep_dir, t0 = cfg.stage.name, sweep_dir_if_multirun(), time.monotonic()
+    with job_run(cfg, out_dir, sweep_dir) as run:
         try:
             if name == "all":
                 metrics = record(run_all(cfg, out_dir, run), out_dir, run)
@@ -44,7 +47,32 @@ def run_job(cfg: DictConfig) -> dict[str, Scalar]:
         except Exception:
             log_traceback(f"stage {name} failed")
             raise
+    if sweep_dir is None:  # a multirun prints its table at the end instead
+        print(summary(cfg, out_dir, metrics, time.monotonic() - t0), flush=True)
     return metrics
+
+
+def _shown(path: Path) -> str:
+    """A path as the user can type it: relative to the current directory when inside it."""
+    path, here = Path(path).resolve(), Path.cwd().resolve()
+    return str(path.relative_to(here)) if path.is_relative_to(here) else str(path)
+
+
+def summary(cfg: DictConfig, out_dir: Path, metrics: dict[str, Scalar], seconds: float) -> str:
+    """What a job leaves on the terminal: its headline numbers (``stage.headline``), where metrics.json and
+    the recordings are, and the commands that open them."""
+    keys = headline_keys(list(metrics), list(cfg.stage.headline)) or [k for k in metrics if not is_wall_clock(k)]
+    shown = ", ".join(f"{k} {metrics[k]:.4g}" if isinstance(metrics[k], float) else f"{k} {metrics[k]}"
+                      for k in keys[:8])
+    lines = [f"{cfg.stage.run_name} finished in {seconds:.0f} s: {shown}",
+             f"  metrics    {_shown(out_dir / METRICS_FILE)}  ({len(metrics)} values)"]
+    recordings = sorted(out_dir.glob("*.rrd")) + sorted(out_dir.glob("*/*.rrd"))
+    lines += [f"  recording  rerun {_shown(rrd)}" for rrd in recordings[:3]]
+    uri = tracking_uri(cfg)
+    db = uri.removeprefix("sqlite:///")
+    lines.append("  MLflow     " + (f"mlflow ui --backend-store-uri sqlite:///{_shown(Path(db))}" if db != uri
+                                    else f"{uri} (experiment {cfg.tracking.mlflow.experiment})"))
+    return os.linesep.join(lines)
 
 
 def log_traceback(message: str) -> None:

@@ -15,6 +15,13 @@ STATE_NAMES = ("x", "z", "pitch", "front_flipper", "rear_flipper")  # s = [x, z,
 INPUT_NAMES = ("v", "front_rate", "rear_rate")                     # u = [v, ω_f, ω_r]
 # eq. 7a term by term: ‖ŝ − s_ref‖²_W per state, ‖u − u_ff‖²_R per input (the .rrd's nmpc/cost_terms/*)
 COST_TERMS = (*STATE_NAMES, *INPUT_NAMES)
+# λ by unit, one plot each in the .rrd (lambda/<group>/<name>)
+LAMBDA_GROUPS = {"state_weights_W": ("W_fwd", "W_z", "W_pitch", "W_front", "W_rear"),
+                 "input_weights_R": ("R_v", "R_front", "R_rear"),
+                 "flipper_gains": ("Kp_front", "Kd_front", "Kp_rear", "Kd_rear"),
+                 "speeds_m_per_s": ("v_ref", "v_min", "v_max"),
+                 "rate_limit_du_max": ("du_max",),
+                 "smoothing_alpha_sm": ("alpha_sm",)}
 
 
 @dataclass(frozen=True)

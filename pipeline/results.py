@@ -110,23 +110,35 @@ def sweep_rows(sweep_dir: Path) -> list[dict[str, Scalar]]:
     return rows
 
 
-def write_table(rows: list[dict[str, Scalar]], stem: Path) -> list[Path]:
-    """``stem.csv`` and ``stem.md`` with the union of the rows' keys as columns."""
+def headline_keys(keys: list[str], patterns: list[str]) -> list[str]:
+    """The keys matching the stage's ``headline`` patterns (fnmatch), in the patterns' order."""
+    from fnmatch import fnmatchcase
+
+    return list(dict.fromkeys(k for pattern in patterns for k in keys if fnmatchcase(k, pattern)))
+
+
+def markdown_table(rows: list[dict[str, Scalar]], columns: list[str]) -> str:
+    def cell(v: object) -> str:
+        return f"{v:.4g}" if isinstance(v, float) else ("" if v is None else str(v))
+
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    return "\n".join(lines + ["| " + " | ".join(cell(row.get(c)) for c in columns) + " |" for row in rows]) + "\n"
+
+
+def write_table(rows: list[dict[str, Scalar]], stem: Path, headline: list[str] = ()) -> list[Path]:
+    """``stem.csv`` and ``stem.md`` with the union of the rows' keys as columns: the job and its overrides,
+    then the ``headline`` columns (patterns, as ``headline_keys``), then the rest in their order."""
     import csv
 
-    columns = list(dict.fromkeys(k for row in rows for k in row))
+    keys = list(dict.fromkeys(k for row in rows for k in row))
+    first = [k for k in ("job", "overrides") if k in keys] + headline_keys(keys, list(headline))
+    columns = list(dict.fromkeys(first + keys))
     csv_path, md_path = stem.with_suffix(".csv"), stem.with_suffix(".md")
     with csv_path.open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=columns)
         writer.writeheader()
         writer.writerows(rows)
-
-    def cell(v: object) -> str:
-        return f"{v:.4g}" if isinstance(v, float) else ("" if v is None else str(v))
-
-    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
-    lines += ["| " + " | ".join(cell(row.get(c)) for c in columns) + " |" for row in rows]
-    md_path.write_text("\n".join(lines) + "\n")
+    md_path.write_text(markdown_table(rows, columns))
     return [csv_path, md_path]
 
 

@@ -43,6 +43,22 @@ def error_lines(proc: subprocess.CompletedProcess) -> list[str]:
 
 
 NETGUARD = REPO / "tests" / "netguard"
+RERUN = Path(sys.executable).with_name("rerun")
+
+
+def rerun_cli(*args: object) -> subprocess.CompletedProcess:
+    """The ``rerun`` CLI without network (``unshare -rn``; CI set: its usage analytics stay off)."""
+    return subprocess.run(["unshare", "-rn", RERUN, *map(str, args)], capture_output=True, text=True,
+                          env={**os.environ, "CI": "1"})
+
+
+def same_recording(a: Path, b: Path) -> bool:
+    """``rerun rrd compare`` of two recordings without their ``/wall/*`` entities (wall-clock solve times)."""
+    for path in (a, b):
+        assert rerun_cli("rrd", "filter", "--drop-entity", "/wall/nmpc_solve_ms", "-o", path.with_suffix(".nowall.rrd"),
+                         path).returncode == 0
+    proc = rerun_cli("rrd", "compare", a.with_suffix(".nowall.rrd"), b.with_suffix(".nowall.rrd"))
+    return proc.returncode == 0
 
 
 def offline_env(log: Path | None = None) -> dict[str, str]:

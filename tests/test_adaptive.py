@@ -13,7 +13,7 @@ from pipeline.adapt.regulator import LanguageRegulator
 from pipeline.control.model import analytic_model
 from pipeline.control.nmpc import NeuralMpc
 from pipeline.tracking.rerun import entity_paths
-from tests.conftest import REPO, mlflow_runs, offline_env, run_cli
+from tests.conftest import REPO, mlflow_runs, offline_env, run_cli, same_recording
 from tests.fake_llm import FakeLlm
 from tests.test_sim import config
 
@@ -64,10 +64,13 @@ def test_closed_loop_records_then_replays_offline_identically(tmp_path, trained_
 
     history = MlflowClient(mlflow_db).get_metric_history(run.info.run_id, "lambda.v_ref")
     assert [m.step for m in history] == [u["cycle"] for u in updates if u["after"]["v_ref"] != u["before"]["v_ref"]]
-    recorded = {"/adapt/lambda/v_ref", "/adapt/instruction", "/adapt/response", "/world/nmpc/predicted",
-                "/nmpc/solve_ms", "/nmpc/status", "/nmpc/cost", "/nmpc/cost_terms/pitch", "/nmpc/cost_terms/v"}
+    recorded = {"/lambda/speeds_m_per_s/v_ref", "/lambda/state_weights_W/W_pitch", "/adapt/1_prompt",
+                "/adapt/2_answer", "/adapt/3_gate", "/world/nmpc/predicted", "/world/nmpc/reference",
+                "/reference/pitch", "/height_map", "/world/height_map", "/wall/nmpc_solve_ms", "/nmpc/status",
+                "/nmpc/cost", "/nmpc/cost_terms/pitch", "/nmpc/cost_terms/v"}
     assert recorded <= entity_paths(tmp_path / "a" / "episode.rrd")
-    assert recorded <= entity_paths(tmp_path / "b" / "episode.rrd")
+    # the replay's recording equals the recording run's on the simulation timeline (solve times aside)
+    assert same_recording(tmp_path / "a" / "episode.rrd", tmp_path / "b" / "episode.rrd")
 
 
 def test_the_committed_cache_replays_the_first_instruction_offline(tmp_path, trained_weights, mlflow_db) -> None:

@@ -3,6 +3,7 @@ search → the report; plus the λ sweeps and the generalisation course's segmen
 
 import itertools
 import json
+import re
 
 import numpy as np
 import pytest
@@ -20,6 +21,10 @@ def test_the_smoke_chain_end_to_end(tmp_path) -> None:
     proc = run_cli("stage=all", "+experiment=smoke", "llm.cache.mode=record", f"llm.cache.dir={tmp_path / 'cache'}",
                    mlflow_uri=db, out_dir=tmp_path / "all")
     assert proc.returncode == 0, proc.stderr[-3000:]
+    # not a terminal: sparse progress lines, no bar updates, no third-party banners
+    log = proc.stdout + proc.stderr
+    assert "\r" not in log and "pybullet build time" not in log and len(log.splitlines()) < 100, log
+    assert "all/s0 finished in" in proc.stdout
     proc = run_cli("+experiment=[compare,smoke]", "hydra/launcher=local_parallel", "repeat=0", "llm.cache.mode=record",
                    f"llm.cache.dir={tmp_path / 'cache'}", f"hydra.sweep.dir={tmp_path / 'cmp'}", mlflow_uri=db)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -43,17 +48,29 @@ def test_the_smoke_chain_end_to_end(tmp_path) -> None:
     for rows in summary["terrains"].values():
         for r in rows.values():
             assert {"stability_paper", "swing_physical", "shock_paper", "max_abs_az", "success_rate"} <= set(r)
-    known = {r.info.run_id for r in mlflow_runs(db)}
-    runs = [e["run_id"] for t in summary["provenance"]["runs"].values() for m in t.values() for e in m]
-    assert len(runs) == 12 and set(runs) <= known and summary["provenance"]["run_id"] in known
+    # provenance names ledger rows, not ids in a database the reader does not have
+    entries = [(t, m, e) for t, methods in summary["provenance"]["runs"].items() for m, es in methods.items()
+               for e in es]
+    assert sorted(e["ledger_row"] for *_, e in entries) == list(range(1, 13))
+    for terrain, method, e in entries:
+        row = ledger[e["ledger_row"] - 1]
+        assert (row["terrain"], row["controller"], int(row["repeat"])) == (terrain, method, e["repeat"])
+    names = {r.info.run_name.split(" #")[0] for r in mlflow_runs(db)}  # a multirun job's: "… #<job>"
+    assert {"datagen/s0", "train/s0", "ablation/s0", "train_ppo/s0", "generalize/s0", "imu/s0", "all/s0"} <= names
+    assert {f"control/{m}/{t}/s0-r0" for m in ("nmpc_adaptive", "nmpc_fixed", "ppo", "geometric")
+            for t in ("block", "stairs_up", "stairs_down")} <= names
     page = (tmp_path / "report" / "report.md").read_text()
     for title in ("Comparison across terrains", "Generalisation", "loss ablation", "PPO baseline", "IMU"):
         assert title in page
     assert "| stairs_down | optuna | 2 |" in page and "Not run yet" not in page
+    # each paper claim with a verdict in words; the regulator named; no database ids or machine paths
+    assert page.count("Paper claim") == 4 and page.count("a deterministic rule table") >= 3
+    assert "MLflow run" not in page and str(tmp_path) not in page
     figures = sorted(p.name for p in (tmp_path / "report" / "figures").iterdir())
     assert len(figures) >= 8 and all(f"](figures/{f})" in page for f in figures)
     html = (tmp_path / "report" / "report.html").read_text()
     assert html.count("<img ") == len(figures) and "<table>" in html
+    assert "<strong>" in html and "**" not in re.sub(r"<code>.*?</code>", "", html)
     generalize = json.loads((tmp_path / "all" / "generalize" / "per_height.json").read_text())
     assert [round(r["height_m"], 2) for r in generalize] == [0.10, 0.15, 0.20]
 

@@ -7,9 +7,9 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 import pipeline  # noqa: F401  (registers the repo_root resolver)
-from pipeline import REPO_ROOT
+from pipeline import CONF_DIR, WORK_ROOT
 
-CONF = REPO_ROOT / "conf"
+CONF = CONF_DIR
 REQUIRED = ["stage", "terrain", "robot", "model", "controller", "llm", "tracking", "bench"]
 # groups used only inside other configs (a package path: /flipper_rules@controller.flipper_reference), with
 # the overrides that select one of their options there
@@ -54,7 +54,7 @@ def test_launcher_composes(option: str) -> None:
     assert cfg.hydra.launcher._target_.startswith(("hydra", "hydra_plugins"))
 
 
-@pytest.mark.parametrize("preset", _options(REPO_ROOT / "experiments" / "experiment"))
+@pytest.mark.parametrize("preset", _options(CONF_DIR / "experiment"))
 def test_experiment_preset_composes(preset: str) -> None:
     with initialize_config_dir(version_base="1.3", config_dir=str(CONF)):
         cfg = compose("config", overrides=[f"+experiment={preset}"])
@@ -64,5 +64,5 @@ def test_experiment_preset_composes(preset: str) -> None:
 def test_paths_are_absolute() -> None:
     with initialize_config_dir(version_base="1.3", config_dir=str(CONF)):
         cfg = compose("config")
-    assert Path(cfg.paths.root) == REPO_ROOT
+    assert Path(cfg.paths.root) == WORK_ROOT
     assert Path(cfg.tracking.mlflow.local_dir).is_absolute()

@@ -11,7 +11,7 @@ import pandas as pd
 import pytest
 from hydra import compose, initialize_config_dir
 
-from pipeline import REPO_ROOT
+from pipeline import CONF_DIR
 from pipeline.errors import InputError
 from pipeline.imu.analysis import analyse, impact_events, moving_average, summary_metrics
 from pipeline.imu.readers import G0, load, read_log, write_sim_log
@@ -32,7 +32,7 @@ WITH_REFERENCE = {"husky_flooring_01", "husky_flooring_02", "husky_snow_20", "ja
 
 @pytest.fixture(scope="module")
 def opts():
-    with initialize_config_dir(version_base="1.3", config_dir=str(REPO_ROOT / "conf")):
+    with initialize_config_dir(version_base="1.3", config_dir=str(CONF_DIR)):
         return compose("config").imu
 
 

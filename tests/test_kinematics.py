@@ -7,7 +7,7 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
-from pipeline import REPO_ROOT
+from pipeline import CONF_DIR
 from pipeline.errors import InputError
 from pipeline.kinematics import dataset as ds
 from pipeline.kinematics.evaluation import per_step_rmse, windows
@@ -23,7 +23,7 @@ ZERO, ONE = torch.zeros(5), torch.ones(5)
 
 
 def config(*overrides: str):
-    with initialize_config_dir(version_base="1.3", config_dir=str(REPO_ROOT / "conf")):
+    with initialize_config_dir(version_base="1.3", config_dir=str(CONF_DIR)):
         return compose("config", overrides=list(overrides))
 
 

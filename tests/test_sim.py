@@ -1,15 +1,12 @@
 """The PyBullet world: terrains, sensing, determinism, IMU, tip-over, geometric baseline, Gymnasium env."""
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 from hydra import compose, initialize_config_dir
 
-from pipeline import REPO_ROOT
+from pipeline import CONF_DIR
 from pipeline.control.geometric import GeometricController
 from pipeline.errors import ConfigError
 from pipeline.imu.readers import read_log
@@ -18,13 +15,13 @@ from pipeline.sim.episode import Episode
 from pipeline.sim.sensors import HistoryBuffer, build_height_map, height_sequence
 from pipeline.sim.terrain import build_terrain
 from pipeline.tracking.rerun import entity_paths
-from tests.conftest import error_lines, run_cli
+from tests.conftest import error_lines, rerun_cli, run_cli
 
 D_M = 0.0625
 
 
 def config(*overrides: str):
-    with initialize_config_dir(version_base="1.3", config_dir=str(REPO_ROOT / "conf")):
+    with initialize_config_dir(version_base="1.3", config_dir=str(CONF_DIR)):
         return compose("config", overrides=["controller=geometric", *overrides])
 
 
@@ -175,6 +172,11 @@ def test_control_stage_end_to_end(tmp_path, mlflow_db) -> None:
     out = tmp_path / "out"
     proc = run_cli("stage=control", "controller=geometric", "terrain=block", mlflow_uri=mlflow_db, out_dir=out)
     assert proc.returncode == 0, proc.stderr
+    # the job ends with its summary: the headline numbers, then where metrics and the recording are
+    summary = proc.stdout[proc.stdout.index("control/geometric/block/s0-r0 finished in"):].splitlines()
+    assert "success True" in summary[0] and "time_to_goal_s" in summary[0]
+    assert summary[1].split()[:2] == ["metrics", str(out / "metrics.json")]
+    assert summary[2].split() == ["recording", "rerun", str(out / "episode.rrd")]
     m = json.loads((out / "metrics.json").read_text())
     for key in ("success", "time_to_goal_s", "max_abs_roll", "max_abs_pitch", "max_abs_roll_rate",
                 "max_abs_pitch_rate", "max_abs_ax", "max_abs_az", "wall_real_time_factor"):
@@ -182,7 +184,7 @@ def test_control_stage_end_to_end(tmp_path, mlflow_db) -> None:
     assert m["success"] is True and 0 < m["time_to_goal_s"] <= 60
     assert np.radians(10) < m["max_abs_pitch"] < np.radians(60)
     rrd = out / "episode.rrd"
-    assert subprocess.run([Path(sys.executable).parent / "rerun", "rrd", "verify", str(rrd)]).returncode == 0
+    assert rerun_cli("rrd", "verify", rrd).returncode == 0
     assert {"/world/terrain", "/world/robot/chassis", "/world/robot/flipper_front_left", "/world/lidar",
             "/world/height_sequence", "/state/pitch", "/command/v", "/imu/specific_force/z"} <= entity_paths(rrd)
     imu = read_log(out / "imu.npz", "auto", {"reference": "auto"})  # the IMU stage reads the sim's log

@@ -35,7 +35,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from pipeline import REPO_ROOT
+from pipeline import WORK_ROOT
 from pipeline.adapt.clients import SAMPLING_KEYS, Completion, LlmRequest
 from pipeline.errors import SECRET, ConfigError, InputError, PipelineError
 
@@ -304,7 +304,7 @@ def main(argv: list[str] | None = None) -> int:
     from pipeline.adapt.gate import has_json_object
 
     parser = argparse.ArgumentParser(prog="python -m pipeline.adapt.cache", description=__doc__.splitlines()[0])
-    parser.add_argument("--dir", type=Path, default=REPO_ROOT / "cache", help="llm.cache.dir (default: %(default)s)")
+    parser.add_argument("--dir", type=Path, default=WORK_ROOT / "cache", help="llm.cache.dir (default: %(default)s)")
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("list", help="one line per entry: key, provider, model, created, instruction")
     show = sub.add_parser("show", help="one entry as JSON (a unique key prefix is enough)")

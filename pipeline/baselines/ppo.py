@@ -14,6 +14,7 @@ import numpy as np
 from omegaconf import DictConfig
 
 from pipeline.errors import InputError
+from pipeline.progress import Progress
 from pipeline.results import atomic_path
 from pipeline.sim.episode import Observation
 from pipeline.sim.gym_env import PolicyInterface, TrackedRobotEnv
@@ -61,6 +62,7 @@ def train(cfg: DictConfig, run: MlflowRun) -> dict[str, float | int]:
             self.episodes: list[tuple[float, int, float]] = []
 
         def _on_step(self) -> bool:
+            bar.set(self.num_timesteps)
             for info in self.locals["infos"]:
                 if "episode" in info:
                     self.episodes.append((info["episode"]["r"], info["episode"]["l"], float(info.get("success", 0))))
@@ -83,8 +85,11 @@ def train(cfg: DictConfig, run: MlflowRun) -> dict[str, float | int]:
     store = store_dir(cfg)
     checkpoints = CheckpointCallback(max(int(p.checkpoint_every) // envs.num_envs, 1), str(store / "checkpoints"),
                                      name_prefix="ppo")
-    model.learn(total_timesteps=int(p.total_steps), callback=CallbackList([LearningCurve(), checkpoints]),
-                progress_bar=True)
+    rollout = int(p.n_steps) * envs.num_envs  # PPO stops at the first whole rollout past total_steps
+    with Progress(-(-int(p.total_steps) // rollout) * rollout, "train_ppo", "step") as bar:
+        model.learn(total_timesteps=int(p.total_steps), callback=CallbackList([LearningCurve(), checkpoints]))
+        bar.close(f"{len(curve)} rollouts, success {curve[-1]['ppo.success_rate']:.2f} (last 20 episodes)"
+                  if curve else "no episode finished")
     envs.close()
     with atomic_path(store / "ppo.zip") as tmp:  # the policy controller=ppo loads: whole or absent
         model.save(tmp)

@@ -33,13 +33,13 @@ import casadi as ca
 import numpy as np
 import torch
 from omegaconf import DictConfig
-from tqdm import tqdm
 
 from pipeline.control.model import learned_model
 from pipeline.control.nmpc import NeuralMpc, neural_mpc
 from pipeline.control.ocp import stacked_references
 from pipeline.kinematics.features import absolute_history, n_inputs
 from pipeline.kinematics.model import ResidualMLP, export, weights_path
+from pipeline.progress import Progress, progress_iter
 from pipeline.sim.episode import Episode, Observation
 from pipeline.sim.loop import drive
 from pipeline.sim.terrain import build_terrain
@@ -76,7 +76,7 @@ def closed_loop(cfg: DictConfig, mpc: NeuralMpc, terrain_cfg: DictConfig, seed: 
         bar.update()
 
     with Episode(cfg.sim, cfg.robot, build_terrain(terrain_cfg, float(cfg.sim.sensing.d_m)), seed) as ep, \
-            tqdm(total=cycles, desc=desc) as bar:
+            Progress(cycles, desc, "cycle") as bar:
         drive(ep, recorded, ep.reset(), stage_cost, max_steps=cycles)
         return problems, np.array(costs), ep.success
 
@@ -142,7 +142,7 @@ def replay(mpc: NeuralMpc, problems: list[Problem], desc: str) -> tuple[np.ndarr
     """Cycle times (ms) and plan costs of ``mpc`` on the recorded problems, each from its own state."""
     mpc.deadline_ms = np.inf
     times, costs = [], []
-    for obs, state in tqdm(problems, desc=desc):
+    for obs, state in progress_iter(problems, desc, "problem"):
         restore(mpc, state)
         s_ref, u_ff = mpc.references(obs)
         t0 = time.perf_counter()
@@ -182,7 +182,7 @@ def ipopt_solver(mpc: NeuralMpc) -> ca.Function:
 def run_ipopt(mpc: NeuralMpc, problems: list[Problem], every: int) -> tuple[np.ndarray, np.ndarray]:
     solver = ipopt_solver(mpc)
     times, costs = [], []
-    for obs, state in tqdm(problems[::every], desc="ipopt"):
+    for obs, state in progress_iter(problems[::every], "ipopt", "problem"):
         restore(mpc, state)
         s_ref, u_ff = mpc.references(obs)
         history_abs = absolute_history(obs.history[None], obs.state[None])[0]

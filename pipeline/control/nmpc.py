@@ -129,6 +129,7 @@ class NeuralMpc(Controller):
         self.u_prev = np.array([self.v0, 0.0, 0.0])
         self.plan: np.ndarray | None = None       # U of the last good solve (H × 3)
         self.predicted: np.ndarray | None = None  # ŝ_1..H of the last good solve
+        self.s_ref: np.ndarray | None = None      # s_ref,0..H of the last cycle (eq. 14), for the recording
         self.stats = SolveStats()
         self._vectors_for: NmpcParams | None = None  # the λ that solver_vectors() last built for
 
@@ -211,6 +212,7 @@ class NeuralMpc(Controller):
     def __call__(self, obs: Observation) -> np.ndarray:
         t0 = time.perf_counter()
         s_ref, u_ff = self.references(obs)
+        self.s_ref = s_ref
         history_abs = absolute_history(obs.history[None], obs.state[None])[0]
         args = (obs.state, history_abs, obs.height_sequence)
         try:

@@ -11,6 +11,7 @@ import matplotlib.pyplot as plt
 import pandas as pd
 
 from pipeline.errors import InputError
+from pipeline.metrics.indicators import LABELS
 from pipeline.metrics.penalties import INDICATORS, PAIRS, TERMS, aggregate, finite_or_none, improvements, penalties
 from pipeline.results import sweep_rows
 
@@ -56,13 +57,18 @@ def figures(table: pd.DataFrame, out_dir: Path) -> list[Path]:
         paths.append(out_dir / f"penalties_{reading}.png")
         fig.savefig(paths[-1], dpi=120)
         plt.close(fig)
-    fig, axes = plt.subplots(1, len(INDICATORS), figsize=(3.2 * len(INDICATORS), 3.4))
-    for ax, name in zip(axes, INDICATORS, strict=True):
+    fig, axes = plt.subplots(2, (len(INDICATORS) + 1) // 2, figsize=(12, 6.4), squeeze=False)
+    for ax, name in zip(axes.flat, INDICATORS, strict=True):
         pivot = table.pivot(index="terrain", columns="method", values=name).reindex(index=terrains, columns=methods)
-        pivot.plot.bar(ax=ax, legend=False, rot=0)
-        ax.set_title(name, fontsize=9)
-    axes[-1].legend(fontsize=7)
-    fig.tight_layout()
+        pivot.plot.bar(ax=ax, legend=False, rot=0, width=0.8)
+        title, unit = LABELS[name]
+        ax.set_title(title, fontsize=11)
+        ax.set_ylabel(unit, fontsize=10)
+        ax.set_xlabel("")
+        ax.tick_params(labelsize=9)
+        ax.grid(axis="y", alpha=0.3)
+    fig.legend(*axes.flat[0].get_legend_handles_labels(), loc="upper center", ncol=len(methods), fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1, 0.93))
     paths.append(out_dir / "raw_indicators.png")
     fig.savefig(paths[-1], dpi=120)
     plt.close(fig)

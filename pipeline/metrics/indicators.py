@@ -8,6 +8,11 @@ IMU model's low-pass. Impacts: control steps whose chassis–terrain contact imp
 
 import numpy as np
 
+# the indicators as a reader names them, with their SI units (figures and tables)
+LABELS = {"max_abs_roll": ("max |roll φ|", "rad"), "max_abs_pitch": ("max |pitch θ_p|", "rad"),
+          "max_abs_roll_rate": ("max |roll rate φ̇|", "rad/s"), "max_abs_pitch_rate": ("max |pitch rate θ̇_p|", "rad/s"),
+          "max_abs_ax": ("max |a_x|", "m/s²"), "max_abs_az": ("max |a_z|", "m/s²")}
+
 
 def indicator_signals(a: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """|φ|, |θ_p|, |φ̇|, |θ̇_p|, |a_x|, |a_z| at IMU rate from an episode log's arrays, named by their maxima."""

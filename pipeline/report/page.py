@@ -66,11 +66,15 @@ def markdown(title: str, sections: list[Section], figures: dict[Path, str]) -> s
     return "".join(out)
 
 
+def _emphasis(text: str) -> str:
+    text = re.sub(r"\*\*([^*\s][^*]*)\*\*", r"<strong>\1</strong>", text)
+    return re.sub(r"\*([^*\s][^*]*)\*", r"<em>\1</em>", text)
+
+
 def _inline(text: str) -> str:
-    """The Markdown text's `code` spans as <code> and *emphasis* as <em> in HTML."""
+    """The Markdown text's `code` spans as <code>, **strong** as <strong> and *emphasis* as <em> in HTML."""
     parts = html.escape(text).split("`")
-    return "".join(f"<code>{p}</code>" if i % 2 else re.sub(r"\*([^*\s][^*]*)\*", r"<em>\1</em>", p)
-                   for i, p in enumerate(parts))
+    return "".join(f"<code>{p}</code>" if i % 2 else _emphasis(p) for i, p in enumerate(parts))
 
 
 def to_html(title: str, sections: list[Section], figures: dict[Path, str]) -> str:

@@ -13,7 +13,7 @@ from pipeline.metrics.penalties import TERMS
 from pipeline.params import STATE_NAMES
 from pipeline.report.page import Section
 from pipeline.results import read_metrics
-from pipeline.tracking.discovery import Source, child_runs
+from pipeline.tracking.discovery import Source
 
 
 def _missing(section: Section, command: str) -> Section:
@@ -21,14 +21,30 @@ def _missing(section: Section, command: str) -> Section:
     return section
 
 
-def comparison(src: Source | None, paper: DictConfig, client, exp_id: str, regulator: str) -> tuple[Section, dict]:
-    """``regulator``: who answered the adaptive NMPC's prompts, in words."""
+def verdict(ours: float | None, theirs: float, what: str) -> str:
+    """Whether a paper claim (a signed percentage) is reproduced, in plain words."""
+    if ours is None:
+        return f"not measured ({what})"
+    if ours * theirs <= 0:
+        return (f"**not reproduced**: {what} is {ours:+.0f} % here against the paper's {theirs:+.0f} %, "
+                "the other direction")
+    size = "a smaller effect" if abs(ours) < abs(theirs) / 2 else "an effect of similar or larger size"
+    return f"**reproduced in direction**, with {size}: {what} is {ours:+.0f} % here against the paper's {theirs:+.0f} %"
+
+
+def comparison(src: Source | None, paper: DictConfig, regulator: str) -> tuple[Section, dict]:
+    """``regulator``: who answered the adaptive NMPC's prompts, in words. The comparison's episodes are the
+    ledger's first rows, in the order of its ``runs.csv``."""
     s = Section("Comparison across terrains (Sec. V-D, Table II, eq. 20)")
     if src is None:
         return _missing(s, "python -m pipeline +experiment=compare"), {}
+    import pandas as pd
+
     summary = json.loads((src.directory / "comparison.json").read_text())
+    runs = pd.read_csv(src.directory / "runs.csv")
     s.text(f"The language-guided NMPC (nmpc_adaptive) here is guided by {regulator}.")
-    s.text(f"Source: {src.line()}. Penalties are means over repeats; lower is better. *paper*: each indicator "
+    s.text(f"Source: {src.line(f'1–{len(runs)}')}. Penalties are means over repeats; lower is better. "
+           "*paper*: each indicator "
            "min–max normalised across the compared methods within a terrain (the paper's reading; a tie is 0); "
            "*physical*: each indicator divided by a fixed reference scale (`compare.scales`), comparable when "
            "methods change. The paper's Table II values stand beside ours (its PPO and NMPCs, its simulator).")
@@ -47,6 +63,11 @@ def comparison(src: Source | None, paper: DictConfig, client, exp_id: str, regul
                   else f"{imp[m]:+.0f} % over {m}" for m in imp if imp[m] is not None]
         s.text("The adaptive NMPC's mean aggregate penalty (paper normalisation) changes by " + "; ".join(claims)
                + " — positive is an improvement.")
+        repeats = sorted({r["repeats"] for rows in summary["terrains"].values() for r in rows.values()})
+        for m, theirs in paper.improvement_pct.items():
+            s.text(f"Paper claim, adaptive vs {m}: " + verdict(imp.get(m), float(theirs), f"the improvement over {m}")
+                   + f". From {'/'.join(map(str, repeats))} repeat(s) per terrain and method, without a confidence "
+                   "interval: a point estimate, which single contact events move by tens of percent.")
     s.table(["method", "mean aggregate (paper)", "mean aggregate (physical)", "adaptive's improvement over it",
              "paper's improvement"],
             [[m, v, summary["aggregate_physical"][m], f"{imp[m]:.0f} %" if imp.get(m) is not None else "–",
@@ -54,19 +75,12 @@ def comparison(src: Source | None, paper: DictConfig, client, exp_id: str, regul
              for m, v in summary["aggregate"].items()])
     s.figures_present(src.directory, (("penalties_paper.png", "Penalties per terrain, paper normalisation"),
                                       ("penalties_physical.png", "Penalties per terrain, physical normalisation"),
-                                      ("raw_indicators.png", "Raw indicators (means over repeats)")))
-    jobs = child_runs(client, exp_id, src.run_id)
-    runs_csv = src.directory / "runs.csv"
-    provenance: dict = {"run_id": src.run_id, "config_hash": src.config_hash, "directory": src.where}
-    if jobs and runs_csv.exists():
-        import pandas as pd
-
-        per: dict = {}
-        for _, r in pd.read_csv(runs_csv).iterrows():
-            run_id, chash = jobs.get(str(src.directory.parent / str(r["job"])), ("?", "?"))
-            per.setdefault(r["terrain"], {}).setdefault(r["method"], []).append(
-                {"run_id": run_id, "config_hash": chash, "repeat": int(r["repeat"])})
-        provenance["runs"] = per
+                                      ("raw_indicators.png", "Raw indicators in SI units (means over repeats)")))
+    per: dict = {}
+    for row, (_, r) in enumerate(runs.iterrows(), start=1):
+        per.setdefault(r["terrain"], {}).setdefault(r["method"], []).append(
+            {"ledger_row": row, "repeat": int(r["repeat"]), "seed": int(r["seed"])})
+    provenance = {"ledger": "runs.csv", "config_hash": src.config_hash, "directory": src.where, "runs": per}
     return s, {**summary, "provenance": provenance}
 
 
@@ -84,7 +98,8 @@ def best_trials(found: list[Source]) -> list[tuple[Source, Any, Any]]:
     return best
 
 
-def sweep(found: list[Source], compare_src: Source | None) -> Section:
+def sweep(found: list[Source], compare_src: Source | None, first_row: int, regulator: str) -> Section:
+    """``first_row``: the ledger row of the first terrain's best trial (the ledger lists them in this order)."""
     s = Section("λ sweeps: the black-box upper bound for adaptation (grid and Optuna)")
     if not found:
         return _missing(s, "python -m pipeline +experiment=sweep_optuna terrain=stairs_down")
@@ -92,7 +107,8 @@ def sweep(found: list[Source], compare_src: Source | None) -> Section:
 
     s.text("Each sweep holds one λ per run (the fixed NMPC) and minimises `sweep_objective` = the run's physical "
            "penalty + `compare.failure_cost` if it fails. Beside the best λ: the language-guided controller's and "
-           "the paper-default fixed NMPC's mean objective on the same terrain (from the comparison).")
+           "the paper-default fixed NMPC's mean objective on the same terrain (from the comparison; the language-"
+           f"guided controller is guided by {regulator}). Each best trial is a ledger row.")
     runs = pd.read_csv(compare_src.directory / "runs.csv") if compare_src else pd.DataFrame()
     rows = []
     for src, group, best in best_trials(found):
@@ -107,24 +123,40 @@ def sweep(found: list[Source], compare_src: Source | None) -> Section:
             return float(sel.sweep_objective.mean()) if len(sel) and "sweep_objective" in sel else None
 
         rows.append([terrain, kind, len(group), float(best.sweep_objective), lam, mean_of("nmpc_adaptive"),
-                     mean_of("nmpc_fixed"), f"`{src.run_id}` / `{src.config_hash}`"])
+                     mean_of("nmpc_fixed"), f"{first_row + len(rows)} / `{src.config_hash}`"])
     s.table(["terrain", "search", "runs", "best objective", "best λ", "adaptive (language)", "fixed (paper λ)",
-             "MLflow parent / config hash"], rows)
+             "ledger row / config hash"], rows)
     return s
 
 
-def generalization(src: Source | None, paper: DictConfig) -> Section:
+def generalization(src: Source | None, paper: DictConfig, row: int, regulator: str, trained: dict) -> Section:
+    """``row``: its ledger row; ``trained``: the training data's step-height ranges by terrain (m)."""
     s = Section("Generalisation: one course, several heights (Sec. V-E, Fig. 7)")
     if src is None:
         return _missing(s, "python -m pipeline stage=generalize")
     rows = json.loads((src.directory / "per_height.json").read_text())
     m = read_metrics(src.directory)
-    s.text(f"Source: {src.line()}. Controller `{m.get('controller')}`, success {m.get('success')}, "
-           f"{m.get('heights_passed')} of {len(rows)} heights passed. Paper: {paper.generalize}.")
-    s.table(["height (m)", "passed", "Stability", "Swing", "Shock", "aggregate", "max |pitch| (rad)",
-             "max |a_z| (m/s²)"],
-            [[r["height_m"], r["passed"], r["stability_physical"], r["swing_physical"], r["shock_physical"],
-              r["aggregate_physical"], r["max_abs_pitch"], r["max_abs_az"]] for r in rows])
+    guided = f" (guided by {regulator})" if m.get("controller") == "nmpc_adaptive" else ""
+    ranges = "; ".join(f"{t} {lo:.2f}–{hi:.2f} m" for t, (lo, hi) in trained.items())
+
+    def inside(h: float) -> bool:
+        return any(lo - 1e-9 <= h <= hi + 1e-9 for lo, hi in trained.values())
+
+    passed = sum(bool(r["passed"]) for r in rows)
+    unseen = [r for r in rows if not inside(r["height_m"])]
+    s.text(f"Source: {src.line(str(row))}. Controller `{m.get('controller')}`{guided}, success {m.get('success')}, "
+           f"{passed} of {len(rows)} heights passed. Paper: {paper.generalize}. Step heights in the training data: "
+           f"{ranges}.")
+    s.text(("Paper claim: **reproduced** — every height passed" if passed == len(rows) else
+            f"Paper claim: **not reproduced** — {len(rows) - passed} of {len(rows)} heights not passed")
+           + (f"; {len(unseen)} of the heights lie outside the training range." if unseen else
+              "; but every tested height lies inside the training range, so this tests interpolation, not "
+              "generalisation to unseen heights."))
+    s.table(["height (m)", "in training range", "passed", "Stability", "Swing", "Shock", "aggregate",
+             "max |pitch| (rad)", "max |a_z| (m/s²)"],
+            [[r["height_m"], "inside" if inside(r["height_m"]) else "outside", r["passed"], r["stability_physical"],
+              r["swing_physical"], r["shock_physical"], r["aggregate_physical"], r["max_abs_pitch"], r["max_abs_az"]]
+             for r in rows])
     s.figure(src.directory / "generalize.png", "Trajectory, flipper angles, pitch and λ per height (Fig. 7)")
     return s
 
@@ -134,10 +166,17 @@ def ablation(src: Source | None, paper: DictConfig) -> Section:
     if src is None:
         return _missing(s, "python -m pipeline stage=ablation")
     m = read_metrics(src.directory)
-    s.text(f"Source: {src.line()}. RMSE at step 10 of open-loop windows (mean over seeds). Paper: {paper.ablation}.")
-    s.table(["component", "Type 1", "Type 2", "Type 3", "commanded kinematics"],
-            [[c, *[m.get(f"rmse_{c}_step10_type{t}") for t in (1, 2, 3)], m.get(f"rmse_{c}_step10_kinematic")]
-             for c in STATE_NAMES])
+    s.text(f"Source: {src.line()}. RMSE at step 10 of open-loop windows (mean over seeds; {m.get('test_windows')} "
+           f"test windows). Paper: {paper.ablation}.")
+    best = {c: min((1, 2, 3), key=lambda t, c=c: m.get(f"rmse_{c}_step10_type{t}", float("inf"))) for c in STATE_NAMES}
+    wins = [c for c, t in best.items() if t == 3]
+    s.text("Paper claim: **reproduced** — Type 3 has the lowest step-10 RMSE for every component."
+            if len(wins) == len(best) else
+            f"Paper claim: **not reproduced** — Type 3 has the lowest step-10 RMSE for {len(wins)} of {len(best)} "
+            "components (" + ", ".join(f"{c}: Type {t}" for c, t in best.items()) + ").")
+    s.table(["component", "Type 1", "Type 2", "Type 3", "commanded kinematics", "lowest"],
+            [[c, *[m.get(f"rmse_{c}_step10_type{t}") for t in (1, 2, 3)], m.get(f"rmse_{c}_step10_kinematic"),
+              f"Type {best[c]}"] for c in STATE_NAMES])
     s.figures_present(src.directory, (("rmse_per_step.png", "Per-step RMSE ± std by loss type (Fig. 5)"),
                                       ("trajectories_3x3.png", "Predicted vs. ground truth, three windows per type "
                                                                "(Fig. 4)")))

@@ -1,6 +1,12 @@
 """Gymnasium env over the same episode runner, for RL baselines (FTR-Bench style).
 
-Registered as ``lgnmpc/TrackedRobot-v0`` when this module is imported. Action: the two flipper-pair
+Registered as ``lgnmpc/TrackedRobot-v0`` when this module is imported::
+
+    env = gym.make("lgnmpc/TrackedRobot-v0", overrides=["terrain=block", "seed=3"], render_mode="rgb_array")
+
+``overrides`` are the CLI's Hydra overrides (``conf/``: terrain, sim, robot, ppo.gym, …), composed
+into the env's config; ``cfg=`` passes a composed config instead. ``render_mode="rgb_array"``: a side
+view following the robot through PyBullet's software renderer (works headless). Action: the two flipper-pair
 rates in [-1, 1] × the rate limit at a fixed forward speed (``ppo.gym.action=flippers``, as
 FTR-Bench), or the full u = [v, ω_f, ω_r] (``full``). Observation (float32): the height sequence
 relative to the chassis z, then [roll, pitch, roll rate, pitch rate, θ_f, θ_r, v].
@@ -31,11 +37,11 @@ def compose_config(overrides: list[str]) -> DictConfig:
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
-    from pipeline import REPO_ROOT
+    from pipeline import CONF_DIR
 
     if GlobalHydra.instance().is_initialized():
         return compose("config", overrides=list(overrides))
-    with initialize_config_dir(version_base="1.3", config_dir=str(REPO_ROOT / "conf")):
+    with initialize_config_dir(version_base="1.3", config_dir=str(CONF_DIR)):
         return compose("config", overrides=list(overrides))
 
 
@@ -64,9 +70,13 @@ class PolicyInterface:
 
 
 class TrackedRobotEnv(gym.Env):
-    metadata: ClassVar[dict] = {"render_modes": []}
+    metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": 10}
+    RENDER_SIZE = (320, 240)  # width, height of a rendered frame (pixels)
 
-    def __init__(self, cfg: DictConfig | None = None, overrides: list[str] = ()):
+    def __init__(self, cfg: DictConfig | None = None, overrides: list[str] = (), render_mode: str | None = None):
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(f"render_mode={render_mode!r}; available: {self.metadata['render_modes']}")
+        self.render_mode = render_mode
         self.cfg = cfg if cfg is not None else compose_config(list(overrides))
         self.policy = PolicyInterface(self.cfg)
         self.action_space, self.observation_space = self.policy.action_space, self.policy.observation_space
@@ -100,6 +110,19 @@ class TrackedRobotEnv(gym.Env):
         truncated = not terminated and self.episode.done
         info = {"success": bool(self.episode.success), "tipped": bool(self.episode.tipped), "x": float(obs.state[0])}
         return self.policy.observe(obs), float(reward), bool(terminated), bool(truncated), info
+
+    def render(self) -> np.ndarray | None:
+        """An RGB frame (height × width × 3, uint8) of the robot from its left side, 2.5 m away."""
+        if self.render_mode != "rgb_array" or self.episode is None:
+            return None
+        from pipeline.sim.bullet import p
+
+        c, (w, h) = self.episode.client, self.RENDER_SIZE
+        x, z = float(self.last.state[0]), float(self.last.state[1])
+        view = p.computeViewMatrix([x, -2.5, z + 0.6], [x, 0.0, z], [0, 0, 1], physicsClientId=c)
+        projection = p.computeProjectionMatrixFOV(50.0, w / h, 0.05, 20.0, physicsClientId=c)
+        _, _, rgba, _, _ = p.getCameraImage(w, h, view, projection, renderer=p.ER_TINY_RENDERER, physicsClientId=c)
+        return np.asarray(rgba, np.uint8).reshape(h, w, 4)[:, :, :3]
 
     def close(self) -> None:
         if self.episode is not None:

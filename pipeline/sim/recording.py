@@ -2,11 +2,14 @@
 sequence, task state, commands and IMU. Logged next to the episode loop (``log_step``) and once
 at the end at IMU rate (``log_imu``)."""
 
+import json
+from dataclasses import asdict
+
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from pipeline.params import INPUT_NAMES, STATE_NAMES
+from pipeline.params import INPUT_NAMES, LAMBDA_GROUPS, STATE_NAMES
 from pipeline.sim.bullet import p
 from pipeline.sim.episode import Episode, EpisodeLog, Observation
 from pipeline.tracking.rerun import SIM_TIME
@@ -14,16 +17,42 @@ from pipeline.tracking.rerun import SIM_TIME
 _WHEEL_AXIS = [np.sin(np.pi / 4), 0.0, 0.0, np.cos(np.pi / 4)]  # cylinder z-axis onto the y axle
 
 
-def views() -> list[rrb.View]:
-    return [rrb.Spatial3DView(origin="/world", name="robot, terrain, lidar, height sequence"),
-            rrb.TimeSeriesView(origin="/state", name="task state s_t"),
-            rrb.TimeSeriesView(origin="/command", name="command u_t"),
-            rrb.TimeSeriesView(origin="/imu", name="IMU"),
-            rrb.TimeSeriesView(origin="/adapt/lambda", name="λ (language-guided updates)")]
+def views() -> rrb.Container:
+    """The default layout: the scene beside the height map; state, command and references; the NMPC's
+    cost, solve time and status; λ per unit group; the adaptation's text log and the IMU."""
+    scene = rrb.Vertical(rrb.Spatial3DView(origin="/world", name="robot, terrain, lidar, height sequence, plan"),
+                         rrb.Spatial2DView(origin="/height_map", name="height map (m)"), row_shares=[3, 1])
+    signals = rrb.Vertical(rrb.TimeSeriesView(origin="/state", name="task state s_t"),
+                           rrb.TimeSeriesView(origin="/reference", name="reference s_ref,1 (eq. 14)"),
+                           rrb.TimeSeriesView(origin="/command", name="command u_t"),
+                           rrb.TimeSeriesView(origin="/imu", name="IMU"))
+    nmpc = rrb.Vertical(rrb.TimeSeriesView(origin="/nmpc/cost_terms", name="NMPC cost terms (eq. 7a)"),
+                        rrb.TimeSeriesView(origin="/wall", name="solve time (ms, wall clock)"),
+                        rrb.TextLogView(origin="/nmpc/status", name="QP status"),
+                        rrb.TextLogView(origin="/adapt", name="adaptation: prompt → answer → gate"))
+    lam = rrb.Vertical(*[rrb.TimeSeriesView(origin=f"/lambda/{g}", name=f"λ: {g.replace('_', ' ')}")
+                         for g in LAMBDA_GROUPS])
+    return rrb.Horizontal(scene, signals, nmpc, lam, column_shares=[3, 2, 2, 2])
+
+
+def log_height_map(rec: rr.RecordingStream, episode: Episode) -> None:
+    """The 2-D height map the height sequence is sampled from (Sec. III-B), as an image and as points in
+    the scene (NaN, unseen cells, left out)."""
+    hm = episode.height_map
+    seen = np.isfinite(hm.heights)
+    rec.log("height_map", rr.DepthImage(np.where(seen, hm.heights, 0.0).T[::-1].astype(np.float32), meter=1.0,
+                                        colormap="viridis"))
+    ix, iy = np.nonzero(seen)
+    cells = np.column_stack([hm.x0 + (ix + 0.5) * hm.resolution, hm.y0 + (iy + 0.5) * hm.resolution,
+                             hm.heights[ix, iy]])
+    rec.log("world/height_map", rr.Points3D(cells, radii=hm.resolution / 4, colors=[(120, 200, 120)]))
 
 
 def log_scene(rec: rr.RecordingStream, episode: Episode) -> None:
-    """Static: terrain boxes, goal line and each robot link's geometry (in its own frame)."""
+    """Static: terrain boxes, goal line and each robot link's geometry (in its own frame); the height map
+    at the start."""
+    rec.set_time(SIM_TIME, duration=0.0)
+    log_height_map(rec, episode)
     terrain = episode.terrain
     boxes = terrain.boxes()
     if boxes:
@@ -71,26 +100,42 @@ def log_step(rec: rr.RecordingStream, episode: Episode, obs: Observation, u: np.
     rec.log("contact/chassis_impulse", rr.Scalars(obs.chassis_impulse))
 
 
+def log_lambda(rec: rr.RecordingStream, values: dict[str, float]) -> None:
+    """λ in force this cycle (every cycle, so it plots as steps), one plot per unit group."""
+    for group, names in LAMBDA_GROUPS.items():
+        for name in names:
+            rec.log(f"lambda/{group}/{name}", rr.Scalars(float(values[name])))
+
+
 def log_plan(rec: rr.RecordingStream, mpc) -> None:
-    """The NMPC cycle just solved: predicted horizon (x–z path), cost and its terms, solve time, status."""
+    """The NMPC cycle just solved: predicted horizon and references (x–z paths), the next stage's
+    reference per state, cost and its terms, solve time, status, λ."""
     if mpc.predicted is not None:
         path = np.column_stack([mpc.predicted[:, 0], np.zeros(len(mpc.predicted)), mpc.predicted[:, 1]])
         rec.log("world/nmpc/predicted", rr.LineStrips3D([path], colors=[(0, 200, 255)], radii=0.008))
+    if mpc.s_ref is not None:
+        ref = mpc.s_ref
+        rec.log("world/nmpc/reference", rr.LineStrips3D([np.column_stack([ref[:, 0], np.zeros(len(ref)), ref[:, 1]])],
+                                                        colors=[(255, 0, 200)], radii=0.006))
+        for name, value in zip(STATE_NAMES, ref[1], strict=True):
+            rec.log(f"reference/{name}", rr.Scalars(float(value)))
+    log_lambda(rec, asdict(mpc.params))
     rec.log("nmpc/cost", rr.Scalars(float(mpc.stats.cost[-1])))
     for name, value in mpc.stats.cost_terms[-1].items():
         rec.log(f"nmpc/cost_terms/{name}", rr.Scalars(value))
-    rec.log("nmpc/solve_ms", rr.Scalars(mpc.stats.solve_ms[-1]))
+    rec.log("wall/nmpc_solve_ms", rr.Scalars(mpc.stats.solve_ms[-1]))  # /wall/*: the only non-reproducible entities
     rec.log("nmpc/status", rr.TextLog(mpc.stats.status[-1]))
 
 
 def log_update(rec: rr.RecordingStream, update) -> None:
-    """A language-guided update (a frozen cycle): instruction, answer, gate outcome and the new λ."""
-    rec.log("adapt/instruction", rr.TextLog(update.instruction))
-    outcome = update.error or update.gate.get("rejected") or f"applied {sorted(update.changed)}"
-    rec.log("adapt/outcome", rr.TextLog(f"{'cached' if update.cached else 'called'} {update.key[:12]}: {outcome}"))
-    rec.log("adapt/response", rr.TextLog(update.response[:2000]))
-    for name, value in update.after.items():
-        rec.log(f"adapt/lambda/{name}", rr.Scalars(value))
+    """A language-guided update (a frozen cycle): the prompt's instruction and terrain context, the answer,
+    the gate's outcome, and λ after it."""
+    rec.log("adapt/1_prompt", rr.TextLog(f"{update.instruction} | terrain {json.dumps(update.terrain)}"))
+    # not whether the answer came from the cache: a recording run and its replay give the same recording
+    rec.log("adapt/2_answer", rr.TextLog(f"{update.key[:12]}: {update.response[:2000]}"))
+    outcome = update.error or update.gate.get("rejected") or f"applied {update.changed}"
+    rec.log("adapt/3_gate", rr.TextLog(str(outcome), level="WARN" if update.error or not update.changed else "INFO"))
+    log_lambda(rec, {**update.before, **update.after})
     rec.log("nmpc/status", rr.TextLog("frozen: λ update"))
 
 

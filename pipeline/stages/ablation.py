@@ -12,13 +12,13 @@ from pathlib import Path
 import numpy as np
 import torch
 from omegaconf import DictConfig
-from tqdm import tqdm
 
 from pipeline.kinematics.dataset import for_config
 from pipeline.kinematics.evaluation import per_step_rmse, rollout, windows
 from pipeline.kinematics.figures import plot_rmse, plot_trajectories
 from pipeline.kinematics.training import train
 from pipeline.params import STATE_NAMES
+from pipeline.progress import progress_iter
 from pipeline.results import Scalar
 from pipeline.tracking.mlflow import MlflowRun
 
@@ -33,7 +33,7 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     per_run: dict[int, list[dict[str, np.ndarray]]] = {t: [] for t in types}
     first_models = {}
     jobs = [(t, s) for t in types for s in seeds]
-    for loss_type, seed in tqdm(jobs, desc="ablation: train + evaluate", unit="model"):
+    for loss_type, seed in progress_iter(jobs, "ablation: train + evaluate", "model"):
         model, result = train(cfg.model, train_data, test_data, seed, loss_type)
         per_run[loss_type].append(per_step_rmse(test_data, model.predict, horizon, dt))
         run.log_metrics({f"best_val_fit_type{loss_type}_seed{seed}": result["summary"]["best_val_fit"],

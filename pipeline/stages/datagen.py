@@ -17,12 +17,12 @@ from pathlib import Path
 
 import numpy as np
 from omegaconf import DictConfig
-from tqdm import tqdm
 
 from pipeline.control.geometric import GeometricController
 from pipeline.errors import InputError
 from pipeline.kinematics import dataset as ds
 from pipeline.kinematics.dataset import Dataset
+from pipeline.progress import Progress
 from pipeline.results import Scalar
 from pipeline.sim.episode import Episode, Observation
 from pipeline.sim.loop import drive
@@ -109,8 +109,9 @@ def generate(cfg: DictConfig, progress=None) -> Dataset:
 
 def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     t0 = time.perf_counter()
-    with tqdm(total=int(cfg.data.samples), desc="datagen", unit="sample") as bar:
+    with Progress(int(cfg.data.samples), "datagen", "sample") as bar:
         data = generate(cfg, progress=bar.update)
+        bar.close(f"{data.card['episodes']} episodes")
     wall = time.perf_counter() - t0
     path = ds.save(data, out_dir / "dataset.npz")
     (out_dir / "dataset_card.json").write_text(json.dumps(data.card, indent=2, sort_keys=True) + "\n")

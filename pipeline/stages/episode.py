@@ -8,7 +8,6 @@ from pathlib import Path
 
 import numpy as np
 from omegaconf import DictConfig
-from tqdm import tqdm
 
 from pipeline.adapt.adaptive import AdaptiveNmpc
 from pipeline.adapt.regulator import LanguageRegulator
@@ -18,12 +17,13 @@ from pipeline.errors import ConfigError
 from pipeline.imu.readers import write_sim_log
 from pipeline.metrics.indicators import raw_indicators
 from pipeline.metrics.penalties import run_penalty
+from pipeline.progress import Progress
 from pipeline.results import Scalar
 from pipeline.sim import recording
 from pipeline.sim.episode import Episode
 from pipeline.sim.loop import Controller, drive
 from pipeline.sim.terrain import Terrain, build_terrain
-from pipeline.tracking.mlflow import MlflowRun
+from pipeline.tracking.mlflow import MlflowRun, config_hash
 from pipeline.tracking.rerun import recording as rerun_recording
 
 
@@ -61,23 +61,28 @@ def run_episode(cfg: DictConfig, out_dir: Path, run: MlflowRun, terrain_cfg: Dic
     terrain = build_terrain(terrain_cfg if terrain_cfg is not None else cfg.terrain, float(cfg.sim.sensing.d_m),
                             np.random.default_rng(episode_seed))
     controller = make_controller(cfg)
-    steps = round(float(cfg.sim.timeout_s) / float(cfg.sim.control_dt))
     with Episode(cfg.sim, cfg.robot, terrain, episode_seed) as episode, \
-            rerun_recording(out_dir, "episode", str(cfg.tracking.rerun.app_id), run, views=recording.views()) as rec, \
-            tqdm(total=steps, desc=f"{cfg.controller.name} on {terrain.name}", unit="step") as bar:
+            rerun_recording(out_dir, "episode", str(cfg.tracking.rerun.app_id), run, views=recording.views(),
+                            recording_id=f"episode-{config_hash(cfg)}") as rec:
         obs = episode.reset()
-        recording.log_scene(rec, episode)
-        t0 = time.process_time()
+        x0 = float(obs.state[0])
+        with Progress(terrain.goal_x - x0, f"{cfg.controller.name} on {terrain.name}", "m", decimals=2) as bar:
+            recording.log_scene(rec, episode)
+            t0 = time.process_time()
 
-        def logged(_, u: np.ndarray, nxt) -> None:
-            recording.log_step(rec, episode, nxt, u)
-            controller.log(rec)
-            bar.update()
+            def logged(_, u: np.ndarray, nxt) -> None:
+                recording.log_step(rec, episode, nxt, u)
+                controller.log(rec)
+                bar.set(float(nxt.state[0]) - x0, t=f"{nxt.t:.1f}s")
 
-        drive(episode, controller, obs, logged)
-        cpu = time.process_time() - t0
-        recording.log_imu(rec, episode.log)
-        log = episode.log.arrays()
+            drive(episode, controller, obs, logged)
+            cpu = time.process_time() - t0
+            recording.log_imu(rec, episode.log)
+            recording.log_height_map(rec, episode)  # as built by the end (sim.heightmap.source=scan grows it)
+            log = episode.log.arrays()
+            end = "tipped over" if episode.tipped else "timeout"
+            bar.close(f"goal in {episode.t:.1f} s" if episode.success else
+                      f"{end} at x = {log['state'][-1, 0]:.2f} m after {episode.t:.1f} s")
         np.savez_compressed(out_dir / "episode.npz", **{k: log[k] for k in (
             "t", "state", "command", "height_sequence", "history", "rates", "chassis_impulse")})
         write_sim_log(out_dir / "imu.npz", log["imu_t"], log["imu"][:, :3], log["imu"][:, 3:], log["true_speed"])

@@ -10,7 +10,6 @@ the command that produces it.
 """
 
 import datetime as dt
-import subprocess
 from pathlib import Path
 
 from omegaconf import DictConfig
@@ -21,7 +20,7 @@ from pipeline.report.page import Section, write
 from pipeline.results import Scalar, read_metrics, write_ledger
 from pipeline.tracking.discovery import Source, latest_comparison, latest_stage, sweeps
 from pipeline.tracking.ledger import episode_row
-from pipeline.tracking.mlflow import MlflowRun, ensure_experiment
+from pipeline.tracking.mlflow import MlflowRun, ensure_experiment, git_state
 
 
 def comparison_jobs(src: Source) -> list[Path]:
@@ -65,12 +64,21 @@ def regulators(rows: list[dict]) -> str:
                      for group, model in named)
 
 
-def _commit(root: Path) -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True,
-                              timeout=10).stdout.strip() or "unknown"
-    except (OSError, subprocess.TimeoutExpired):
-        return "unknown"
+def trained_heights(data: DictConfig) -> dict[str, tuple[float, float]]:
+    """The step heights the kinematics data saw (block height, stair riser), as (low, high) by terrain."""
+    out = {}
+    for name, terrain in data.terrains.items():
+        for key in ("height", "riser"):
+            if key in terrain:
+                drawn = (terrain.get("randomize") or {}).get(key)
+                out[f"{name} {key}"] = (float(drawn[0]), float(drawn[1])) if drawn else (float(terrain[key]),) * 2
+    return out
+
+
+def _commit() -> str:
+    state = git_state()
+    commit = state["mlflow.source.git.commit"]
+    return commit[:7] + (" with uncommitted changes" if state["git_dirty"] == "true" else "")
 
 
 def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
@@ -84,14 +92,17 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     found_sweeps = sweeps(client, exp_id)
     rows = ledger_rows(sources, found_sweeps)
     regulator = regulators(rows)
-    compare_section, summary = report_sections.comparison(sources["compare"], paper, client, exp_id, regulator)
-    sections = [compare_section, report_sections.sweep(found_sweeps, sources["compare"]),
-                report_sections.generalization(sources["generalize"], paper),
+    compare_section, summary = report_sections.comparison(sources["compare"], paper, regulator)
+    generalize_row = sum(r["section"] == "comparison" for r in rows) + 1  # the ledger's order: ledger_rows
+    sections = [compare_section,
+                report_sections.sweep(found_sweeps, sources["compare"], generalize_row + 1, regulator),
+                report_sections.generalization(sources["generalize"], paper, generalize_row, regulator,
+                                               trained_heights(cfg.data)),
                 report_sections.ablation(sources["ablation"], paper),
                 report_sections.ppo(sources["train_ppo"]), report_sections.imu(sources["imu"])]
     now = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
     intro = Section("About this report")
-    intro.text(f"Generated {now} from commit `{_commit(Path(cfg.paths.root))}` by `python -m pipeline stage=report` "
+    intro.text(f"Generated {now} from commit `{_commit()}` by `python -m pipeline stage=report` "
                f"(`make report` reruns every experiment first). Simulation: PyBullet. Every number of the "
                f"language-guided controller comes from {regulator}, through the replayable cache. Each episode "
                "behind a number is a row of the ledger `runs.csv` (`make verify` re-runs them).")

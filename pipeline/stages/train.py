@@ -11,12 +11,12 @@ from pathlib import Path
 
 import torch
 from omegaconf import DictConfig
-from tqdm import tqdm
 
 from pipeline.kinematics import dataset as ds
 from pipeline.kinematics.evaluation import per_step_rmse
 from pipeline.kinematics.model import export, model_hash, store_dir
 from pipeline.kinematics.training import train
+from pipeline.progress import Progress
 from pipeline.results import Scalar, replace_dir
 from pipeline.tracking.mlflow import MlflowRun
 
@@ -26,13 +26,15 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     data = ds.for_config(cfg)
     train_data, test_data = data.train_test()
     t0 = time.perf_counter()
-    with tqdm(total=int(cfg.model.train.max_epochs), desc="train", unit="epoch") as bar:
+    with Progress(int(cfg.model.train.max_epochs), "train", "epoch") as bar:
         def on_epoch(epoch: int, metrics: dict[str, float]) -> None:
             run.log_metrics(metrics, step=epoch)
-            bar.update()
-            bar.set_postfix(val_fit=f"{metrics['val_fit']:.4f}")
+            bar.set(epoch + 1, val_fit=f"{metrics['val_fit']:.4f}")
 
         model, result = train(cfg.model, train_data, test_data, int(cfg.seed), int(cfg.model.loss_type), on_epoch)
+        s = result["summary"]
+        bar.close(f"{s['epochs']} epochs, best val_fit {s['best_val_fit']:.4f}"
+                  + (" (early stop)" if s["epochs"] < int(cfg.model.train.max_epochs) else ""))
     wall = time.perf_counter() - t0
     files = export(model, result["meta"], out_dir / "model")
     card = {**result["meta"], **result["summary"], "model_hash": model_hash(cfg)}

@@ -17,13 +17,13 @@ from pathlib import Path
 from hydra import compose
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
-from tqdm import tqdm
 
 from pipeline.adapt.cache import CacheMiss
 from pipeline.baselines.ppo import store_dir as policy_dir
 from pipeline.errors import PipelineError
 from pipeline.kinematics import dataset as ds
 from pipeline.kinematics.model import weights_path
+from pipeline.progress import Progress
 from pipeline.results import (
     LEDGER_COLUMNS,
     Scalar,
@@ -104,11 +104,11 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     if not rows:
         raise PipelineError(f"verify: no ledger rows in {v.ledger} match section={v.section} controller={v.controller}")
     results = []
-    with tqdm(total=len(rows), desc="verify", unit="row") as bar:
+    with Progress(len(rows), "verify", "row") as bar:
         for number, row in rows:
             results.append(check(number, row, cfg, out_dir / "rows" / f"{number:03d}", run))
-            bar.set_postfix(identical=sum(r["status"] == "identical" for r in results))
-            bar.update()
+            bar.set(len(results), identical=sum(r["status"] == "identical" for r in results))
+        bar.close(f"{sum(r['status'] == 'identical' for r in results)} of {len(results)} identical")
     tables = write_table(results, out_dir / "verify")
     for path in tables:
         run.log_artifact(path)

@@ -8,6 +8,7 @@ id in a file in the sweep dir (see ``pipeline.tracking.mlflow.job_run``).
 
 import atexit
 import logging
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -15,10 +16,10 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig
 
-from pipeline.results import sweep_rows, write_table
+from pipeline.results import headline_keys, markdown_table, sweep_rows, write_table
 from pipeline.tracking import mlflow as tracking
 
-log = logging.getLogger(__name__)
+MULTI_HOST = ("SlurmLauncher", "RayLauncher")  # launchers whose jobs may run on other machines
 
 
 class MlflowMultirunCallback(Callback):
@@ -26,20 +27,32 @@ class MlflowMultirunCallback(Callback):
         self._parent: str | None = None
 
     def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
-        sweep_dir = Path(config.hydra.sweep.dir)
-        name = f"multirun:{config.stage.name}"
-        self._parent = tracking.start_parent_run(config, sweep_dir, name)
+        logging.getLogger("optuna").setLevel(logging.WARNING)  # its INFO banner per study, in colour codes
+        launcher = str(config.hydra.launcher.get("_target_", ""))
+        if any(name in launcher for name in MULTI_HOST) and tracking.tracking_uri(config).startswith("sqlite:"):
+            warnings.warn(f"{launcher.rsplit('.', 1)[-1]} may run jobs on several hosts, and a SQLite tracking "
+                          "database is not safe to share between hosts (file locks over NFS): start an MLflow "
+                          "server and set tracking.mlflow.uri=http://<host>:<port> (README, 'Beyond one machine')",
+                          stacklevel=1)
+        self._parent = tracking.start_parent_run(config, Path(config.hydra.sweep.dir))
         # A failed job makes Hydra raise before on_multirun_end; the parent must still end.
         atexit.register(tracking.end_parent_run, config, self._parent)
 
     def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
-        """Write one comparison table of every job's metrics (summary.csv/.md), then end the parent."""
+        """Write one table of every job's metrics (summary.csv/.md, the stage's headline columns first), print
+        its headline part, then end the parent."""
         sweep_dir = Path(config.hydra.sweep.dir)
         rows = sweep_rows(sweep_dir)
         if rows and self._parent is not None:
-            paths = write_table(rows, sweep_dir / "summary")
+            headline = list(config.stage.headline)
+            paths = write_table(rows, sweep_dir / "summary", headline)
             tracking.log_artifacts(config, self._parent, paths)
-            log.info("multirun summary: %s", paths[1])
+            keys = list(dict.fromkeys(k for row in rows for k in row))
+            common = set.intersection(*(set(str(r["overrides"]).split()) for r in rows))
+            varied = [{**r, "overrides": " ".join(t for t in str(r["overrides"]).split() if t not in common)}
+                      for r in rows]
+            print(markdown_table(varied, ["job", "overrides", *headline_keys(keys, headline)[:7]]), end="")
+            print(f"{len(rows)} jobs; every metric: {paths[1]}", flush=True)
         if self._parent is not None:
             tracking.end_parent_run(config, self._parent)
 

@@ -2,7 +2,8 @@
 
 ``content_hash(cfg, include=…, exclude=…)`` hashes the ``include``d config nodes (dotted keys, resolved)
 as canonical JSON, without where things are stored (``STORAGE_KEYS``), how many workers or threads
-compute them (``EXECUTION_KEYS``: the result is the same) and any ``exclude``d dotted key; a path that
+compute them (``EXECUTION_KEYS``: the result is the same), how runs are named and summarised
+(``TRACKING_KEYS``) and any ``exclude``d dotted key; a path that
 still appears (a log file, say) is written relative to the checkout. So moving the checkout, or
 changing ``data.workers``, keeps every dataset, model, policy and config hash.
 """
@@ -17,12 +18,14 @@ from omegaconf import DictConfig, OmegaConf
 STORAGE_KEYS = frozenset({"store", "dir", "build_dir", "local_dir", "records", "llm_records", "root", "shared",
                           "sweep_dir"})
 EXECUTION_KEYS = frozenset({"workers", "threads"})
+TRACKING_KEYS = frozenset({"run_name", "tracked_groups", "headline"})
+_LEFT_OUT = STORAGE_KEYS | EXECUTION_KEYS | TRACKING_KEYS
 
 
 def _relocatable(node: Any, root: str, where: str, exclude: frozenset[str]) -> Any:
     if isinstance(node, dict):
         return {k: _relocatable(v, root, f"{where}.{k}" if where else str(k), exclude) for k, v in node.items()
-                if k not in STORAGE_KEYS | EXECUTION_KEYS and (f"{where}.{k}" if where else str(k)) not in exclude}
+                if k not in _LEFT_OUT and (f"{where}.{k}" if where else str(k)) not in exclude}
     if isinstance(node, list):
         return [_relocatable(v, root, where, exclude) for v in node]
     if isinstance(node, str) and root and (node == root or node.startswith(root + "/")):

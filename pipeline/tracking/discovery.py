@@ -18,13 +18,17 @@ class Source:
     @property
     def where(self) -> str:
         """The output folder, relative to the checkout when inside it (a report names no machine paths)."""
-        from pipeline import REPO_ROOT
+        from pipeline import WORK_ROOT
 
-        inside = self.directory.is_relative_to(REPO_ROOT)
-        return str(self.directory.relative_to(REPO_ROOT) if inside else self.directory)
+        inside = self.directory.is_relative_to(WORK_ROOT)
+        return str(self.directory.relative_to(WORK_ROOT) if inside else self.directory)
 
-    def line(self) -> str:
-        return f"MLflow run `{self.run_id}`, config hash `{self.config_hash}`, output `{self.where}`"
+    def line(self, rows: str = "") -> str:
+        """Where a section's numbers come from, for a reader without this machine's MLflow database: the
+        ledger rows that re-run them (``rows``, e.g. "1–36"), the config hash and the local output folder."""
+        ledger = (f"ledger `runs.csv` {'rows' if '–' in rows else 'row'} {rows} (`make verify` re-runs "
+                  f"{'them' if '–' in rows else 'it'}), ") if rows else ""
+        return f"{ledger}config hash `{self.config_hash}`, output `{self.where}` (local, not committed)"
 
 
 def latest_stage(client: Any, exp_id: str, stage: str, needs: str) -> Source | None:
@@ -40,7 +44,7 @@ def latest_stage(client: Any, exp_id: str, stage: str, needs: str) -> Source | N
 
 def control_multiruns(client: Any, exp_id: str) -> list:
     """Finished ``stage=control`` multirun parents, newest first (comparisons and λ sweeps)."""
-    return client.search_runs([exp_id], filter_string="tags.`mlflow.runName` = 'multirun:control' and "
+    return client.search_runs([exp_id], filter_string="tags.kind = 'multirun' and tags.stage = 'control' and "
                                                       "attributes.status = 'FINISHED'",
                               order_by=["attributes.start_time DESC"], max_results=200)
 
@@ -71,9 +75,3 @@ def sweeps(client: Any, exp_id: str) -> list[Source]:
                                         r.info.start_time))
     return found
 
-
-def child_runs(client: Any, exp_id: str, parent: str) -> dict[str, tuple[str, str]]:
-    """output folder → (run id, config hash) of a multirun's jobs."""
-    runs = client.search_runs([exp_id], filter_string=f"tags.mlflow.parentRunId = '{parent}'", max_results=10000)
-    return {r.data.tags.get("hydra.output_dir", ""): (r.info.run_id, r.data.tags.get("config_hash", "?"))
-            for r in runs}

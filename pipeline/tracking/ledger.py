@@ -11,7 +11,7 @@ from pathlib import Path
 
 import yaml
 
-from pipeline import REPO_ROOT
+from pipeline import CONF_DIR
 from pipeline.errors import InputError
 from pipeline.results import read_metrics
 
@@ -23,7 +23,7 @@ _NOT_RESULTS = ("llm.cache.", "tracking.", "hydra.")
 
 def _driver(experiment: str) -> bool:
     """An experiment that is a multirun of episodes (compare, the sweeps): the row re-runs one of its jobs."""
-    path = REPO_ROOT / "experiments" / "experiment" / f"{experiment}.yaml"
+    path = CONF_DIR / "experiment" / f"{experiment}.yaml"
     doc = yaml.safe_load(path.read_text()) if path.exists() else {}
     return (doc or {}).get("hydra", {}).get("mode") == "MULTIRUN"
 

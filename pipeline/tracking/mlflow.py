@@ -6,9 +6,11 @@ at a team's server instead. Everything goes through ``MlflowClient`` with explic
 several runs (a stage=all parent and its stage children) can be open in one process.
 """
 
+import functools
 import logging
 import os
 import socket
+import subprocess
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
@@ -94,6 +96,67 @@ def resolved_without_hydra(cfg: DictConfig) -> dict[str, Any]:
             for k in cfg if k != "hydra"}
 
 
+@functools.cache
+def git_state() -> dict[str, str]:
+    """The commit the running code came from and whether its tree differed from it (MLflow's own tag name
+    for the commit, so its UI shows it), and the package version; "unknown" for an installed wheel."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    import pipeline
+
+    root = Path(pipeline.__file__).resolve().parents[1]
+    try:
+        package = {"code_version": version("lgnmpc-pipeline")}
+    except PackageNotFoundError:
+        package = {"code_version": "unknown"}
+
+    def git(*args: str) -> str | None:
+        if not (root / ".git").exists():  # a wheel in site-packages: not whatever repository holds it
+            return None
+        try:
+            done = subprocess.run(["git", *args], cwd=root, capture_output=True, text=True, timeout=10)
+        except (OSError, subprocess.TimeoutExpired):
+            return None
+        return done.stdout if done.returncode == 0 else None
+
+    commit = git("rev-parse", "HEAD")
+    if commit is None:
+        return {"mlflow.source.git.commit": "unknown", "git_dirty": "unknown", **package}
+    dirty = git("status", "--porcelain", "--untracked-files=no")
+    return {"mlflow.source.git.commit": commit.strip(), "git_dirty": str(bool(dirty and dirty.strip())).lower(),
+            **package}
+
+
+def tracked_groups(cfg: DictConfig) -> list[str]:
+    """The config groups a job reads: ``stage.tracked_groups``, with ``controller.tracked_groups`` when the
+    stage runs a controller (the adaptive NMPC reads model, llm and adapt; the geometric one none)."""
+    groups = list(OmegaConf.select(cfg, "stage.tracked_groups", default=[]) or [])
+    if "controller" in groups:
+        groups += list(OmegaConf.select(cfg, "controller.tracked_groups", default=[]) or [])
+    return groups
+
+
+def stage_tags(cfg: DictConfig) -> dict[str, str]:
+    """Plain tags to filter runs by: the stage, and the controller, terrain and LLM where the stage uses them."""
+    groups = set(tracked_groups(cfg))
+    tags = {"stage": str(cfg.stage.name), "seed": str(cfg.seed)}
+    if "controller" in groups:
+        tags["controller"] = str(cfg.controller.name)
+    if "terrain" in groups:
+        tags["terrain"] = str(cfg.terrain.name)
+    if "llm" in groups:
+        tags["llm"] = f"{cfg.llm.provider}:{cfg.llm.model}"
+    return tags | git_state()
+
+
+def tracked_params(cfg: DictConfig) -> dict[str, str]:
+    """The top-level scalars and the config groups the job reads (``tracked_groups``), flattened."""
+    groups = tracked_groups(cfg)
+    resolved = resolved_without_hydra(cfg)
+    picked = {k: v for k, v in resolved.items() if k in groups or not isinstance(v, Mapping)}
+    return _flatten(picked)
+
+
 def _flatten(node: Any, prefix: str = "") -> dict[str, str]:
     out: dict[str, str] = {}
     if isinstance(node, Mapping):
@@ -140,8 +203,8 @@ class MlflowRun:
         self.client.log_artifact(self.run_id, str(path), artifact_path)
 
     @contextmanager
-    def child(self, name: str) -> Iterator["MlflowRun"]:
-        with open_run(self.client, self.experiment_id, name, parent_run_id=self.run_id) as run:
+    def child(self, name: str, tags: Mapping[str, str] | None = None) -> Iterator["MlflowRun"]:
+        with open_run(self.client, self.experiment_id, name, parent_run_id=self.run_id, tags=tags) as run:
             yield run
 
 
@@ -201,20 +264,22 @@ def parent_run_id_for(sweep_dir: Path) -> str | None:
 
 
 @contextmanager
-def job_run(cfg: DictConfig, out_dir: Path, name: str, sweep_dir: Path | None) -> Iterator[MlflowRun]:
+def job_run(cfg: DictConfig, out_dir: Path, sweep_dir: Path | None) -> Iterator[MlflowRun]:
     """The run of one Hydra job: a child of the multirun's parent when there is one.
 
-    Logs the flattened config as params, the composed config and overrides as artifacts, and tags
-    the output dir and config hash.
+    Named by ``stage.run_name`` (``control/nmpc_adaptive/stairs_up/s0-r1``; in a multirun `` #<job number>``
+    follows, the job's folder, so a sweep's trials differ by name too); logs the groups the stage uses
+    as params and the composed config and overrides as artifacts; tags the stage, controller, terrain,
+    LLM, git commit, output dir and config hash.
     """
     client, exp_id = ensure_experiment(cfg)
     for run_id in mark_stale_runs(client, exp_id):
         log.warning("MLflow run %s was left RUNNING by a process that is gone: marked KILLED", run_id)
     parent = parent_run_id_for(sweep_dir) if sweep_dir is not None else None
-    tags = {"hydra.output_dir": str(out_dir), "config_hash": config_hash(cfg), "stage": name,
-            "seed": str(cfg.seed)}
+    tags = {"hydra.output_dir": str(out_dir), "config_hash": config_hash(cfg), **stage_tags(cfg)}
+    name = str(cfg.stage.run_name) + (f" #{out_dir.name}" if sweep_dir is not None else "")
     with open_run(client, exp_id, name, parent_run_id=parent, tags=tags) as run:
-        run.log_params(_flatten(resolved_without_hydra(cfg)))
+        run.log_params(tracked_params(cfg))
         for f in ("config.yaml", "overrides.yaml", "hydra.yaml"):
             p = out_dir / ".hydra" / f
             if p.exists():
@@ -222,11 +287,22 @@ def job_run(cfg: DictConfig, out_dir: Path, name: str, sweep_dir: Path | None) -
         yield run
 
 
-def start_parent_run(cfg: DictConfig, sweep_dir: Path, name: str) -> str:
-    """Create the DB, experiment and the multirun's parent run before any worker starts."""
+def start_parent_run(cfg: DictConfig, sweep_dir: Path) -> str:
+    """Create the DB, experiment and the multirun's parent run before any worker starts. It is named
+    ``multirun/<stage>/<sweep folder>``, tagged ``kind=multirun``, and logs the sweep definition: the
+    command's overrides, the sweeper and its search space as params."""
     client, exp_id = ensure_experiment(cfg)
-    run = client.create_run(exp_id, tags={"mlflow.runName": name, "hydra.sweep_dir": str(sweep_dir),
-                                          "config_hash": config_hash(cfg), **_owner()}, run_name=name)
+    name = f"multirun/{cfg.stage.name}/{sweep_dir.name}"
+    overrides = list(cfg.hydra.overrides.task)
+    tags = {"mlflow.runName": name, "kind": "multirun", "stage": str(cfg.stage.name), "hydra.sweep_dir": str(sweep_dir),
+            "config_hash": config_hash(cfg), "sweep.overrides": " ".join(overrides)[:5000],
+            **git_state(), **_owner()}
+    run = client.create_run(exp_id, tags=tags, run_name=name)
+    sweeper = OmegaConf.to_container(cfg.hydra.sweeper, resolve=False)
+    space = {f"sweep.params.{k}": v for k, v in (sweeper.get("params") or {}).items()}
+    MlflowRun(client, exp_id, run.info.run_id).log_params(
+        {"sweep.sweeper": sweeper.get("_target_", "?"), **space,
+         **{f"sweep.{k}": v for k, v in sweeper.items() if k in ("n_trials", "direction", "study_name")}})
     sweep_dir.mkdir(parents=True, exist_ok=True)
     (sweep_dir / PARENT_RUN_FILE).write_text(run.info.run_id)
     log.info("MLflow parent run %s (%s)", run.info.run_id, tracking_uri(cfg))

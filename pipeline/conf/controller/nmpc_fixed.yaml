@@ -4,6 +4,7 @@ defaults:
   - _self_
 
 name: nmpc_fixed
+tracked_groups: [model]   # the config groups it reads, logged as MLflow params with the stage's
 horizon: 12                 # H
 params:                     # λ: every entry is a run-time solver parameter (Table III)
   W_fwd: 3.0

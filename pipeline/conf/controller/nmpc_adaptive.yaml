@@ -6,6 +6,7 @@ defaults:
   - _self_
 
 name: nmpc_adaptive
+tracked_groups: [model, llm, adapt]   # the config groups it reads, logged as MLflow params with the stage's
 guidance:
   on_class:     # the operator's instruction for the terrain class ahead: at t = 0 and on every class change
     flat: "Drive efficiently towards the goal on flat ground."

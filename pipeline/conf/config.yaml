@@ -1,5 +1,4 @@
-# Primary config. Groups mirror pipeline/ modules; paper presets are `+experiment=<name>`
-# (experiments/experiment/, on Hydra's search path through hydra_plugins/pipeline_searchpath).
+# Primary config. Groups mirror pipeline/ modules; paper presets are `+experiment=<name>` (experiment/).
 defaults:
   - sim: default
   - robot: nubot
@@ -19,6 +18,7 @@ defaults:
   - generalize: default
   - verify: default
   - stage: all              # last: a stage preset may override the groups above
+  - override hydra/help: lgnmpc
   - _self_
 
 # The one seed: every RNG of a job is seeded from it (pipeline.seeding).
@@ -30,7 +30,7 @@ repeat: 0
 objective: null
 
 paths:
-  root: ${repo_root:}
+  root: ${work_root:}
   # Read-only material laid beside the checkout (paper, notes, real IMU logs).
   shared: ${oc.env:PIPELINE_SHARED,${paths.root}/../shared}
 

@@ -1,2 +1,0 @@
-# Loss ablation of the neural kinematics (ablation/ for types, seeds, horizon).
-name: ablation

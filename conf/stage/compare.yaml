@@ -1,2 +1,0 @@
-# Table II from a stage=control multirun (compare.sweep_dir): penalties, aggregate, improvements, figures.
-name: compare

@@ -1,2 +1,0 @@
-# One closed-loop episode: controller × terrain (parameters in sim/, robot/, terrain/, controller/).
-name: control

@@ -1,2 +1,0 @@
-# Perturbed geometric-controller episodes → the kinematics dataset (parameters in data/).
-name: datagen

@@ -1,2 +1,0 @@
-# One episode on the generalisation course (generalize.course), per-height results and Fig. 7.
-name: generalize

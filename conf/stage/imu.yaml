@@ -1,2 +1,0 @@
-# Real-log IMU residual analysis; parameters in the `imu` group.
-name: imu

@@ -1,0 +1,10 @@
+# A running Ray cluster: `pip install -e '.[ray]'` (hydra-ray-launcher; it pins cloudpickle==2.2.1),
+# then `-m hydra/launcher=ray_cluster ...`. The plugin's own `hydra/launcher=ray` starts a local Ray instead.
+defaults:
+  - ray
+
+ray:
+  init:
+    address: auto     # the cluster `ray start --head` runs (or RAY_ADDRESS)
+  remote:
+    num_cpus: 2

@@ -1,0 +1,249 @@
+"""What a new user meets first: the console script and its help, tab completion, a wheel install outside
+the checkout, readable progress and summaries, MLflow names and tags, comparable recordings, the gym
+env's frames, and the launchers and tracking server for more than one machine."""
+
+import json
+import logging
+import os
+import socket
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.progress import Progress
+from pipeline.stages import STAGES
+from tests.conftest import REPO, error_lines, mlflow_runs, run_cli, same_recording
+
+BIN = Path(sys.executable).parent
+EPISODE = ("stage=control", "controller=geometric", "sim.timeout_s=3")
+
+
+def test_no_arguments_prints_the_stage_list_without_composing_a_config() -> None:
+    probe = ("import sys; sys.argv = ['lgnmpc']; from pipeline.__main__ import main; main(); "
+             "heavy = [m for m in ('torch', 'mlflow', 'pybullet', 'optuna') if m in sys.modules]; "
+             "print('HEAVY', heavy)")
+    proc = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, cwd=REPO)
+    assert proc.returncode == 0, proc.stderr
+    assert "HEAVY []" in proc.stdout  # no plugin scan (it imports optuna), no heavy import: the bench times it
+    help_text = proc.stdout.split("HEAVY")[0]
+    for stage in [*STAGES, "all"]:
+        assert f"\n  {stage} " in help_text, stage
+    assert "examples:" in help_text and "lgnmpc stage=control controller=geometric" in help_text
+    # the console script and --help (Hydra's, with the custom template) print the same text
+    script = subprocess.run([BIN / "lgnmpc"], capture_output=True, text=True, cwd=REPO)
+    hydra_help = subprocess.run([BIN / "lgnmpc", "--help"], capture_output=True, text=True, cwd=REPO)
+    assert script.returncode == hydra_help.returncode == 0
+    assert script.stdout.rstrip() == hydra_help.stdout.rstrip() == help_text.rstrip()
+
+
+def test_tab_completion_of_the_console_script() -> None:
+    script = ('eval "$(lgnmpc -sc install=bash)"; COMP_LINE="lgnmpc controller=n"; COMP_POINT=${#COMP_LINE}; '
+              'COMP_CWORD=1; hydra_bash_completion; echo "${COMPREPLY[@]}"')
+    env = {**os.environ, "PATH": f"{BIN}{os.pathsep}{os.environ['PATH']}"}
+    proc = subprocess.run(["bash", "-c", script], capture_output=True, text=True, cwd=REPO, env=env, timeout=60)
+    assert proc.stdout.split() == ["controller=nmpc_adaptive", "controller=nmpc_fixed"], proc.stderr
+
+
+def test_a_wheel_install_runs_a_stage_outside_the_checkout(tmp_path) -> None:
+    """The wheel carries the configs (pipeline/conf): installed into a fresh venv (dependencies from this
+    one, the checkout not on the path), it runs a stage from another folder, writing there."""
+    src = tmp_path / "src"
+    files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard"], cwd=REPO, capture_output=True,
+                           text=True, check=True).stdout.split()
+    for name in files:
+        if (REPO / name).is_file() and not name.startswith(("tests/", "reports/", "cache/")):
+            (src / name).parent.mkdir(parents=True, exist_ok=True)
+            (src / name).write_bytes((REPO / name).read_bytes())
+    wheels = tmp_path / "wheels"
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", wheels,
+                    src], check=True, capture_output=True)
+    wheel = next(wheels.glob("lgnmpc_pipeline-*.whl"))
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", venv], check=True)
+    site = next((venv / "lib").glob("python3*/site-packages"))
+    deps = next(Path(p) for p in sys.path if p.endswith("site-packages") and (Path(p) / "torch").is_dir())
+    (site / "deps.pth").write_text(f"{deps}\n")  # a plain path: the checkout's editable .pth is not read
+    subprocess.run([sys.executable, "-m", "pip", "--python", venv / "bin" / "python", "install", "-q", "--no-deps",
+                    wheel], check=True, capture_output=True)
+    work = tmp_path / "work"
+    work.mkdir()
+    where = subprocess.run([venv / "bin" / "python", "-c", "import pipeline; print(pipeline.__file__)"],
+                           capture_output=True, text=True, cwd=work)
+    assert where.stdout.strip().startswith(str(site)), where
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "LGNMPC_ROOT")}
+    proc = subprocess.run([venv / "bin" / "lgnmpc", *EPISODE, "terrain=block"], capture_output=True, text=True,
+                          cwd=work, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    out = next((work / "outputs" / "control").iterdir())
+    assert json.loads((out / "metrics.json").read_text())["controller"] == "geometric"
+    assert (out / "episode.rrd").exists() and (work / ".mlflow" / "mlflow.db").exists()
+
+
+def test_a_non_tty_log_has_progress_lines_not_bar_updates(caplog) -> None:
+    caplog.set_level(logging.INFO, "pipeline.progress")
+    with Progress(10, "demo", "step", every_s=0.0) as bar:
+        for _ in range(4):
+            bar.update()
+        bar.close("stopped early at 4")
+    lines = [r.getMessage() for r in caplog.records]
+    assert lines[:3] == ["demo: 1/10 step (10 %), 0 s", "demo: 2/10 step (20 %), 0 s", "demo: 3/10 step (30 %), 0 s"]
+    assert lines[-1] == "demo: stopped early at 4 (4/10 step, 0 s)"
+
+
+def test_a_multirun_names_tags_and_summarises_its_runs_and_records_comparably(tmp_path) -> None:
+    """Three jobs (block twice, then flat): distinct MLflow names, plain tags with the commit, params of the
+    groups the job reads only; the printed table; equal recordings for equal configs, not for others."""
+    db, sweep = f"sqlite:///{tmp_path / 'mlflow.db'}", tmp_path / "sweep"
+    proc = run_cli("-m", *EPISODE, "terrain=block,block,flat", f"hydra.sweep.dir={sweep}", mlflow_uri=db)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    # the printed table: the job, what varies between jobs, the headline columns first
+    assert "| job | overrides | success | final_x | penalty_physical |" in proc.stdout
+    assert "| 0 | terrain=block | False |" in proc.stdout and "| 2 | terrain=flat | False |" in proc.stdout
+    runs = mlflow_runs(db)
+    parent = next(r for r in runs if r.info.run_name.startswith("multirun/control/"))
+    children = [r for r in runs if r is not parent]
+    assert sorted(r.info.run_name for r in children) == ["control/geometric/block/s0-r0 #0",
+                                                         "control/geometric/block/s0-r0 #1",
+                                                         "control/geometric/flat/s0-r0 #2"]
+    assert parent.data.tags["kind"] == "multirun" and "terrain=block,block,flat" in parent.data.tags["sweep.overrides"]
+    commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
+    for run in children:
+        tags = run.data.tags
+        assert tags["mlflow.parentRunId"] == parent.info.run_id
+        assert (tags["stage"], tags["controller"]) == ("control", "geometric") and tags["terrain"] in ("block", "flat")
+        assert tags["mlflow.source.git.commit"] == commit and tags["git_dirty"] in ("true", "false")
+        groups = {k.split(".")[0] for k in run.data.params}
+        assert groups <= {"sim", "robot", "terrain", "controller", "compare", "seed", "repeat", "objective"}, groups
+        assert {"sim", "terrain", "controller"} <= groups
+    assert same_recording(sweep / "0" / "episode.rrd", sweep / "1" / "episode.rrd")
+    assert not same_recording(sweep / "0" / "episode.rrd", sweep / "2" / "episode.rrd")
+
+
+def test_the_gym_env_renders_rgb_frames() -> None:
+    import gymnasium as gym
+
+    from pipeline.sim.gym_env import TrackedRobotEnv  # importing it registers the env
+
+    env = gym.make("lgnmpc/TrackedRobot-v0", overrides=["terrain=stairs_up"], render_mode="rgb_array")
+    env.reset(seed=0)
+    first = env.render()
+    for _ in range(15):
+        env.step(np.array([1.0, 1.0], np.float32))
+    later = env.render()
+    env.close()
+    assert first.shape == (240, 320, 3) and first.dtype == np.uint8 and first.std() > 10
+    assert np.abs(later.astype(int) - first).mean() > 1  # the camera follows a moving robot
+    with pytest.raises(ValueError, match="render_mode='ansi'"):
+        TrackedRobotEnv(render_mode="ansi")
+
+
+def test_a_bad_job_of_a_multirun_is_one_line_naming_the_job(tmp_path) -> None:
+    proc = run_cli("-m", *EPISODE, "seed=0,-1", f"hydra.sweep.dir={tmp_path / 'sweep'}",
+                   mlflow_uri=f"sqlite:///{tmp_path / 'db'}")
+    assert proc.returncode == 2
+    [line] = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert line.startswith("error: job [stage=control controller=geometric sim.timeout_s=3 seed=-1") and \
+        line.endswith("seed=-1: must be ≥ 0")
+
+
+def test_a_missing_launcher_plugin_names_its_extra(tmp_path) -> None:
+    proc = run_cli("-m", "stage=control", "hydra/launcher=ray_cluster", mlflow_uri=f"sqlite:///{tmp_path / 'db'}")
+    assert proc.returncode == 2 and "pip install -e '.[ray]'" in error_lines(proc)[0]
+
+
+def test_sqlite_tracking_warns_for_launchers_that_span_hosts(tmp_path) -> None:
+    from hydra import compose, initialize_config_dir
+
+    from pipeline import CONF_DIR
+    from pipeline.tracking.callbacks import MlflowMultirunCallback
+
+    with initialize_config_dir(version_base="1.3", config_dir=str(CONF_DIR)):
+        cfg = compose("config", ["stage=control", "hydra/launcher=slurm", f"hydra.sweep.dir={tmp_path / 's'}",
+                                 f"tracking.mlflow.local_dir={tmp_path}"], return_hydra_config=True)
+    callback = MlflowMultirunCallback()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        callback.on_multirun_start(cfg)
+    assert any("SQLite tracking database is not safe" in str(w.message) for w in caught)
+
+
+def test_the_submitit_launcher_runs_a_multirun_locally(tmp_path) -> None:
+    """The Slurm path through submitit's local executor: the same jobs, pickled and run by submitit."""
+    db = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    proc = run_cli("-m", *EPISODE, "terrain=block,flat", "hydra/launcher=submitit_local",
+                   f"hydra.sweep.dir={tmp_path / 'sweep'}", mlflow_uri=db)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert all((tmp_path / "sweep" / str(i) / "metrics.json").exists() for i in range(2))
+    assert any((tmp_path / "sweep" / ".submitit").rglob("*_log.out"))
+    runs = mlflow_runs(db)
+    assert len(runs) == 3 and {r.info.status for r in runs} == {"FINISHED"}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def mlflow_server(tmp_path):
+    """``mlflow server`` on 127.0.0.1 with a SQLite backend and an artifact root: the shared store of a
+    cluster (README, "Beyond one machine")."""
+    import urllib.request
+
+    port = _free_port()
+    log = (tmp_path / "server.log").open("w")
+    server = subprocess.Popen([BIN / "mlflow", "server", "--backend-store-uri", f"sqlite:///{tmp_path / 'server.db'}",
+                               "--artifacts-destination", tmp_path / "artifacts", "--host", "127.0.0.1", "--port",
+                               str(port), "--workers", "1"], stdout=log, stderr=subprocess.STDOUT)
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 90
+    while True:
+        try:
+            with urllib.request.urlopen(f"{url}/health", timeout=2) as answer:
+                if answer.status == 200:
+                    break
+        except OSError:
+            if server.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"mlflow server did not start: {(tmp_path / 'server.log').read_text()[-2000:]}"
+                                   ) from None
+            time.sleep(0.5)
+    yield url, tmp_path / "artifacts"
+    server.terminate()
+    server.wait(30)
+
+
+def test_two_parallel_workers_log_to_an_mlflow_server(tmp_path, mlflow_server) -> None:
+    url, artifacts = mlflow_server
+    proc = run_cli("-m", *EPISODE, "terrain=block,flat", "hydra/launcher=local_parallel",
+                   f"hydra.sweep.dir={tmp_path / 'sweep'}", mlflow_uri=url)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    runs = {r.info.run_name: r for r in mlflow_runs(url)}
+    children = [r for name, r in runs.items() if name.startswith("control/geometric/")]
+    assert len(children) == 2 and {r.info.status for r in runs.values()} == {"FINISHED"}
+    for run in children:  # the artifacts went through the server into its artifact root
+        assert list(artifacts.rglob(f"{run.info.run_id}/artifacts/metrics.json"))
+        assert list(artifacts.rglob(f"{run.info.run_id}/artifacts/rerun/episode.rrd"))
+
+
+@pytest.mark.slow
+def test_the_ray_launcher_against_a_local_head(tmp_path) -> None:
+    """Opt-in (``pip install -e '.[ray]'``): a Ray head on 127.0.0.1, then ``hydra/launcher=ray_cluster``."""
+    pytest.importorskip("ray")
+    env = {**os.environ, "RAY_ADDRESS": ""}
+    head = subprocess.run([BIN / "ray", "start", "--head", "--node-ip-address", "127.0.0.1", "--num-cpus", "2",
+                           "--disable-usage-stats"], capture_output=True, text=True, env=env, timeout=120)
+    assert head.returncode == 0, head.stderr[-2000:]
+    try:
+        db = f"sqlite:///{tmp_path / 'mlflow.db'}"
+        proc = run_cli("-m", *EPISODE, "terrain=block,flat", "hydra/launcher=ray_cluster",
+                       f"hydra.sweep.dir={tmp_path / 'sweep'}", mlflow_uri=db, timeout=600)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        assert all((tmp_path / "sweep" / str(i) / "metrics.json").exists() for i in range(2))
+    finally:
+        subprocess.run([BIN / "ray", "stop", "--force"], capture_output=True, timeout=120)
