@@ -8,6 +8,7 @@ runs synchronously within ``llm.deadline_s``, so in simulated time a freeze last
 """
 
 import json
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -75,9 +76,11 @@ class AdaptiveNmpc(Controller):
         return self.mpc.hold()
 
     def log(self, rec: Any) -> None:
-        """A frozen cycle's update (instruction, answer, gate outcome, λ), else the NMPC's cycle."""
+        """A frozen cycle's update (instruction, answer, gate outcome) and the λ now in force, else the NMPC's
+        cycle (λ included: every cycle has its λ in the recording)."""
         if self.frozen:
             recording.log_update(rec, self.updates[-1])
+            recording.log_lambda(rec, asdict(self.mpc.params))
         else:
             self.mpc.log(rec)
 

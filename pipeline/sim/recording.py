@@ -128,14 +128,13 @@ def log_plan(rec: rr.RecordingStream, mpc) -> None:
 
 
 def log_update(rec: rr.RecordingStream, update) -> None:
-    """A language-guided update (a frozen cycle): the prompt's instruction and terrain context, the answer,
-    the gate's outcome, and λ after it."""
+    """A language-guided update (a frozen cycle): the prompt's instruction and terrain context, the answer
+    and the gate's outcome."""
     rec.log("adapt/1_prompt", rr.TextLog(f"{update.instruction} | terrain {json.dumps(update.terrain)}"))
     # not whether the answer came from the cache: a recording run and its replay give the same recording
     rec.log("adapt/2_answer", rr.TextLog(f"{update.key[:12]}: {update.response[:2000]}"))
     outcome = update.error or update.gate.get("rejected") or f"applied {update.changed}"
     rec.log("adapt/3_gate", rr.TextLog(str(outcome), level="WARN" if update.error or not update.changed else "INFO"))
-    log_lambda(rec, {**update.before, **update.after})
     rec.log("nmpc/status", rr.TextLog("frozen: λ update"))
 
 
