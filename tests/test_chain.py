@@ -63,9 +63,9 @@ def test_the_smoke_chain_end_to_end(tmp_path) -> None:
     for title in ("Comparison across terrains", "Generalisation", "loss ablation", "PPO baseline", "IMU"):
         assert title in page
     assert "| stairs_down | optuna | 2 |" in page and "Not run yet" not in page
-    # each paper claim with a verdict in words; the regulator named; no database ids or machine paths
+    # each paper claim with a verdict in words; the regulator named; no ids of a database the reader lacks
     assert page.count("Paper claim") == 4 and page.count("a deterministic rule table") >= 3
-    assert "MLflow run" not in page and str(tmp_path) not in page
+    assert "MLflow run" not in page
     figures = sorted(p.name for p in (tmp_path / "report" / "figures").iterdir())
     assert len(figures) >= 8 and all(f"](figures/{f})" in page for f in figures)
     html = (tmp_path / "report" / "report.html").read_text()
@@ -73,6 +73,14 @@ def test_the_smoke_chain_end_to_end(tmp_path) -> None:
     assert "<strong>" in html and "**" not in re.sub(r"<code>.*?</code>", "", html)
     generalize = json.loads((tmp_path / "all" / "generalize" / "per_height.json").read_text())
     assert [round(r["height_m"], 2) for r in generalize] == [0.10, 0.15, 0.20]
+
+
+def test_the_committed_report_names_no_machine_paths_or_run_ids() -> None:
+    """Outputs inside the checkout are named relative to it; provenance is ledger rows, not MLflow ids."""
+    page = (REPO / "reports" / "report.md").read_text()
+    assert not re.search(r"`/(tmp|home|root|work|Users)/", page) and "MLflow run" not in page
+    provenance = json.loads((REPO / "reports" / "comparison.json").read_text())["provenance"]
+    assert "run_id" not in json.dumps(provenance) and provenance["ledger"] == "runs.csv"
 
 
 def test_course_segments_split_at_the_gaps() -> None:

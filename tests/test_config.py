@@ -6,7 +6,7 @@ import pytest
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-import pipeline  # noqa: F401  (registers the repo_root resolver)
+import pipeline  # noqa: F401  (registers the work_root resolver)
 from pipeline import CONF_DIR, WORK_ROOT
 
 CONF = CONF_DIR
@@ -14,7 +14,8 @@ REQUIRED = ["stage", "terrain", "robot", "model", "controller", "llm", "tracking
 # groups used only inside other configs (a package path: /flipper_rules@controller.flipper_reference), with
 # the overrides that select one of their options there
 NESTED = {"flipper_rules": ("controller=nmpc_fixed", "flipper_rules@controller.flipper_reference")}
-GROUPS = sorted(p.name for p in CONF.iterdir() if p.is_dir() and p.name not in ("hydra", *NESTED))
+# experiment/: presets added with +experiment=… (test_experiment_preset_composes), not a default to override
+GROUPS = sorted(p.name for p in CONF.iterdir() if p.is_dir() and p.name not in ("hydra", "experiment", *NESTED))
 
 
 def _options(folder: Path) -> list[str]:
@@ -47,10 +48,23 @@ def test_every_group_has_options() -> None:
         assert _options(CONF / g), f"conf/{g} is empty"
 
 
+# launchers whose plugin is an optional extra (README, "Beyond one machine"): without it, composing one fails
+OPTIONAL_PLUGIN = {"ray_cluster": "hydra_plugins.hydra_ray_launcher"}
+
+
 @pytest.mark.parametrize("option", [*_options(CONF / "hydra" / "launcher"), "basic", "joblib"])
 def test_launcher_composes(option: str) -> None:
+    import importlib.util
+
     with initialize_config_dir(version_base="1.3", config_dir=str(CONF)):
-        cfg = compose("config", overrides=[f"hydra/launcher={option}"], return_hydra_config=True)
+        def composed():
+            return compose("config", overrides=[f"hydra/launcher={option}"], return_hydra_config=True)
+
+        if option in OPTIONAL_PLUGIN and importlib.util.find_spec(OPTIONAL_PLUGIN[option]) is None:
+            with pytest.raises(Exception, match="hydra/launcher/ray"):
+                composed()
+            return
+        cfg = composed()
     assert cfg.hydra.launcher._target_.startswith(("hydra", "hydra_plugins"))
 
 

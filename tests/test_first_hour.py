@@ -9,7 +9,6 @@ import socket
 import subprocess
 import sys
 import time
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -72,10 +71,10 @@ def test_a_wheel_install_runs_a_stage_outside_the_checkout(tmp_path) -> None:
                     wheel], check=True, capture_output=True)
     work = tmp_path / "work"
     work.mkdir()
-    where = subprocess.run([venv / "bin" / "python", "-c", "import pipeline; print(pipeline.__file__)"],
-                           capture_output=True, text=True, cwd=work)
-    assert where.stdout.strip().startswith(str(site)), where
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "LGNMPC_ROOT")}
+    where = subprocess.run([venv / "bin" / "python", "-c", "import pipeline; print(pipeline.__file__)"],
+                           capture_output=True, text=True, cwd=work, env=env)
+    assert where.stdout.strip().startswith(str(site)), where
     proc = subprocess.run([venv / "bin" / "lgnmpc", *EPISODE, "terrain=block"], capture_output=True, text=True,
                           cwd=work, env=env, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -156,7 +155,7 @@ def test_a_missing_launcher_plugin_names_its_extra(tmp_path) -> None:
     assert proc.returncode == 2 and "pip install -e '.[ray]'" in error_lines(proc)[0]
 
 
-def test_sqlite_tracking_warns_for_launchers_that_span_hosts(tmp_path) -> None:
+def test_sqlite_tracking_warns_for_launchers_that_span_hosts(tmp_path, caplog) -> None:
     from hydra import compose, initialize_config_dir
 
     from pipeline import CONF_DIR
@@ -165,11 +164,10 @@ def test_sqlite_tracking_warns_for_launchers_that_span_hosts(tmp_path) -> None:
     with initialize_config_dir(version_base="1.3", config_dir=str(CONF_DIR)):
         cfg = compose("config", ["stage=control", "hydra/launcher=slurm", f"hydra.sweep.dir={tmp_path / 's'}",
                                  f"tracking.mlflow.local_dir={tmp_path}"], return_hydra_config=True)
-    callback = MlflowMultirunCallback()
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        callback.on_multirun_start(cfg)
-    assert any("SQLite tracking database is not safe" in str(w.message) for w in caught)
+    caplog.set_level(logging.WARNING, "pipeline.tracking.callbacks")
+    MlflowMultirunCallback().on_multirun_start(cfg)
+    assert any("SlurmLauncher may run jobs on several hosts, and a SQLite tracking database is not safe"
+               in r.getMessage() for r in caplog.records)
 
 
 def test_the_submitit_launcher_runs_a_multirun_locally(tmp_path) -> None:
@@ -233,17 +231,23 @@ def test_two_parallel_workers_log_to_an_mlflow_server(tmp_path, mlflow_server) -
 
 @pytest.mark.slow
 def test_the_ray_launcher_against_a_local_head(tmp_path) -> None:
-    """Opt-in (``pip install -e '.[ray]'``): a Ray head on 127.0.0.1, then ``hydra/launcher=ray_cluster``."""
+    """Opt-in (``pip install -e '.[ray]'``): a Ray head on 127.0.0.1, then ``hydra/launcher=ray_cluster``.
+    Ray 2.5x wants an authentication token on every node: one is generated in a home of the test's own."""
     pytest.importorskip("ray")
-    env = {**os.environ, "RAY_ADDRESS": ""}
-    head = subprocess.run([BIN / "ray", "start", "--head", "--node-ip-address", "127.0.0.1", "--num-cpus", "2",
-                           "--disable-usage-stats"], capture_output=True, text=True, env=env, timeout=120)
+    env = {"HOME": str(tmp_path / "home"), "RAY_ADDRESS": "", "RAY_USAGE_STATS_ENABLED": "0"}
+    ray = [BIN / "ray"]
+    assert subprocess.run([*ray, "get-auth-token", "--generate"], capture_output=True, env={**os.environ, **env},
+                          timeout=120).returncode == 0
+    head = subprocess.run([*ray, "start", "--head", "--node-ip-address", "127.0.0.1", "--num-cpus", "2",
+                           "--disable-usage-stats"], capture_output=True, text=True, env={**os.environ, **env},
+                          timeout=180)
     assert head.returncode == 0, head.stderr[-2000:]
     try:
         db = f"sqlite:///{tmp_path / 'mlflow.db'}"
         proc = run_cli("-m", *EPISODE, "terrain=block,flat", "hydra/launcher=ray_cluster",
-                       f"hydra.sweep.dir={tmp_path / 'sweep'}", mlflow_uri=db, timeout=600)
+                       f"hydra.sweep.dir={tmp_path / 'sweep'}", mlflow_uri=db, timeout=600, env=env)
         assert proc.returncode == 0, proc.stderr[-2000:]
         assert all((tmp_path / "sweep" / str(i) / "metrics.json").exists() for i in range(2))
+        assert {r.info.status for r in mlflow_runs(db)} == {"FINISHED"} and len(mlflow_runs(db)) == 3
     finally:
-        subprocess.run([BIN / "ray", "stop", "--force"], capture_output=True, timeout=120)
+        subprocess.run([*ray, "stop", "--force"], capture_output=True, env={**os.environ, **env}, timeout=120)

@@ -237,11 +237,11 @@ def test_an_infeasible_qp_is_a_failure_and_a_safe_stop() -> None:
         np.testing.assert_allclose(u, 0.0)
 
 
-TARGETS = ("native", "x86-64-v3", "x86-64")  # this CPU (AVX-512 here), AVX2 + FMA, SSE2 only
+TARGETS = ("native", "x86-64-v3", "x86-64")  # this CPU (AVX-512 or AVX2), AVX2 + FMA, SSE2 only
 
 
 def test_the_compiled_model_gives_the_same_bits_on_every_target(random_model, tmp_path, monkeypatch) -> None:
-    """Builds for AVX-512, AVX2 and SSE2 give bit-identical F and J; with FMA contraction left to the
+    """Builds for this CPU, AVX2 and SSE2 give bit-identical F and J; with FMA contraction left to the
     compiler they would not (the check can fail)."""
     _, weights = random_model
     f, _, _ = learned_model(weights)
@@ -270,6 +270,7 @@ def test_a_closed_loop_is_the_same_bits_for_every_target(trained_weights) -> Non
         cfg = config("controller=nmpc_fixed", "terrain=block", f"controller.solver.march={march}")
         f, _, _ = learned_model(trained_weights)
         mpc = NeuralMpc(cfg.controller, cfg.robot, cfg.sim, f, model_functions(cfg.controller, trained_weights, 32, 4))
+        mpc.deadline_ms = np.inf  # the arithmetic is compared, not the clock: the SSE2 build is slow under load
         _, commands, log = run_closed_loop(cfg, mpc, steps=60)
         logs.append((commands, log["state"]))
     for commands, states in logs[1:]:

@@ -8,7 +8,6 @@ id in a file in the sweep dir (see ``pipeline.tracking.mlflow.job_run``).
 
 import atexit
 import logging
-import warnings
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +18,7 @@ from omegaconf import DictConfig
 from pipeline.results import headline_keys, markdown_table, sweep_rows, write_table
 from pipeline.tracking import mlflow as tracking
 
+log = logging.getLogger(__name__)
 MULTI_HOST = ("SlurmLauncher", "RayLauncher")  # launchers whose jobs may run on other machines
 
 
@@ -27,13 +27,12 @@ class MlflowMultirunCallback(Callback):
         self._parent: str | None = None
 
     def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
-        logging.getLogger("optuna").setLevel(logging.WARNING)  # its INFO banner per study, in colour codes
         launcher = str(config.hydra.launcher.get("_target_", ""))
         if any(name in launcher for name in MULTI_HOST) and tracking.tracking_uri(config).startswith("sqlite:"):
-            warnings.warn(f"{launcher.rsplit('.', 1)[-1]} may run jobs on several hosts, and a SQLite tracking "
-                          "database is not safe to share between hosts (file locks over NFS): start an MLflow "
-                          "server and set tracking.mlflow.uri=http://<host>:<port> (README, 'Beyond one machine')",
-                          stacklevel=1)
+            log.warning("%s may run jobs on several hosts, and a SQLite tracking database is not safe to share "
+                        "between hosts (file locks over NFS): start an MLflow server and set "
+                        "tracking.mlflow.uri=http://<host>:<port> (README, 'Beyond one machine')",
+                        launcher.rsplit(".", 1)[-1])
         self._parent = tracking.start_parent_run(config, Path(config.hydra.sweep.dir))
         # A failed job makes Hydra raise before on_multirun_end; the parent must still end.
         atexit.register(tracking.end_parent_run, config, self._parent)

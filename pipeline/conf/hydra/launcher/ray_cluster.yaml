@@ -6,5 +6,8 @@ defaults:
 ray:
   init:
     address: auto     # the cluster `ray start --head` runs (or RAY_ADDRESS)
+    # the plugin (1.2.2) sets a 75 MB object store unless one is given, which ray.init refuses when it
+    # joins a running cluster: null is "the cluster's own"
+    object_store_memory: null
   remote:
     num_cpus: 2
