@@ -57,7 +57,11 @@ class _FailedJobLine:
 
     def write(self, text: str) -> int:
         if text.startswith(self.PREFIX):
-            self.overrides = " ".join(ast.literal_eval(text[len(self.PREFIX):].strip()))
+            listed = text[len(self.PREFIX):].strip()
+            try:
+                self.overrides = " ".join(ast.literal_eval(listed))
+            except (ValueError, SyntaxError):
+                self.overrides = listed
             return len(text)
         return self.stream.write(text)
 

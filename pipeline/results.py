@@ -10,7 +10,7 @@ import math
 import os
 import shutil
 import uuid
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -125,7 +125,7 @@ def markdown_table(rows: list[dict[str, Scalar]], columns: list[str]) -> str:
     return "\n".join(lines + ["| " + " | ".join(cell(row.get(c)) for c in columns) + " |" for row in rows]) + "\n"
 
 
-def write_table(rows: list[dict[str, Scalar]], stem: Path, headline: list[str] = ()) -> list[Path]:
+def write_table(rows: list[dict[str, Scalar]], stem: Path, headline: Sequence[str] = ()) -> list[Path]:
     """``stem.csv`` and ``stem.md`` with the union of the rows' keys as columns: the job and its overrides,
     then the ``headline`` columns (patterns, as ``headline_keys``), then the rest in their order."""
     import csv

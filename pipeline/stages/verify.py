@@ -48,8 +48,9 @@ class VerificationFailed(PipelineError):
 
 
 def selected(rows: list[dict[str, str]], v: DictConfig) -> list[tuple[int, dict[str, str]]]:
-    """(ledger row number, row) of the rows ``verify.section``/``controller``/``limit`` select."""
-    picked = [(i, r) for i, r in enumerate(rows) if (not v.section or r["section"] == v.section)
+    """(ledger row number, counted from 1 as the report cites them, row) of the rows ``verify.section``/
+    ``controller``/``limit`` select."""
+    picked = [(i, r) for i, r in enumerate(rows, start=1) if (not v.section or r["section"] == v.section)
               and (not v.controller or r["controller"] == v.controller)]
     return picked[: int(v.limit)] if v.limit is not None else picked
 
