@@ -8,12 +8,15 @@ and is closed with the outcome, so a loop that ends early reads as finished, not
 import logging
 import sys
 import time
+from collections.abc import Iterator, Sequence
 from types import TracebackType
+from typing import TypeVar
 
 from tqdm import tqdm
 
 log = logging.getLogger("pipeline.progress")
 
+T = TypeVar("T")
 LOG_EVERY_S = 30.0  # a log line at most this often when stderr is not a terminal
 
 
@@ -67,7 +70,7 @@ class Progress:
         self.close("done" if kind is None else f"stopped ({kind.__name__})")
 
 
-def progress_iter(items: list, desc: str, unit: str):
+def progress_iter(items: Sequence[T], desc: str, unit: str) -> Iterator[T]:
     """Each item of ``items`` in turn, with a ``Progress`` over their count."""
     with Progress(len(items), desc, unit) as p:
         for item in items:

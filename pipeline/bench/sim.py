@@ -25,7 +25,7 @@ def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int | bool], 
     d_m = float(cfg.sim.sensing.d_m)
     sim_s = cpu_s = physics_s = 0.0
     successes = steps = 0
-    for k in progress_iter(list(range(int(b.episodes))), "episodes", "episode"):
+    for k in progress_iter(range(int(b.episodes)), "episodes", "episode"):
         terrain = build_terrain(cfg.terrain, d_m, np.random.default_rng(int(cfg.seed) + k))
         controller = GeometricController.from_config(cfg.controller, cfg.robot, d_m)
         with Episode(cfg.sim, cfg.robot, terrain, int(cfg.seed) + k) as ep:

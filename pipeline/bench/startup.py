@@ -53,7 +53,7 @@ def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int], list[Ro
 
     script = str(Path(sys.executable).with_name("lgnmpc"))
     for label, args in (("lgnmpc (no arguments: the short help)", [script]), ("lgnmpc --help", [script, "--help"])):
-        times = [_command_seconds(args) for _ in progress_iter(list(range(int(b.repeats))), label, "run")]
+        times = [_command_seconds(args) for _ in progress_iter(range(int(b.repeats)), label, "run")]
         key = "help" if "--help" in args else "no_args"
         metrics[f"wall_lgnmpc_{key}_s_median"] = statistics.median(times)
         rows.append((f"{label} (median of {len(times)})", statistics.median(times), "s"))
@@ -62,7 +62,7 @@ def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int], list[Ro
     saved = GlobalHydra.instance().hydra if GlobalHydra.instance().is_initialized() else None
     try:
         first = _compose_seconds(["stage=bench"])
-        repeats = list(range(int(b.compose_repeats)))
+        repeats = range(int(b.compose_repeats))
         rest = [_compose_seconds(["stage=bench"]) for _ in progress_iter(repeats, "compose", "compose")]
     finally:
         GlobalHydra.instance().clear()
