@@ -97,7 +97,7 @@ def trained_weights(tmp_path_factory) -> Path:
     from tests.test_sim import config
 
     cfg = config("controller=nmpc_fixed", "terrain=block", "data.samples=600", "data.max_episode_s=15")
-    tr, te = generate(cfg).train_test()
+    tr, te = generate(cfg).train_validation()
     model, result = train(config("model.train.max_epochs=300", "model.train.lr=1e-3").model, tr, te, seed=0,
                           loss_type=3)
     out = tmp_path_factory.mktemp("trained_model")

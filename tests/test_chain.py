@@ -71,8 +71,10 @@ def test_the_smoke_chain_end_to_end(tmp_path) -> None:
     html = (tmp_path / "report" / "report.html").read_text()
     assert html.count("<img ") == len(figures) and "<table>" in html
     assert "<strong>" in html and "**" not in re.sub(r"<code>.*?</code>", "", html)
+    assert json.loads((tmp_path / "report" / "ablation.json").read_text())["variants"] == ["1", "2", "3", "3-over"]
+    assert "| held-out | random |" in page and "| outside |" in page
     generalize = json.loads((tmp_path / "all" / "generalize" / "per_height.json").read_text())
-    assert [round(r["height_m"], 2) for r in generalize] == [0.10, 0.15, 0.20]
+    assert [round(r["height_m"], 2) for r in generalize] == [0.10, 0.15, 0.20, 0.25]
 
 
 def test_the_committed_report_names_no_machine_paths_or_run_ids() -> None:
@@ -83,11 +85,23 @@ def test_the_committed_report_names_no_machine_paths_or_run_ids() -> None:
     assert "run_id" not in json.dumps(provenance) and provenance["ledger"] == "runs.csv"
 
 
+def test_the_committed_protocols_are_honest() -> None:
+    """The ablation is scored on ≥ 100 test windows of episodes of their own, with intervals, from ≥ 3
+    seeds; the generalisation course has a height outside the training range; PPO is read against chance."""
+    a = json.loads((REPO / "reports" / "ablation.json").read_text())
+    assert a["test_windows"] >= 100 and len(a["seeds"]) >= 3 and a["horizon"] == 10
+    assert a["splits"]["test"]["dataset_hash"] != a["splits"]["train_validation_dataset_hash"]
+    assert all(len(r["ci90"]) == 10 for per_comp in a["rmse"].values() for r in per_comp.values())
+    page = (REPO / "reports" / "report.md").read_text()
+    assert "| outside |" in page and "Loss weights chosen on the validation episodes" in page
+    assert "| held-out | random |" in page and "| FTR-Bench |" in page
+
+
 def test_course_segments_split_at_the_gaps() -> None:
     cfg = config()
     terrain = build_terrain(cfg.generalize.course, 0.0625)
     segs = segments(terrain)
-    assert [round(h, 2) for h, *_ in segs] == [0.10, 0.15, 0.20]
+    assert [round(h, 2) for h, *_ in segs] == [0.10, 0.15, 0.20, 0.25]
     assert segs[0][2] == -np.inf and segs[-1][3] == np.inf
     for (_, end, _, hi), (_, _, lo, _) in itertools.pairwise(segs):
         assert hi == lo and end < hi

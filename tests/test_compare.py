@@ -81,10 +81,19 @@ def test_a_tiny_comparison_multirun_writes_the_table_and_json(tmp_path, mlflow_d
 def test_ppo_trains_stores_and_drives(tmp_path, mlflow_db) -> None:
     store = tmp_path / "ppo"
     common = [f"ppo.store={store}", "ppo.total_steps=600", "ppo.n_steps=128", "ppo.batch_size=64",
-              "ppo.checkpoint_every=300", "+ppo.terrains={block: ${data.terrains.block}}"]
-    proc = run_cli("stage=train_ppo", *common, mlflow_uri=mlflow_db, out_dir=tmp_path / "train")
+              "ppo.checkpoint_every=300", "~ppo.terrains.stairs_up", "~ppo.terrains.stairs_down"]
+    evaluation = ["ppo.evaluation.episodes=2", "~ppo.held_out.stairs_up", "~ppo.held_out.stairs_down"]
+    proc = run_cli("stage=train_ppo", *common, *evaluation, mlflow_uri=mlflow_db, out_dir=tmp_path / "train")
     assert proc.returncode == 0, proc.stderr[-3000:]
     metrics = json.loads((tmp_path / "train" / "metrics.json").read_text())
+    # PPO, chance and the geometric controller on the same env seeds, on training and held-out geometry
+    episodes = json.loads((tmp_path / "train" / "evaluation.json").read_text())["episodes"]
+    assert len(episodes) == 3 * 2 * 2 and {e["terrain"] for e in episodes} == {"block"}
+    for geometry in ("training", "held_out"):
+        seeds = {p: [e["seed"] for e in episodes if e["policy"] == p and e["geometry"] == geometry]
+                 for p in ("ppo", "random", "geometric")}
+        assert seeds["ppo"] == seeds["random"] == seeds["geometric"] and len(set(seeds["ppo"])) == 2
+    assert metrics["eval.held_out.geometric.episodes"] == 2 and "eval.training.random.return_mean" in metrics
     assert metrics["timesteps"] >= 600 and (store / metrics["store"].split("/")[-1] / "ppo.zip").exists()
     assert list((store / metrics["store"].split("/")[-1] / "checkpoints").glob("ppo_*_steps.zip"))
     proc = run_cli("stage=control", "controller=ppo", "terrain=block", *common,

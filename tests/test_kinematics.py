@@ -66,8 +66,12 @@ def test_regulariser_and_loss_types() -> None:
     assert total_loss(t, 1).item() == pytest.approx(t["fit"].item())
     assert total_loss(t, 2).item() == pytest.approx(sum(t[k].item() for k in ("fit", "over", "mag", "reg")))
     assert total_loss(t, 3).item() == pytest.approx(total_loss(t, 2).item() + t["sm"].item())
-    with pytest.raises(ValueError, match="loss_type"):
+    with pytest.raises(ValueError, match="loss type 4"):
         total_loss(t, 4)
+    # leave-one-term-out: Type 3 without L_over, and no leaving out a term the type does not have
+    assert total_loss(t, "3-over").item() == pytest.approx(total_loss(t, 3).item() - t["over"].item())
+    with pytest.raises(ValueError, match="has no term 'sm'"):
+        total_loss(t, "2-sm")
 
 
 # ---------------------------------------------------------------------------- the window protocol
@@ -83,7 +87,7 @@ def _line_dataset(T: int = 25) -> ds.Dataset:
             hist[t, i, 0] = x[max(t - k + 1 + i, 0)] - x[t]
     arrays = {"height_sequence": np.zeros((T, 2 * n_m + 1)), "history": hist, "u": np.tile([1.0, 0, 0], (T, 1)),
               "state": state[:-1], "next_state": state[1:], "episode": np.zeros(T, int), "step": np.arange(T),
-              "terrain_id": np.zeros(T, int), "seed": np.zeros(T, int), "is_test": np.ones(T, bool)}
+              "terrain_id": np.zeros(T, int), "seed": np.zeros(T, int), "is_validation": np.ones(T, bool)}
     return ds.Dataset(arrays, {"n_m": n_m, "k": k})
 
 
@@ -120,12 +124,14 @@ def test_generation_is_deterministic_and_split_by_episode(small_dataset) -> None
     again = generate(cfg)
     for k in ds.COLUMNS:
         assert np.array_equal(data.arrays[k], again.arrays[k]), k
-    tr, te = data.train_test()
+    tr, te = data.train_validation()
     assert te.n > 0 and tr.n > 0
     assert not set(np.unique(tr.arrays["episode"])) & set(np.unique(te.arrays["episode"]))
     loaded = ds.load(path)
     assert loaded.card == data.card and loaded.n == 400
-    assert set(data.card["samples_per_terrain"]) == {"stairs_up", "stairs_down", "block"}
+    assert set(data.card["samples_per_terrain"]) == {"stairs_up", "stairs_down"}  # the paper's: stairs only
+    # the card states the geometry drawn (what "inside / outside the training range" is read against)
+    assert data.card["terrain_ranges"]["stairs_up"] == {"riser": [0.15, 0.2], "tread": [0.28, 0.3]}
     # s_{t+1} of one step is s_t of the next within an episode
     a = data.arrays
     same = a["episode"][1:] == a["episode"][:-1]
@@ -134,7 +140,7 @@ def test_generation_is_deterministic_and_split_by_episode(small_dataset) -> None
 
 def test_training_reduces_the_loss_and_is_seeded(small_dataset, tmp_path) -> None:
     _, data, _ = small_dataset
-    tr, te = data.train_test()
+    tr, te = data.train_validation()
     mcfg = config("model.train.max_epochs=120", "model.train.patience=1000", "model.train.lr=1e-3").model
     m1, r1 = train(mcfg, tr, te, seed=5, loss_type=3)
     m2, r2 = train(mcfg, tr, te, seed=5, loss_type=3)
@@ -195,11 +201,22 @@ def test_ablation_smoke_end_to_end(tmp_path, mlflow_db) -> None:
     assert proc.returncode == 0, proc.stderr
     m = json.loads((out / "metrics.json").read_text())
     for c in ("x", "z", "pitch", "front_flipper", "rear_flipper"):
-        for suffix in ("type1", "type2", "type3", "type3_std", "kinematic"):
+        for suffix in ("type1", "type2", "type3", "type3_std", "type3-over", "kinematic"):
             assert f"rmse_{c}_step10_{suffix}" in m
         assert m[f"rmse_{c}_step10_type3"] >= m[f"rmse_{c}_step1_type3"] * 0.999  # open-loop error grows
     assert m["rmse_x_step10_type1"] < 0.2  # metres after 1 s open loop: a model, not noise
-    assert (out / "rmse_per_step.csv").read_text().count("\n") == 1 + 4 * 5 * 10
+    assert (out / "rmse_per_step.csv").read_text().count("\n") == 1 + 5 * 5 * 10
+    a = json.loads((out / "ablation.json").read_text())
+    assert a["variants"] == ["1", "2", "3", "3-over"] and a["test_windows"] == m["test_windows"] > 10
+    # the test episodes are a dataset of their own: another seed, another hash than train/validation
+    assert a["splits"]["test"]["dataset_hash"] != a["splits"]["train_validation_dataset_hash"]
+    assert a["splits"]["train"]["episodes"] > a["splits"]["validation"]["episodes"] >= 1
+    for variant, per_comp in a["rmse"].items():
+        for r in per_comp.values():
+            assert len(r["mean"]) == len(r["ci90"]) == 10
+            if variant != "kinematic":  # the bootstrap interval of the mean over seeds brackets it
+                assert all(lo <= mu <= hi for mu, (lo, hi) in zip(r["mean"], r["ci90"], strict=True))
+    assert set(a["step_h_vs_type3"]) == {"1", "2", "3-over", "kinematic"}
     assert (out / "rmse_per_step.png").stat().st_size > 20_000 and (out / "trajectories_3x3.png").exists()
     [run] = [r for r in mlflow_runs(mlflow_db) if r.data.tags.get("hydra.output_dir") == str(out)]
     assert run.info.status == "FINISHED" and "rmse_x_step10_type3" in run.data.metrics

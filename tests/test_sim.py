@@ -137,11 +137,34 @@ def test_gymnasium_checker_passes() -> None:
     obs, _ = env.reset(seed=0)
     obs2, _ = env.reset(seed=0)
     assert np.array_equal(obs, obs2)
-    total, info = 0.0, {}
+    rewards, info = [], {}
     for _ in range(20):
         obs, reward, _, _, info = env.step(np.zeros(2, np.float32))
-        total += reward
-    assert env.observation_space.contains(obs) and info["x"] > 0.3 and total > 0  # progress is rewarded
+        rewards.append(reward)
+    # on flat ground before the block, moving at the fixed speed: no progress reward, no stall, level chassis
+    assert env.observation_space.contains(obs) and info["x"] > 0.3
+    assert all(-0.05 < r <= 0.0 for r in rewards[2:]), rewards
+    env.close()
+
+
+def test_ftr_reward_charges_a_stall_and_a_roll_over() -> None:
+    """FTR-Bench's terms: −stall once the robot has not advanced over stall_steps steps, −rollover on tipping."""
+    import pipeline.sim.gym_env as gym_env
+
+    env = gym_env.TrackedRobotEnv(overrides=["terrain=flat", "ppo.gym.action=full"])
+    env.reset(seed=0)
+    stall = float(env.cfg.ppo.gym.reward.stall)
+    rewards = [env.step(np.zeros(3, np.float32))[1] for _ in range(8)]  # v = 0: standing still
+    assert all(r <= -stall for r in rewards[int(env.cfg.ppo.gym.reward.stall_steps):]), rewards
+    assert rewards[0] > -stall
+    env.close()
+    env = gym_env.TrackedRobotEnv(overrides=["terrain=flat", "sim.start_rpy_deg=[95,0,0]", "sim.start_z_clearance=0.3"])
+    env.reset(seed=0)
+    for _ in range(30):
+        _, reward, terminated, _, info = env.step(np.zeros(2, np.float32))
+        if terminated:
+            break
+    assert terminated and info["tipped"] and reward <= -float(env.cfg.ppo.gym.reward.rollover)
     env.close()
 
 

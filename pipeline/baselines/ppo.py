@@ -1,13 +1,15 @@
 """The PPO baseline (Sec. V-D) with stable-baselines3 on ``lgnmpc/TrackedRobot-v0``.
 
-Training: one env per terrain of ``ppo.terrains`` (geometry randomised as in data generation) in a
-``DummyVecEnv``; FTR-Bench's action (flipper-pair rates at a fixed speed), observation and reward
+Training: one env per terrain of ``ppo.terrains`` (geometry drawn per episode) in a ``DummyVecEnv``;
+FTR-Bench's action (flipper-pair rates at a fixed speed), observation, reward and termination
 (``ppo.gym``); the learning curve (mean episode return, length, success) goes to MLflow at every
 rollout; checkpoints every ``ppo.checkpoint_every`` steps. The policy is stored by config hash so
-``controller=ppo`` finds it, like the kinematics model store.
+``controller=ppo`` finds it, like the kinematics model store. ``evaluate`` plays any policy on the
+same env and seeds, so a learned policy is read against chance and against the geometric controller.
 """
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -24,8 +26,8 @@ from pipeline.tracking.mlflow import MlflowRun
 
 
 def policy_hash(cfg: DictConfig) -> str:
-    """What determines the policy: ppo (its env included), sim, robot and the seed."""
-    return content_hash(cfg, ("ppo", "sim", "robot", "seed"))
+    """What determines the policy: ppo (its env included, not its evaluation), sim, robot and the seed."""
+    return content_hash(cfg, ("ppo", "sim", "robot", "seed"), exclude=("ppo.held_out", "ppo.evaluation"))
 
 
 def store_dir(cfg: DictConfig) -> Path:
@@ -97,6 +99,54 @@ def train(cfg: DictConfig, run: MlflowRun) -> dict[str, float | int]:
     return {"timesteps": int(model.num_timesteps), "rollouts": len(curve),
             **({k: v for k, v in curve[-1].items() if k != "timesteps"} if curve else {}),
             "store": str(store), "curve": curve}
+
+
+EnvPolicy = Callable[[Observation, np.ndarray, np.random.Generator], np.ndarray]
+"""(the env's last ``Observation``, its observation vector, a seeded RNG) → action."""
+
+
+def evaluate(job: tuple[DictConfig, str, DictConfig, int, EnvPolicy]) -> dict[str, float | bool]:
+    """One episode of ``policy`` on ``terrain`` with env seed ``seed``: return, success, tipped, length."""
+    cfg, name, terrain, seed, policy = job
+    env_cfg = cfg.copy()
+    env_cfg.terrain = terrain
+    env = TrackedRobotEnv(env_cfg)
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    total, steps, done, info = 0.0, 0, False, {}
+    while not done:
+        obs, reward, terminated, truncated, info = env.step(policy(env.last, obs, rng))
+        total, steps, done = total + reward, steps + 1, terminated or truncated
+    env.close()
+    return {"terrain": name, "seed": seed, "return": total, "success": bool(info["success"]),
+            "tipped": bool(info["tipped"]), "steps": steps}
+
+
+class RandomPolicy:
+    """Uniform actions over the env's action box, from the episode's RNG: chance, for reading PPO against."""
+
+    def __init__(self, space):
+        self.low, self.high = space.low.astype(float), space.high.astype(float)
+
+    def __call__(self, _last: Observation, _obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        return rng.uniform(self.low, self.high).astype(np.float32)
+
+
+class LoadedPolicy:
+    """A stored policy as an env policy (picklable: loaded once per worker process)."""
+
+    def __init__(self, path: Path):
+        self.path, self.model = path, None
+
+    def __call__(self, _last: Observation, obs: np.ndarray, _rng: np.random.Generator) -> np.ndarray:
+        from stable_baselines3 import PPO
+
+        if self.model is None:
+            self.model = PPO.load(self.path, device="cpu")
+        return self.model.predict(obs, deterministic=True)[0]
+
+    def __getstate__(self) -> dict:
+        return {"path": self.path, "model": None}
 
 
 class PpoController(Controller):

@@ -26,7 +26,7 @@ def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int | bool], 
         path = ds.store_path(cfg)
         path.parent.mkdir(parents=True, exist_ok=True)
         data = ds.load(ds.save(generate(cfg), path))
-    tr, te = data.train_test()
+    tr, te = data.train_validation()
     t0 = time.perf_counter()
     _, result = train(cfg.model, tr, te, int(cfg.seed), int(cfg.model.loss_type))
     wall = time.perf_counter() - t0

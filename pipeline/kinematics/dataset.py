@@ -3,10 +3,13 @@
 The episodes that fill it (``stage=datagen``, ``pipeline.stages.datagen``) drive the simulator with
 the geometric controller plus temporally correlated perturbations over terrains drawn from the
 configured ranges. Each 10 Hz step records M_t (absolute heights), B_t (map-attached, oldest first),
-u_t, s_t and s_{t+1}, with episode, terrain and seed ids.
+u_t, s_t and s_{t+1}, with episode, terrain and seed ids, and whether its episode is held out for
+validation (early stopping and the choice of the loss weights; the loss ablation scores on a test set
+of its own episodes, ``stage=ablation``).
 
 File format (``.npz``, schema ``SCHEMA``): the arrays of ``COLUMNS`` plus ``card`` — a JSON string
-with the schema version, n_m, d_m, k, the config hash, seeds, samples per terrain and value ranges.
+with the schema version, n_m, d_m, k, the config hash, seeds, samples per terrain, the terrain
+geometry the episodes were drawn from and the value ranges.
 """
 
 import json
@@ -21,10 +24,10 @@ from pipeline.params import STATE_NAMES
 from pipeline.results import atomic_path
 from pipeline.tracking.content import content_hash
 
-SCHEMA = 1
+SCHEMA = 2
 COLUMNS = {  # name → trailing shape (None: from the card)
     "height_sequence": ("2n_m+1",), "history": ("k", 8), "u": (3,), "state": (5,), "next_state": (5,),
-    "episode": (), "step": (), "terrain_id": (), "seed": (), "is_test": (),
+    "episode": (), "step": (), "terrain_id": (), "seed": (), "is_validation": (),
 }
 
 
@@ -40,18 +43,19 @@ class Dataset:
     def subset(self, mask: np.ndarray) -> "Dataset":
         return Dataset({k: v[mask] for k, v in self.arrays.items()}, self.card)
 
-    def train_test(self) -> tuple["Dataset", "Dataset"]:
-        test = self.arrays["is_test"].astype(bool)
-        return self.subset(~test), self.subset(test)
+    def train_validation(self) -> tuple["Dataset", "Dataset"]:
+        held_out = self.arrays["is_validation"].astype(bool)
+        return self.subset(~held_out), self.subset(held_out)
 
 
-def split_by_episode(episode: np.ndarray, test_fraction: float, rng: np.random.Generator) -> np.ndarray:
-    """Whole episodes go to one side (``is_test``), so no test window shares an episode with training."""
+def split_by_episode(episode: np.ndarray, fraction: float, rng: np.random.Generator) -> np.ndarray:
+    """Whole episodes go to one side (``is_validation``), so no held-out window shares an episode with
+    training."""
     episodes = np.unique(episode)
-    n_test = max(1, round(test_fraction * len(episodes)))
-    if n_test >= len(episodes):
-        raise InputError(f"data: {len(episodes)} episode(s); a {test_fraction:.0%} test split needs more")
-    return np.isin(episode, rng.choice(episodes, n_test, replace=False))
+    n_held = max(1, round(fraction * len(episodes)))
+    if n_held >= len(episodes):
+        raise InputError(f"data: {len(episodes)} episode(s); a {fraction:.0%} validation split needs more")
+    return np.isin(episode, rng.choice(episodes, n_held, replace=False))
 
 
 def dataset_hash(cfg: DictConfig) -> str:
@@ -72,6 +76,17 @@ def for_config(cfg: DictConfig) -> Dataset:
     return load(path)
 
 
+def terrain_ranges(data: DictConfig) -> dict[str, dict[str, list[float]]]:
+    """The geometry the episodes were drawn from, (low, high) per terrain and dimension (m): a drawn range,
+    else the fixed value twice. What "inside / outside the training range" is measured against."""
+    out = {}
+    for name, terrain in data.terrains.items():
+        drawn = terrain.get("randomize") or {}
+        out[name] = {key: [float(v) for v in drawn[key]] if key in drawn else [float(terrain[key])] * 2
+                     for key in ("height", "riser", "tread") if key in terrain}
+    return out
+
+
 def make_card(cfg: DictConfig, arrays: dict[str, np.ndarray]) -> dict:
     names = list(cfg.data.terrains)
     counts = np.bincount(arrays["terrain_id"], minlength=len(names))
@@ -82,8 +97,9 @@ def make_card(cfg: DictConfig, arrays: dict[str, np.ndarray]) -> dict:
             "k": int(cfg.sim.sensing.history), "control_dt": float(cfg.sim.control_dt),
             "dataset_hash": dataset_hash(cfg), "seed": int(cfg.seed), "samples": len(arrays["u"]),
             "episodes": len(np.unique(arrays["episode"])),
-            "test_episodes": sorted(int(e) for e in np.unique(arrays["episode"][arrays["is_test"]])),
+            "validation_episodes": sorted(int(e) for e in np.unique(arrays["episode"][arrays["is_validation"]])),
             "samples_per_terrain": {n: int(c) for n, c in zip(names, counts, strict=True)},
+            "terrain_ranges": terrain_ranges(cfg.data),
             "episode_seeds": sorted({int(s) for s in np.unique(arrays["seed"])}), "ranges": ranges}
 
 

@@ -62,3 +62,13 @@ def per_step_rmse(data: Dataset, predict: Predictor | None, horizon: int, dt: fl
     pred, truth = rollout(data, np.stack(w), predict, dt)
     err = pred - truth
     return {name: np.sqrt(np.mean(err[:, :, c] ** 2, axis=0)) for c, name in enumerate(STATE_NAMES)}
+
+
+def horizon_score(data: Dataset, predict: Predictor, horizon: int, dt: float) -> float:
+    """One number to choose loss weights by (lower is better): the step-H RMSE of each component as a
+    fraction of the RMS of that component's motion over the horizon, s_{t+H} − s_t, averaged over the
+    five components — dimensionless, so x, z, pitch and the flippers weigh alike."""
+    w = np.stack(windows(data, horizon))
+    pred, truth = rollout(data, w, predict, dt)
+    motion = np.sqrt(np.mean((truth[:, -1] - data.arrays["state"][w[:, 0]]) ** 2, axis=0))
+    return float(np.mean(np.sqrt(np.mean((pred[:, -1] - truth[:, -1]) ** 2, axis=0)) / motion))

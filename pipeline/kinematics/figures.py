@@ -8,35 +8,41 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-COLORS = {1: "#d62728", 2: "#ff7f0e", 3: "#1f77b4", "kinematic": "#7f7f7f"}
+COLORS = {"1": "#d62728", "2": "#ff7f0e", "3": "#1f77b4", "kinematic": "#7f7f7f"}  # the leave-one-term-out
+# variants ("3-over", …) are drawn thin in the next colours
 PANELS = (("x", "(a) x (m)"), ("z", "(b) z (m)"), ("pitch", "(c) pitch (rad)"),
           (("front_flipper", "rear_flipper"), "(d) flipper angles (rad)"))
 
 
 def plot_rmse(rmse: dict, horizon: int, path: Path) -> Path:
-    """rmse[label][component] = (mean (H,), std (H,)); labels: loss types 1..3 and 'kinematic'."""
+    """rmse[label][component] = {"mean": (H,), "ci90": (H, 2)}; labels: loss types "1".."3", the
+    leave-one-term-out variants ("3-over", …) and "kinematic"."""
     j = np.arange(1, horizon + 1)
+    extra = iter(("#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#17becf"))
+    colors = {label: COLORS.get(label) or next(extra) for label in rmse}
     fig, axes = plt.subplots(1, 4, figsize=(16, 3.8), constrained_layout=True)
     for ax, (comp, title) in zip(axes, PANELS, strict=True):
         for label, per_comp in rmse.items():
+            main = label in COLORS
             for c, style in zip(comp if isinstance(comp, tuple) else (comp,), ("-", "--"), strict=False):
-                mean, std = per_comp[c]
-                name = f"Type {label}" if label != "kinematic" else "commanded kinematics"
+                mean, ci = np.asarray(per_comp[c]["mean"]), np.asarray(per_comp[c]["ci90"])
+                name = {"kinematic": "commanded kinematics"}.get(label, f"Type {label.replace('-', ' − ')}")
                 if isinstance(comp, tuple):
                     name += " front" if style == "-" else " rear"
-                ax.plot(j, mean, style, color=COLORS[label], label=name, lw=1.6)
-                ax.fill_between(j, mean - std, mean + std, color=COLORS[label], alpha=0.18, lw=0)
+                ax.plot(j, mean, style, color=colors[label], label=name, lw=1.6 if main else 0.9)
+                if main:
+                    ax.fill_between(j, ci[:, 0], ci[:, 1], color=colors[label], alpha=0.18, lw=0)
         ax.set_title(title)
         ax.set_xlabel("prediction step j")
         ax.grid(alpha=0.3)
-    axes[0].set_ylabel("RMSE (mean ± std over seeds)")
+    axes[0].set_ylabel("test RMSE (mean over seeds, 90 % CI)")
     axes[3].legend(fontsize=7, ncol=2)
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
 
 
-def plot_trajectories(samples: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]], path: Path) -> Path:
+def plot_trajectories(samples: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]], path: Path) -> Path:
     """samples[type] = (pred (3, H, 5), truth (3, H, 5), start (3, 5)): x–z paths with pitch ticks."""
     fig, axes = plt.subplots(3, 3, figsize=(11, 9), constrained_layout=True)
     for r, (loss_type, (pred, truth, start)) in enumerate(samples.items()):

@@ -8,7 +8,8 @@ scaled by σ_x (so the x terms are in the same units as L_fit's x term):
   L_mag  = λ_mag  mean_i Σ_c clip(Δŝ_c/σ_c; δ)²                  keep increments plausible (eq. 11)
   L_reg  = λ_reg  Σ_W ‖W‖²                                       ℓ2 on the weight matrices
 Means instead of the table's sums: a constant factor, absorbed in the λ's, independent of batch size.
-Type 1 = L_fit; Type 2 = L_fit + L_over + L_mag + L_reg; Type 3 = Type 2 + L_sm.
+Type 1 = L_fit; Type 2 = L_fit + L_over + L_mag + L_reg; Type 3 = Type 2 + L_sm. A variant "3-over" is
+Type 3 without L_over: the ablation's leave-one-term-out rows.
 """
 
 from dataclasses import dataclass
@@ -49,7 +50,16 @@ def loss_terms(pred_n: torch.Tensor, target_n: torch.Tensor, out_mean: torch.Ten
     }
 
 
-def total_loss(terms: dict[str, torch.Tensor], loss_type: int) -> torch.Tensor:
-    if loss_type not in TERMS_BY_TYPE:
-        raise ValueError(f"model.loss_type={loss_type}; use 1, 2 or 3")
-    return sum(terms[t] for t in TERMS_BY_TYPE[loss_type])
+def terms_of(loss_type: int | str) -> tuple[str, ...]:
+    """The terms of Type n (an int, or "n"), or of "n-term": Type n without that one term."""
+    base, _, left_out = str(loss_type).partition("-")
+    if not base.isdigit() or int(base) not in TERMS_BY_TYPE:
+        raise ValueError(f"loss type {loss_type!r}; use 1, 2 or 3, or 'n-term' (Type n without one term)")
+    terms = TERMS_BY_TYPE[int(base)]
+    if left_out and left_out not in terms:
+        raise ValueError(f"loss type {loss_type!r}: Type {base} has no term {left_out!r} (it has {', '.join(terms)})")
+    return tuple(t for t in terms if t != left_out)
+
+
+def total_loss(terms: dict[str, torch.Tensor], loss_type: int | str) -> torch.Tensor:
+    return sum(terms[t] for t in terms_of(loss_type))

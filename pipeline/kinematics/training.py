@@ -1,4 +1,4 @@
-"""Training f_θ on a dataset (Sec. V-B): Adam, mini-batches, early stopping on the held-out split.
+"""Training f_θ on a dataset (Sec. V-B): Adam, mini-batches, early stopping on the validation split.
 
 Each epoch draws, for every sample at step t, an anchor lag j ∈ [0, anchor_lags) (within its
 episode): the inputs then use M_{t−j} and the buffer relative to the anchor t−j, exactly what the
@@ -58,7 +58,7 @@ def loss_weights(cfg: DictConfig) -> LossWeights:
                        float(lw.delta), float(lw.reg))
 
 
-def train(model_cfg: DictConfig, train_data: Dataset, val_data: Dataset, seed: int, loss_type: int,
+def train(model_cfg: DictConfig, train_data: Dataset, val_data: Dataset, seed: int, loss_type: int | str,
           on_epoch: Callable[[int, dict[str, float]], None] | None = None) -> tuple[ResidualMLP, dict]:
     """Returns the best model (by validation fit) and a summary; ``on_epoch`` sees every epoch's metrics."""
     torch.manual_seed(seed)

@@ -5,6 +5,7 @@ that produces it) and the paper's numbers to stand beside ours.
 """
 
 import json
+from pathlib import Path
 from typing import Any
 
 from omegaconf import DictConfig
@@ -161,36 +162,120 @@ def generalization(src: Source | None, paper: DictConfig, row: int, regulator: s
     return s
 
 
-def ablation(src: Source | None, paper: DictConfig) -> Section:
+def variant_name(v: str) -> str:
+    """"1" → "Type 1"; "3-over" → "Type 3 w/o L_over" (a leave-one-term-out row)."""
+    base, _, term = v.partition("-")
+    return f"Type {base}" + (f" w/o L_{term}" if term else "")
+
+
+def _ci(r: dict, j: int = -1) -> str:
+    return f"{r['mean'][j]:.4g} [{r['ci90'][j][0]:.4g}, {r['ci90'][j][1]:.4g}]"
+
+
+def loss_search_lines(path: Path, used: dict) -> list[str]:
+    """What the committed loss-weight search (``report.loss_search``, the search multirun's summary.csv)
+    chose, and whether the ablation's weights are those."""
+    if not path.exists():
+        return [f"No loss-weight search record at `{path.name}`: the weights are the config's, not chosen on "
+                "validation (`python -m pipeline +experiment=loss_search`)."]
+    import pandas as pd
+
+    trials = pd.read_csv(path)
+    best = trials.loc[trials.val_score.idxmin()]
+    chosen = {k.removeprefix("model.loss."): float(v) for k, v in (o.split("=") for o in str(best.overrides).split())
+              if k.startswith("model.loss.")}
+    same = all(abs(float(used[k]) - v) <= 1e-3 * abs(v) for k, v in chosen.items())
+    lines = [f"Loss weights chosen on the validation episodes by `+experiment=loss_search` ({len(trials)} Optuna "
+             f"trials, each a Type-3 model scored by its step-10 open-loop error relative to the motion, "
+             f"`val_score`; best {float(best.val_score):.4g}, worst {float(trials.val_score.max()):.4g}): "
+             + ", ".join(f"{k} = {v:.3g}" for k, v in chosen.items()) + "."]
+    lines.append("The ablation trained with these weights (`conf/model/residual_mlp.yaml`)." if same else
+                 "**The ablation's weights differ from the search's best** (" + ", ".join(
+                     f"{k} = {float(used[k]):.3g}" for k in chosen) + "): the config does not record the search.")
+    return lines
+
+
+def ablation(src: Source | None, paper: DictConfig, loss_search: Path) -> tuple[Section, dict]:
+    """The section and ``ablation.json`` (the stage's, copied into the report)."""
     s = Section("Neural kinematics: loss ablation (Sec. V-C, Table I, Figs. 4–5)")
-    if src is None:
-        return _missing(s, "python -m pipeline stage=ablation")
-    m = read_metrics(src.directory)
-    s.text(f"Source: {src.line()}. RMSE at step 10 of open-loop windows (mean over seeds; {m.get('test_windows')} "
-           f"test windows). Paper: {paper.ablation}.")
-    best = {c: min((1, 2, 3), key=lambda t, c=c: m.get(f"rmse_{c}_step10_type{t}", float("inf"))) for c in STATE_NAMES}
-    wins = [c for c, t in best.items() if t == 3]
-    s.text("Paper claim: **reproduced** — Type 3 has the lowest step-10 RMSE for every component."
+    if src is None or not (src.directory / "ablation.json").exists():
+        return _missing(s, "python -m pipeline stage=ablation"), {}
+    a = json.loads((src.directory / "ablation.json").read_text())
+    sp, h = a["splits"], a["horizon"]
+    s.text(f"Source: {src.line()}. Three splits by episode: train {sp['train']['episodes']} episodes "
+           f"({sp['train']['samples']} samples), validation {sp['validation']['episodes']} "
+           f"({sp['validation']['samples']}; early stopping and the loss weights), test {sp['test']['episodes']} "
+           f"({sp['test']['samples']}, generated apart with seed {sp['test']['seed']}; scored once). RMSE at step "
+           f"{h} of open-loop windows: mean over {len(a['seeds'])} seeds with a {a['interval']}; "
+           f"{a['test_windows']} test windows. Paper: {paper.ablation}.")
+    for line in loss_search_lines(loss_search, a["loss_weights"]):
+        s.text(line)
+    rmse, versus = a["rmse"], a["step_h_vs_type3"]
+    main = [v for v in a["variants"] if "-" not in v]
+    best = {c: min(main, key=lambda v, c=c: rmse[v][c]["mean"][-1]) for c in STATE_NAMES}
+    clear = [c for c in STATE_NAMES if all(versus[v][c]["ci90"][0] > 0 for v in main if v != "3")]
+    wins = [c for c, v in best.items() if v == "3"]
+    s.text(("Paper claim: **reproduced** — Type 3 has the lowest step-10 RMSE for every component"
             if len(wins) == len(best) else
             f"Paper claim: **not reproduced** — Type 3 has the lowest step-10 RMSE for {len(wins)} of {len(best)} "
-            "components (" + ", ".join(f"{c}: Type {t}" for c, t in best.items()) + ").")
-    s.table(["component", "Type 1", "Type 2", "Type 3", "commanded kinematics", "lowest"],
-            [[c, *[m.get(f"rmse_{c}_step10_type{t}") for t in (1, 2, 3)], m.get(f"rmse_{c}_step10_kinematic"),
+            "components (" + ", ".join(f"{c}: Type {v}" for c, v in best.items()) + ")")
+           + f"; its advantage over both other types is outside the 90 % paired interval for {len(clear)} of "
+             f"{len(best)} components" + (f" ({', '.join(clear)})." if clear else "."))
+    s.table(["component", *map(variant_name, a["variants"]), "commanded kinematics",
+             "lowest (Types 1–3)"],
+            [[c, *[_ci(rmse[v][c]) for v in a["variants"]], f"{rmse['kinematic'][c]['mean'][-1]:.4g}",
               f"Type {best[c]}"] for c in STATE_NAMES])
-    s.figures_present(src.directory, (("rmse_per_step.png", "Per-step RMSE ± std by loss type (Fig. 5)"),
-                                      ("trajectories_3x3.png", "Predicted vs. ground truth, three windows per type "
-                                                               "(Fig. 4)")))
-    return s
+    s.text(f"What each term costs: the step-{h} RMSE of each variant minus Type 3's, paired over the same test "
+           "windows (negative: better than the full loss), 90 % interval.")
+    s.table(["component", *[f"({variant_name(v)}) − Type 3" for v in versus if v != "kinematic"]],
+            [[c, *[f"{versus[v][c]['mean']:+.3g} [{versus[v][c]['ci90'][0]:+.3g}, {versus[v][c]['ci90'][1]:+.3g}]"
+                   for v in versus if v != "kinematic"]] for c in STATE_NAMES])
+    s.figures_present(src.directory, (("rmse_per_step.png", "Per-step test RMSE by loss type, 90 % interval "
+                                                            "(Fig. 5)"),
+                                      ("trajectories_3x3.png", "Predicted vs. ground truth, three test windows per "
+                                                               "type (Fig. 4)")))
+    return s, a
 
 
-def ppo(src: Source | None) -> Section:
-    s = Section("PPO baseline training (stable-baselines3, FTR-Bench reward)")
-    if src is None:
+def ppo(src: Source | None, ppo_cfg: DictConfig, paper: DictConfig) -> Section:
+    """``ppo_cfg``: the config the report runs with (its held-out geometry, stated beside the results)."""
+    s = Section("PPO baseline (stable-baselines3, FTR-Bench's task): budget, learning curve, chance, held-out "
+                "geometry")
+    if src is None or not (src.directory / "evaluation.json").exists():
         return _missing(s, "python -m pipeline stage=train_ppo")
     m = read_metrics(src.directory)
-    s.text(f"Source: {src.line()}. {m.get('timesteps')} environment steps; last 20 episodes: mean return "
-           f"{m.get('ppo.ep_return_mean', float('nan')):.3g}, success {m.get('ppo.success_rate', float('nan')):.2f}.")
-    s.figures_present(src.directory, (("learning_curve.png", "PPO learning curve"),))
+    ev = json.loads((src.directory / "evaluation.json").read_text())["summary"]
+    ftr = paper.ftr_bench
+    s.text(f"Source: {src.line()}. Reward and termination are FTR-Bench's crossing task (stall, chassis height, "
+           "pitch beyond 30° (45° on stairs up), roll, angular rates, +100 at the goal, −50 on roll-over; no reward "
+           "for progress at the fixed 0.30 m/s). The training budget is far below FTR-Bench's: read the comparison's "
+           "PPO rows with it.")
+    s.table(["", "environment steps", "network", "simulator"],
+            [["here", m.get("timesteps"), m.get("net_arch"), f"PyBullet, {m.get('wall_train_s', 0) / 60:.0f} min on "
+              "one CPU core"], ["FTR-Bench", ftr.steps, ftr.network, ftr.simulator],
+             ["`ppo=ftr` (opt-in)", "1 000 000", "512x512x512", "README: measured rate and wall time"]])
+    n = next(iter(ev["training"].values()))["episodes"]
+    per_terrain = n // len(ppo_cfg.terrains)
+    held = "; ".join(f"{t} " + ", ".join(f"{k} {float(v):.2f} m" for k, v in g.items() if k in ("height", "riser",
+                                                                                                   "tread"))
+                     for t, g in ppo_cfg.held_out.items())
+    s.text(f"Evaluation: the trained policy (deterministic), a uniform random policy and the geometric controller "
+           f"(its flipper rates, the env's speed) on the same env seeds: {per_terrain} per terrain, {n} per policy "
+           f"and geometry set; held-out geometry, outside every training draw: {held}.")
+    rows = []
+    for geometry, by_policy in ev.items():
+        for policy, r in by_policy.items():
+            rows.append([geometry.replace("_", "-"), policy, f"{r['return_mean']:.1f} ± {r['return_std']:.1f}",
+                         r["success_rate"], r["tipped_rate"], r["episodes"]])
+    s.table(["geometry", "policy", "return (mean ± std)", "success", "tipped", "episodes"], rows)
+    gaps = {g: ev[g]["ppo"]["return_mean"] - ev[g]["random"]["return_mean"] for g in ev}
+    s.text(f"PPO's mean return minus the random policy's: {gaps['training']:+.1f} on the training geometry, "
+           f"{gaps['held_out']:+.1f} on the held-out geometry (the geometric controller's own means: "
+           f"{ev['training']['geometric']['return_mean']:.1f} / {ev['held_out']['geometric']['return_mean']:.1f}); "
+           f"from {n} episodes each, without an interval.")
+    s.figures_present(src.directory, (("learning_curve.png", "PPO learning curve: return and success against steps, "
+                                                             "with the random policy's and the geometric controller's "
+                                                             "evaluation levels"),))
     return s
 
 

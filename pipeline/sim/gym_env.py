@@ -11,15 +11,18 @@ rates in [-1, 1] × the rate limit at a fixed forward speed (``ppo.gym.action=fl
 FTR-Bench), or the full u = [v, ω_f, ω_r] (``full``). Observation (float32): the height sequence
 relative to the chassis z, then [roll, pitch, roll rate, pitch rate, θ_f, θ_r, v].
 
-Reward per control step, after FTR-Bench (weights in ``ppo.gym.reward``):
-  + progress · Δx                       (forward progress, m)
-  − stall        if Δx < stall_dx       (not moving)
-  − pitch · max(|θ_p| − 30°, 0)²        (excess pitch)
+Reward per control step and termination: FTR-Bench's crossing task (weights in ``ppo.gym.reward``);
+no reward for progress — the speed is fixed, so what a policy earns is how it gets there:
+  − stall                 if the robot advanced ≤ stall_dx over the last stall_steps steps (stuck)
+  − height · (z − z_rest − max M_t)₊   (the chassis lifted above the highest ground it spans; z_rest:
+                                         the COM height at rest on flat ground)
+  − pitch · θ_p²          while |θ_p| > pitch_deg (per terrain: FTR-Bench allows 45° on stairs up)
   − roll · φ²
-  − rates · (φ̇² + θ̇_p²)
-  + goal         on reaching the goal;  − rollover on tipping over.
+  − rates · (φ̇², θ̇_p², ψ̇²)            (angular rates: jolts and harsh contact)
+  + goal on reaching the goal (terminates); − rollover on tipping over (terminates); the timeout truncates.
 """
 
+from collections import deque
 from typing import ClassVar
 
 import gymnasium as gym
@@ -80,7 +83,13 @@ class TrackedRobotEnv(gym.Env):
         self.cfg = cfg if cfg is not None else compose_config(list(overrides))
         self.policy = PolicyInterface(self.cfg)
         self.action_space, self.observation_space = self.policy.action_space, self.policy.observation_space
-        self.reward_weights = {k: float(v) for k, v in self.cfg.ppo.gym.reward.items()}
+        r = self.cfg.ppo.gym.reward
+        self.reward_weights = {k: float(r[k]) for k in ("stall", "stall_dx", "height", "pitch", "roll", "goal",
+                                                        "rollover")}
+        self.rate_weights = np.array(r.rates, float)
+        self.pitch_limit = np.radians(float(r.pitch_deg.get(self.cfg.terrain.name, r.pitch_deg.default)))
+        self.stall_steps = int(r.stall_steps)
+        self.z_rest = float(self.cfg.robot.track.wheel_radius) + float(self.cfg.robot.chassis.z_offset)
         self.episode: Episode | None = None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -91,17 +100,28 @@ class TrackedRobotEnv(gym.Env):
             self.episode.close()
         self.episode = Episode(self.cfg.sim, self.cfg.robot, terrain, episode_seed)
         self.last = self.episode.reset()
+        self.recent_x = deque([self.last.state[0]], maxlen=self.stall_steps + 1)
         return self.policy.observe(self.last), {}
+
+    def reward(self, before: Observation, obs: Observation) -> float:
+        """One step's reward without the terminal terms (the module docstring's terms)."""
+        w = self.reward_weights
+        self.recent_x.append(obs.state[0])
+        advanced = np.clip(np.diff(self.recent_x), 0.0, None).sum()
+        stalled = len(self.recent_x) > self.stall_steps and advanced <= w["stall_dx"]
+        lifted = max(obs.state[1] - self.z_rest - float(np.max(obs.height_sequence)), 0.0)
+        pitch = obs.state[2] if abs(obs.state[2]) > self.pitch_limit else 0.0
+        yaw_rate = (obs.yaw - before.yaw) / (obs.t - before.t)
+        rates = np.array([obs.roll_rate, obs.pitch_rate, yaw_rate]) ** 2
+        return float(-w["stall"] * stalled - w["height"] * lifted - w["pitch"] * pitch ** 2 - w["roll"] * obs.roll ** 2
+                     - self.rate_weights @ rates)
 
     def step(self, action):
         u = self.policy.command(action)
-        x_before = self.last.state[0]
+        before = self.last
         self.last = obs = self.episode.step(u)
         w = self.reward_weights
-        dx = obs.state[0] - x_before
-        excess_pitch = max(abs(obs.state[2]) - np.radians(30.0), 0.0)
-        reward = (w["progress"] * dx - w["stall"] * (dx < w["stall_dx"]) - w["pitch"] * excess_pitch**2
-                  - w["roll"] * obs.roll ** 2 - w["rates"] * (obs.roll_rate ** 2 + obs.pitch_rate ** 2))
+        reward = self.reward(before, obs)
         terminated = self.episode.success or self.episode.tipped
         if self.episode.success:
             reward += w["goal"]

@@ -7,6 +7,8 @@ job runner (``pipeline.app``) and for the stages that run others (``verify``).
 
 import importlib
 import logging
+import multiprocessing as mp
+from multiprocessing.pool import Pool
 from pathlib import Path
 from types import ModuleType
 
@@ -32,6 +34,15 @@ STAGES: dict[str, str] = {
     "report": "pipeline.stages.report",
     "verify": "pipeline.stages.verify",
 }
+
+
+def spawn_pool(workers: int) -> Pool:
+    """Worker processes for a stage's independent jobs (episodes, models), started by spawn."""
+    if mp.get_start_method(allow_none=True) not in (None, "spawn", "fork", "forkserver"):
+        # a joblib (loky) worker: spawned children inherit its start method 'loky', which plain
+        # multiprocessing cannot find, and the pool respawns them forever
+        mp.set_start_method("spawn", force=True)
+    return mp.get_context("spawn").Pool(workers)
 
 
 def load(name: str) -> ModuleType:

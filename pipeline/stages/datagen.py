@@ -11,7 +11,6 @@ dataset their config describes.
 """
 
 import json
-import multiprocessing as mp
 import time
 from pathlib import Path
 
@@ -27,6 +26,7 @@ from pipeline.results import Scalar
 from pipeline.sim.episode import Episode, Observation
 from pipeline.sim.loop import drive
 from pipeline.sim.terrain import build_terrain
+from pipeline.stages import spawn_pool
 from pipeline.tracking.mlflow import MlflowRun
 
 
@@ -66,7 +66,7 @@ def perturbed_episode(job: tuple[DictConfig, int, str, int]) -> dict[str, np.nda
                                ("state", obs.state), ("next_state", nxt.state), ("episode", episode_id),
                                ("step", len(records["step"])),
                                ("terrain_id", list(cfg.data.terrains).index(terrain_name)),
-                               ("seed", seed), ("is_test", False)):
+                               ("seed", seed), ("is_validation", False)):
                 records[key].append(value)
 
         drive(ep, perturbed, ep.reset(), record, max_steps=steps)
@@ -83,13 +83,8 @@ def generate(cfg: DictConfig, progress=None) -> Dataset:
     n_jobs = 4 * int(np.ceil(int(d.samples) / per_episode)) + 2 * int(d.workers)
     jobs = [(cfg, i, names[i % len(names)], int(rng.integers(2**31 - 1))) for i in range(n_jobs)]
     parts: list[dict[str, np.ndarray]] = []
-    if mp.get_start_method(allow_none=True) not in (None, "spawn", "fork", "forkserver"):
-        # a joblib (loky) worker: spawned children inherit its start method 'loky', which plain
-        # multiprocessing cannot find, and the pool respawns them forever
-        mp.set_start_method("spawn", force=True)
-    ctx = mp.get_context("spawn")
     total = 0
-    with ctx.Pool(int(d.workers)) as pool:
+    with spawn_pool(int(d.workers)) as pool:
         for part in pool.imap(perturbed_episode, jobs):  # ordered: the result does not depend on timing
             if len(part["u"]):
                 parts.append(part)
@@ -103,7 +98,7 @@ def generate(cfg: DictConfig, progress=None) -> Dataset:
         raise InputError(f"data.samples={d.samples}: only {total} steps from {n_jobs} episodes; "
                          "raise data.max_episode_s")
     arrays = {k: np.concatenate([p[k] for p in parts])[: int(d.samples)] for k in ds.COLUMNS}
-    arrays["is_test"] = ds.split_by_episode(arrays["episode"], float(d.test_fraction), rng)
+    arrays["is_validation"] = ds.split_by_episode(arrays["episode"], float(d.validation_fraction), rng)
     return Dataset(arrays, ds.make_card(cfg, arrays))
 
 
@@ -122,7 +117,8 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     run.log_artifact(path, "dataset")
     run.set_tags({"dataset.hash": data.card["dataset_hash"], "dataset.store": str(store)})
     card = data.card
-    return {"samples": card["samples"], "episodes": card["episodes"], "test_episodes": len(card["test_episodes"]),
-            "test_samples": int(data.arrays["is_test"].sum()), "dataset_hash": card["dataset_hash"],
+    return {"samples": card["samples"], "episodes": card["episodes"],
+            "validation_episodes": len(card["validation_episodes"]),
+            "validation_samples": int(data.arrays["is_validation"].sum()), "dataset_hash": card["dataset_hash"],
             **{f"samples_{k}": v for k, v in card["samples_per_terrain"].items()},
             "wall_generation_s": wall, "wall_samples_per_s": card["samples"] / wall}

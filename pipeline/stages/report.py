@@ -15,6 +15,7 @@ from pathlib import Path
 from omegaconf import DictConfig
 
 from pipeline.adapt.cache import LlmCache, prune
+from pipeline.kinematics.dataset import terrain_ranges
 from pipeline.report import sections as report_sections
 from pipeline.report.page import Section, write
 from pipeline.results import Scalar, read_metrics, write_ledger
@@ -66,13 +67,8 @@ def regulators(rows: list[dict]) -> str:
 
 def trained_heights(data: DictConfig) -> dict[str, tuple[float, float]]:
     """The step heights the kinematics data saw (block height, stair riser), as (low, high) by terrain."""
-    out = {}
-    for name, terrain in data.terrains.items():
-        for key in ("height", "riser"):
-            if key in terrain:
-                drawn = (terrain.get("randomize") or {}).get(key)
-                out[f"{name} {key}"] = (float(drawn[0]), float(drawn[1])) if drawn else (float(terrain[key]),) * 2
-    return out
+    return {f"{name} {key}": (lo, hi) for name, dims in terrain_ranges(data).items()
+            for key, (lo, hi) in dims.items() if key in ("height", "riser")}
 
 
 def _commit() -> str:
@@ -85,8 +81,8 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     client, exp_id = ensure_experiment(cfg)
     sources = {"compare": latest_comparison(client, exp_id),
                "generalize": latest_stage(client, exp_id, "generalize", "per_height.json"),
-               "ablation": latest_stage(client, exp_id, "ablation", "rmse_per_step.csv"),
-               "train_ppo": latest_stage(client, exp_id, "train_ppo", "metrics.json"),
+               "ablation": latest_stage(client, exp_id, "ablation", "ablation.json"),
+               "train_ppo": latest_stage(client, exp_id, "train_ppo", "evaluation.json"),
                "imu": latest_stage(client, exp_id, "imu", "metrics.json")}
     paper = cfg.report.paper
     found_sweeps = sweeps(client, exp_id)
@@ -94,12 +90,13 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     regulator = regulators(rows)
     compare_section, summary = report_sections.comparison(sources["compare"], paper, regulator)
     generalize_row = sum(r["section"] == "comparison" for r in rows) + 1  # the ledger's order: ledger_rows
+    ablation_section, ablation = report_sections.ablation(sources["ablation"], paper, Path(cfg.report.loss_search))
     sections = [compare_section,
                 report_sections.sweep(found_sweeps, sources["compare"], generalize_row + 1, regulator),
                 report_sections.generalization(sources["generalize"], paper, generalize_row, regulator,
                                                trained_heights(cfg.data)),
-                report_sections.ablation(sources["ablation"], paper),
-                report_sections.ppo(sources["train_ppo"]), report_sections.imu(sources["imu"])]
+                ablation_section,
+                report_sections.ppo(sources["train_ppo"], cfg.ppo, paper), report_sections.imu(sources["imu"])]
     now = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
     intro = Section("About this report")
     intro.text(f"Generated {now} from commit `{_commit()}` by `python -m pipeline stage=report` "
@@ -108,10 +105,11 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
                "behind a number is a row of the ledger `runs.csv` (`make verify` re-runs them).")
     report_dir = Path(cfg.report.dir)
     report_dir.mkdir(parents=True, exist_ok=True)
-    if not summary:
-        (report_dir / "comparison.json").unlink(missing_ok=True)  # never leave an older comparison behind
+    extra = {name: body for name, body in (("comparison.json", summary), ("ablation.json", ablation)) if body}
+    for name in {"comparison.json", "ablation.json"} - set(extra):
+        (report_dir / name).unlink(missing_ok=True)  # never leave an older result behind
     paths = write(report_dir, "Language-guided terrain-adaptive neural MPC — reproduction report", [intro, *sections],
-                  {"comparison.json": summary} if summary else {})
+                  extra)
     ledger = write_ledger(rows, report_dir / "runs.csv")
     exported, pruned = commit_records(cfg, rows)
     for path in [*paths[:3], ledger]:

@@ -10,12 +10,19 @@ model:
     max_epochs: 400
     patience: 60
 ablation:
-  seeds: [0, 1, 2]
+  seeds: [0, 1]
+  leave_one_out: [over]
+  test:
+    samples: 300
+  bootstrap:
+    resamples: 200
 ppo:
   total_steps: 2048
   n_steps: 256
   batch_size: 128
   checkpoint_every: 1024
+  evaluation:
+    episodes: 1
 tracking:
   mlflow:
     local_dir: ${paths.root}/.mlflow/smoke  # a database of its own: the paper report never finds a smoke run, nor the reverse

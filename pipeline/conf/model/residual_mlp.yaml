@@ -5,16 +5,18 @@ blocks: 3
 loss_type: 3             # Table I: 1 = L_fit, 2 = + L_over + L_mag + L_reg, 3 = 2 + L_sm
 loss:
   w_fit: [1.0, 1.0, 1.0, 1.0, 1.0]   # diagonal W_fit over [x, z, θ_p, θ_f, θ_r] (normalised units)
-  over: 1.0              # λ_over
-  sm: 0.5                # λ_sm
-  mag: 1.0e-3            # λ_mag
-  delta: 3.0             # δ of clip(·; δ), in output standard deviations
+  # λ_over, λ_sm, λ_mag and δ (the paper gives none): chosen on the validation episodes by
+  # `+experiment=loss_search` (8 Optuna trials, best val_score 0.1635; reports/loss_search.csv, trial 6)
+  over: 0.1560           # λ_over
+  sm: 0.1190             # λ_sm
+  mag: 7.950e-3          # λ_mag
+  delta: 3.347           # δ of clip(·; δ), in output standard deviations
   reg: 1.0e-6            # λ_reg
 train:
   lr: 1.0e-4             # Adam, the paper's
   batch_size: 2048       # the paper's
   max_epochs: 3000
-  patience: 100          # early stopping on the held-out split's fit
+  patience: 100          # early stopping on the validation split's fit
   min_delta: 1.0e-5
   anchor_lags: 12        # train on M_t frozen up to H−1 steps back (the MPC horizon)
   threads: 2             # torch CPU threads (1 in parallel multiruns)

@@ -20,7 +20,14 @@ paper:
     ppo: 67
   ablation: "Type 3 (full loss) gives the most accurate and stable rollouts for every component"
   generalize: "feasible configurations and bounded pitch at every height, no retraining"
+  ftr_bench:                # the PPO baseline's source (FTR-Bench, Isaac Sim)
+    steps: millions
+    network: 512x512x512
+    simulator: Isaac Sim, GPU
 # Where the LLM cache records of the ledger's episodes go, beside the report: the report stage exports
 # exactly those from the local cache and deletes every other record there. For reports/ that is the
 # committed cache/llm/; a report written elsewhere (report.dir=…) keeps its records beside it too.
 llm_records: ${report.dir}/../cache/llm
+# The loss-weight search behind conf/model/residual_mlp.yaml's weights: the summary.csv of a
+# `+experiment=loss_search` multirun, committed (the search is not part of `make run`).
+loss_search: ${paths.root}/reports/loss_search.csv

@@ -2,7 +2,7 @@
 defaults: [flat, _self_]
 name: multi_height
 kind: multi_height
-heights: [0.10, 0.15, 0.20]
+heights: [0.10, 0.15, 0.20, 0.25]   # 0.10 and 0.25 lie outside the training risers (data.terrains)
 length: 0.6
 gap: 1.2
 goal_x: null
