@@ -181,17 +181,29 @@ def loss_search_lines(path: Path, used: dict) -> list[str]:
     import pandas as pd
 
     trials = pd.read_csv(path)
+
+    def weights(trial: Any) -> dict[str, float]:
+        return {k.removeprefix("model.loss."): float(v) for k, v in (o.split("=") for o in str(trial.overrides).split())
+                if k.startswith("model.loss.")}
+
+    def is_used(trial: Any) -> bool:
+        return all(abs(float(used[k]) - v) <= 1e-3 * abs(v) for k, v in weights(trial).items())
+
     best = trials.loc[trials.val_score.idxmin()]
-    chosen = {k.removeprefix("model.loss."): float(v) for k, v in (o.split("=") for o in str(best.overrides).split())
-              if k.startswith("model.loss.")}
-    same = all(abs(float(used[k]) - v) <= 1e-3 * abs(v) for k, v in chosen.items())
     lines = [f"Loss weights chosen on the validation episodes by `+experiment=loss_search` ({len(trials)} Optuna "
              f"trials, each a Type-3 model scored by its step-10 open-loop error relative to the motion, "
-             f"`val_score`; best {float(best.val_score):.4g}, worst {float(trials.val_score.max()):.4g}): "
-             + ", ".join(f"{k} = {v:.3g}" for k, v in chosen.items()) + "."]
-    lines.append("The ablation trained with these weights (`conf/model/residual_mlp.yaml`)." if same else
-                 "**The ablation's weights differ from the search's best** (" + ", ".join(
-                     f"{k} = {float(used[k]):.3g}" for k in chosen) + "): the config does not record the search.")
+             f"`val_score`; best {float(best.val_score):.5g} (trial {best.job}), worst "
+             f"{float(trials.val_score.max()):.4g}): " + ", ".join(f"{k} = {v:.3g}" for k, v in weights(best).items())
+             + "."]
+    if is_used(best):
+        lines.append("The ablation trained with these weights (`conf/model/residual_mlp.yaml`).")
+    else:
+        match = [t for _, t in trials.iterrows() if is_used(t)]
+        lines.append("**The ablation's weights are not the search's best**: " + ", ".join(
+            f"{k} = {float(used[k]):.3g}" for k in weights(best)) + (
+            f" are trial {match[0].job}'s (val_score {float(match[0].val_score):.5g}, "
+            f"{float(match[0].val_score) - float(best.val_score):+.2g} from the best)." if match else
+            ", which no trial of the search had: the config does not record the search."))
     return lines
 
 

@@ -5,8 +5,10 @@ blocks: 3
 loss_type: 3             # Table I: 1 = L_fit, 2 = + L_over + L_mag + L_reg, 3 = 2 + L_sm
 loss:
   w_fit: [1.0, 1.0, 1.0, 1.0, 1.0]   # diagonal W_fit over [x, z, θ_p, θ_f, θ_r] (normalised units)
-  # λ_over, λ_sm, λ_mag and δ (the paper gives none): chosen on the validation episodes by
-  # `+experiment=loss_search` (8 Optuna trials, best val_score 0.1635; reports/loss_search.csv, trial 6)
+  # λ_over, λ_sm, λ_mag and δ (the paper gives none), from the validation episodes by `+experiment=loss_search`
+  # (8 Optuna trials, reports/loss_search.csv): these are trial 6's (val_score 0.163514), taken in place of the
+  # best, trial 7 (0.163495; over 0.1559, sm 0.1232, mag 8.052e-3, δ 3.385) by a transcription slip that the
+  # committed report was generated with and flags; the next regeneration should take trial 7's.
   over: 0.1560           # λ_over
   sm: 0.1190             # λ_sm
   mag: 7.950e-3          # λ_mag
