@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: run smoke report verify golden test test-slow lint bench
+.PHONY: run smoke report verify golden sensitivity test test-slow lint bench
 
 # `make run EXP=smoke`: the same chain at CI scale (a few minutes).
 EXP ?=
@@ -45,6 +45,14 @@ golden: $(STAMP)
 
 smoke:
 	$(MAKE) run EXP=smoke
+
+# The one-at-a-time sensitivity of the rule table's edits (the evidence behind conf/llm/rules.yaml), on
+# seeds apart from the comparison's, into reports/sensitivity/ (~15 min; not part of `make run`).
+sensitivity: $(STAMP)
+	mkdir -p reports/sensitivity
+	for c in ascend descend; do \
+	  $(PY) -m pipeline +experiment=sensitivity_$$c hydra/launcher=local_parallel || exit 1; \
+	  cp "$$(ls -d multirun/control/*/ | tail -1)sensitivity/sensitivity.json" reports/sensitivity/$$c.json; done
 
 # Regenerates the committed reports/ (= make run).
 report: run

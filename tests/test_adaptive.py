@@ -20,16 +20,52 @@ from tests.test_sim import config
 ADAPTIVE = ("stage=control", "controller=nmpc_adaptive")
 
 
+def _adaptive(cfg) -> AdaptiveNmpc:
+    mpc = NeuralMpc(cfg.controller, cfg.robot, cfg.sim, analytic_model(32, 4, 0.1))
+    return AdaptiveNmpc(mpc, LanguageRegulator(cfg.llm, cfg.adapt, 0.1, 1.0), cfg.controller.guidance, cfg.adapt,
+                        0.5, 0.6)
+
+
+def _level(t: float, pitch: float = 0.0) -> SimpleNamespace:
+    return SimpleNamespace(t=t, state=np.array([0.0, 0.0, pitch, 0.0, 0.0]))
+
+
 def test_instructions_at_start_on_persistent_class_changes_and_on_schedule(tmp_path) -> None:
     cfg = config("controller=nmpc_adaptive", f"llm.cache.dir={tmp_path}",
                  "+controller.guidance.schedule=[{at_s: 0.35, text: 'stop at the red line'}]")
-    mpc = NeuralMpc(cfg.controller, cfg.robot, cfg.sim, analytic_model(32, 4, 0.1))
-    ctrl = AdaptiveNmpc(mpc, LanguageRegulator(cfg.llm, cfg.adapt, 0.1, 1.0), cfg.controller.guidance, cfg.adapt, 0.5)
+    ctrl = _adaptive(cfg)
     classes = ["flat", "flat", "flat", "descend", "descend", "flat", "descend", "descend", "descend", "descend"]
-    issued = [ctrl._instruction(SimpleNamespace(t=0.1 * i), c) for i, c in enumerate(classes)]
+    issued = [ctrl._instruction(_level(0.1 * i), c) for i, c in enumerate(classes)]
     on = cfg.controller.guidance.on_class
     assert issued == [on.flat, None, None, None, "stop at the red line", None, None, None, on.descend, None]
     ctrl.regulator.close()
+
+
+def test_no_instruction_mid_climb_the_change_waits_until_the_robot_levels(tmp_path) -> None:
+    cfg = config("controller=nmpc_adaptive", f"llm.cache.dir={tmp_path}")
+    ctrl, limit = _adaptive(cfg), cfg.controller.guidance.max_pitch_rad
+    pitch = [0.0, 0.5, 0.5, 0.5, 0.5, 0.5, 0.0, 0.0, 0.0]  # climbing, then level on the landing
+    classes = ["ascend", "flat", "flat", "flat", "flat", "flat", "flat", "flat", "flat"]
+    issued = [ctrl._instruction(_level(0.1 * i, p), c) for i, (p, c) in enumerate(zip(pitch, classes, strict=True))]
+    assert pitch[1] > limit and issued[:6] == [cfg.controller.guidance.on_class.ascend, *[None] * 5]
+    assert issued[6:] == [None, None, cfg.controller.guidance.on_class.flat]  # persisted hold_cycles once level
+    ctrl.regulator.close()
+
+
+def test_the_footprint_decides_the_class_front_edge_first() -> None:
+    from pipeline.adapt.prompt import terrain_summary
+
+    cfg = config("controller=nmpc_adaptive")
+    offsets = np.arange(-32, 33) * 0.0625
+    summary = lambda h: terrain_summary(h, 0.0625, 0.55, 0.6, cfg.adapt.prompt)  # noqa: E731
+    assert summary(np.where(offsets > 0.9, 0.2, 0.0)).terrain_class == "flat"  # beyond the front tip
+    rise = summary(np.where(offsets > 0.5, 0.2, 0.0))
+    assert rise.terrain_class == "ascend" and rise.step_height_m == pytest.approx(0.2)
+    # on a block: a rise under the rear half, a drop ahead of the front tip's reach → descend
+    block = summary(np.where((offsets > -0.4) & (offsets < 0.45), 0.2, 0.0))
+    assert block.terrain_class == "descend" and block.edge_distance_m > 0
+    # the rear half still on the last step of a descent: not flat yet
+    assert summary(np.where(offsets < -0.3, 0.17, 0.0)).terrain_class == "descend"
 
 
 def _adaptive_run(out: Path, weights: Path, cache_dir: Path, mlflow_db: str, *extra: str, env=None):
@@ -52,7 +88,7 @@ def test_closed_loop_records_then_replays_offline_identically(tmp_path, trained_
     second, replayed = _adaptive_run(tmp_path / "b", trained_weights, cache_dir, mlflow_db, "terrain=block",
                                      "llm.cache.mode=replay", env=offline_env())
     assert first["success"] and first["adapt_instructions"] >= 2 and first["adapt_applied"] >= 2
-    assert first["lambda_final.v_ref"] != pytest.approx(0.30)  # guidance changed λ
+    assert any(u["after"] != u["before"] for u in updates)  # guidance changed λ
     assert {k: v for k, v in first.items() if not k.startswith("wall_")} == \
         {k: v for k, v in second.items() if not k.startswith("wall_")}
     assert [(u["cycle"], u["after"]) for u in updates] == [(u["cycle"], u["after"]) for u in replayed]
@@ -80,7 +116,7 @@ def test_the_committed_cache_replays_the_first_instruction_offline(tmp_path, tra
     (cache_dir / "llm").symlink_to(REPO / "cache" / "llm")
     _, updates = _adaptive_run(tmp_path / "run", trained_weights, cache_dir, mlflow_db, "terrain=stairs_down",
                                "llm.cache.mode=replay", "sim.timeout_s=0.3", env=offline_env())
-    assert len(updates) == 1 and updates[0]["cached"] and updates[0]["after"] != updates[0]["before"]
+    assert len(updates) == 1 and updates[0]["cached"] and "flat-efficient" in updates[0]["response"]
 
 
 def test_a_replay_miss_stops_the_run_with_the_key(tmp_path, trained_weights, mlflow_db) -> None:
@@ -109,11 +145,22 @@ def test_no_trace_of_the_api_key_after_a_recorded_run(tmp_path, trained_weights)
                    if p.is_file()), "a base URL in the cache"
 
 
-def test_guidance_needs_every_class_and_the_freeze_is_a_zero_command(tmp_path) -> None:
+def test_guidance_needs_every_class(tmp_path) -> None:
     cfg = config("controller=nmpc_adaptive", f"llm.cache.dir={tmp_path}", "~controller.guidance.on_class.descend")
-    mpc = NeuralMpc(cfg.controller, cfg.robot, cfg.sim, analytic_model(32, 4, 0.1))
     from pipeline.errors import ConfigError
 
     with pytest.raises(ConfigError, match="descend"):
-        AdaptiveNmpc(mpc, LanguageRegulator(cfg.llm, cfg.adapt, 0.1, 1.0), cfg.controller.guidance, cfg.adapt, 0.5)
-    assert np.all(mpc.hold() == 0) and mpc.plan is None
+        _adaptive(cfg)
+
+
+def test_the_freeze_holds_the_last_command_and_keeps_the_shifted_plan() -> None:
+    cfg = config("controller=nmpc_fixed", "terrain=flat")
+    mpc = NeuralMpc(cfg.controller, cfg.robot, cfg.sim, analytic_model(32, 4, 0.1))
+    from tests.test_nmpc import run_closed_loop
+
+    run_closed_loop(cfg, mpc, steps=20)
+    u, plan = mpc.u_prev.copy(), mpc.plan.copy()
+    assert u[0] > 0.2  # moving
+    held = mpc.hold()
+    assert np.array_equal(held, u) and np.array_equal(mpc.u_prev, u)  # no jolt, no zero in B_t
+    assert np.array_equal(mpc.plan[:-1], plan[1:]) and np.array_equal(mpc.plan[-1], plan[-1])

@@ -36,14 +36,20 @@ def test_the_smoke_chain_end_to_end(tmp_path) -> None:
     assert proc.returncode == 0, proc.stderr[-3000:]
     # the ledger: every episode behind the report, and exactly the LLM records they used beside it
     ledger = read_ledger(tmp_path / "report" / "runs.csv")
-    assert [r["section"] for r in ledger] == ["comparison"] * 12 + ["generalization", "sweep"]
+    assert [r["section"] for r in ledger] == ["comparison"] * 21 + ["generalization", "sweep"]
     used = {k for r in ledger for k in r["llm_keys"].split()}
     assert used and {p.stem for p in (tmp_path / "report" / "llm").glob("*.json")} == used
     assert all(r["llm_keys"] for r in ledger if r["controller"] == "nmpc_adaptive")
+    assert not any(r["llm_keys"] for r in ledger if r["controller"] == "nmpc_freeze_only")  # freezes, no questions
     assert all(json.loads(r["overrides"]) == {"+experiment": "smoke"} for r in ledger if r["section"] != "sweep")
 
     summary = json.loads((tmp_path / "report" / "comparison.json").read_text())
-    assert set(summary["aggregate"]) == {"nmpc_adaptive", "nmpc_fixed", "ppo", "geometric"}
+    assert set(summary["aggregate"]) == {"nmpc_adaptive", "nmpc_fixed", "ppo"}  # the paper's three
+    assert set(summary["aggregate_physical"]) == {"nmpc_adaptive", "nmpc_fixed", "ppo", "geometric", "nmpc_freeze_only",
+                                                  "nmpc_oracle_ascend", "nmpc_oracle_descend"}
+    assert summary["statistics"]["repeats_per_cell"] == 1
+    assert {"nmpc_adaptive_vs_nmpc_fixed", "nmpc_adaptive_vs_ppo", "nmpc_freeze_only_vs_nmpc_fixed"} <= \
+        set(summary["statistics"]["improvement_physical_pct"])
     assert set(summary["terrains"]) == {"block", "stairs_up", "stairs_down"}
     for rows in summary["terrains"].values():
         for r in rows.values():
@@ -51,7 +57,7 @@ def test_the_smoke_chain_end_to_end(tmp_path) -> None:
     # provenance names ledger rows, not ids in a database the reader does not have
     entries = [(t, m, e) for t, methods in summary["provenance"]["runs"].items() for m, es in methods.items()
                for e in es]
-    assert sorted(e["ledger_row"] for *_, e in entries) == list(range(1, 13))
+    assert sorted(e["ledger_row"] for *_, e in entries) == list(range(1, 22))
     for terrain, method, e in entries:
         row = ledger[e["ledger_row"] - 1]
         assert (row["terrain"], row["controller"], int(row["repeat"])) == (terrain, method, e["repeat"])
@@ -65,6 +71,7 @@ def test_the_smoke_chain_end_to_end(tmp_path) -> None:
     assert "| stairs_down | optuna | 2 |" in page and "Not run yet" not in page
     # each paper claim with a verdict in words; the regulator named; no ids of a database the reader lacks
     assert page.count("Paper claim") == 4 and page.count("a deterministic rule table") >= 3
+    assert "the freezes' cost" in page and "Event-aligned view" in page
     assert "MLflow run" not in page
     figures = sorted(p.name for p in (tmp_path / "report" / "figures").iterdir())
     assert len(figures) >= 8 and all(f"](figures/{f})" in page for f in figures)

@@ -55,14 +55,56 @@ def test_aggregate_and_improvement() -> None:
     assert improvements({"a": 0.0, "b": 0.0})["a"]["b"] != improvements({"a": 0.0, "b": 0.0})["a"]["b"]  # NaN
 
 
+def test_the_paper_normalisation_ranges_over_the_paper_methods_only() -> None:
+    rows = runs([("t", "a", [0.1] * 6), ("t", "b", [0.3] * 6), ("t", "geometric", [0.0] * 6)])
+    table = penalties(rows, SCALES, ["a", "b"]).set_index("method")
+    assert table.loc["a", "aggregate_paper"] == 0 and table.loc["b", "aggregate_paper"] == 1  # geometric's 0 ignored
+    assert np.isnan(table.loc["geometric", "aggregate_paper"]) and table.loc["geometric", "aggregate_physical"] == 0
+    assert set(aggregate(table.reset_index(), "paper")) == {"a", "b"}
+
+
+def _paired(effect: float, repeats: int, seed: int = 0) -> pd.DataFrame:
+    """Two methods on two terrains, b's indicators ``effect`` × a's plus shared per-seed noise."""
+    rng, rows = np.random.default_rng(seed), []
+    for terrain in ("t1", "t2"):
+        for r in range(repeats):
+            base = rng.uniform(0.5, 1.5, 6)
+            for method, scale in (("a", 1.0), ("b", effect)):
+                rows.append({"terrain": terrain, "method": method, "repeat": r, "success": 1.0,
+                             **dict(zip(INDICATORS, base * scale, strict=True))})
+    return pd.DataFrame(rows)
+
+
+def test_paired_intervals_resolve_a_shared_noise_effect_and_cover_zero_without_one() -> None:
+    from pipeline.metrics.comparison import statistics
+
+    _, block = statistics(_paired(1.25, 10), SCALES, 500, 0, ours="a", reference="b")
+    imp = block["improvement_physical_pct"]["a_vs_b"]
+    assert block["repeats_per_cell"] == 10 and imp["n_pairs"] == 20
+    assert imp["mean"] == pytest.approx(20.0) and imp["ci90"][0] == pytest.approx(20.0)  # paired: noise cancels
+    noisy = _paired(1.0, 10).assign(max_abs_az=lambda d: d.max_abs_az * np.random.default_rng(1).uniform(0.8, 1.2,
+                                                                                                         len(d)))
+    lo, hi = statistics(noisy, SCALES, 500, 0, "a", "b")[1]["improvement_physical_pct"]["a_vs_b"]["ci90"]
+    assert lo < 0 < hi and hi - lo < 10
+
+
 def test_a_tiny_comparison_multirun_writes_the_table_and_json(tmp_path, mlflow_db, trained_weights) -> None:
-    proc = run_cli("+experiment=compare", "terrain=block", "controller=geometric,nmpc_fixed", "repeat=0,1",
-                   f"model.weights={trained_weights}", f"hydra.sweep.dir={tmp_path}", mlflow_uri=mlflow_db)
+    proc = run_cli("+experiment=compare", "terrain=block", "controller=geometric,nmpc_fixed,nmpc_adaptive",
+                   "repeat=0,1", f"model.weights={trained_weights}", f"hydra.sweep.dir={tmp_path}",
+                   f"llm.cache.dir={tmp_path / 'cache'}", "llm.cache.mode=record", mlflow_uri=mlflow_db)
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = tmp_path / "comparison"
     summary = json.loads((out / "comparison.json").read_text())
-    assert set(summary["aggregate"]) == {"geometric", "nmpc_fixed"}
+    assert set(summary["aggregate"]) == {"nmpc_fixed", "nmpc_adaptive"}  # geometric: physical only
+    assert set(summary["aggregate_physical"]) == {"geometric", "nmpc_fixed", "nmpc_adaptive"}
     assert summary["terrains"]["block"]["geometric"]["repeats"] == 2
+    stats = summary["statistics"]
+    assert stats["repeats_per_cell"] == 2
+    imp = stats["improvement_physical_pct"]["nmpc_adaptive_vs_nmpc_fixed"]
+    assert imp["n_pairs"] == 2 and imp["ci90"][0] <= imp["mean"] <= imp["ci90"][1]
+    lo, hi = summary["terrains"]["block"]["nmpc_fixed"]["ci90"]["aggregate_physical"]
+    assert lo <= summary["terrains"]["block"]["nmpc_fixed"]["aggregate_physical"] <= hi
+    assert summary["events"]["block"] and all(e["instructions"] >= 1 for e in summary["events"]["block"].values())
     assert "| block | nmpc_fixed |" in (out / "comparison.md").read_text()
     assert all((out / f).stat().st_size > 0 for f in ("penalties_paper.png", "penalties_physical.png",
                                                        "raw_indicators.png", "comparison.csv"))
@@ -70,12 +112,13 @@ def test_a_tiny_comparison_multirun_writes_the_table_and_json(tmp_path, mlflow_d
 
     parent = parent_run_id_for(tmp_path)
     assert "comparison.json" in {f.path for f in MlflowClient(mlflow_db).list_artifacts(parent)}
-    assert len([r for r in mlflow_runs(mlflow_db) if r.data.tags.get("mlflow.parentRunId") == parent]) == 4
+    assert len([r for r in mlflow_runs(mlflow_db) if r.data.tags.get("mlflow.parentRunId") == parent]) == 6
     # the same table again from the finished sweep with stage=compare
     proc = run_cli("stage=compare", f"compare.sweep_dir={tmp_path}", mlflow_uri=mlflow_db, out_dir=tmp_path / "c")
     assert proc.returncode == 0, proc.stderr[-2000:]
     metrics = json.loads((tmp_path / "c" / "metrics.json").read_text())
-    assert metrics["aggregate.geometric"] == pytest.approx(summary["aggregate"]["geometric"])
+    assert metrics["aggregate_physical.geometric"] == pytest.approx(summary["aggregate_physical"]["geometric"])
+    assert metrics["aggregate.nmpc_fixed"] == pytest.approx(summary["aggregate"]["nmpc_fixed"])
 
 
 def test_ppo_trains_stores_and_drives(tmp_path, mlflow_db) -> None:
@@ -103,3 +146,19 @@ def test_ppo_trains_stores_and_drives(tmp_path, mlflow_db) -> None:
     proc = run_cli("stage=control", "controller=ppo", f"ppo.store={tmp_path / 'none'}", "sim.timeout_s=1",
                    mlflow_uri=mlflow_db, out_dir=tmp_path / "missing")
     assert proc.returncode == 2 and "run stage=train_ppo first" in proc.stderr
+
+
+def test_the_sensitivity_table_pairs_each_probe_with_lambda_0_on_the_same_repeats(tmp_path) -> None:
+    from pipeline.metrics.comparison import write_sensitivity
+
+    rows = _paired(0.8, 10).query("terrain == 't1'").assign(
+        method="nmpc_oracle_ascend", probe=lambda d: np.where(d.index % 2 == 0, "[]", "[v_ref]"),
+        oracle_class="ascend", time_to_goal_s=12.0)
+    summary, paths = write_sensitivity(rows, SCALES, 300, 0, tmp_path)
+    probe = summary["probes"]["[v_ref]"]
+    assert summary["repeats"] == list(range(10)) and probe["episodes"] == 10
+    assert probe["improvement_physical_pct"]["mean"] == pytest.approx(20.0)  # 0.8 × λ_0's indicators
+    assert summary["probes"]["[]"]["improvement_physical_pct"]["ci90"] == [0.0, 0.0]
+    assert "| [v_ref] | 1.00 |" in paths[1].read_text()
+    with pytest.raises(Exception, match="no λ_0 jobs"):
+        write_sensitivity(rows[rows.probe != "[]"], SCALES, 300, 0, tmp_path)

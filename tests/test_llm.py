@@ -127,7 +127,7 @@ def test_only_allow_listed_sampling_parameters() -> None:
 def _update(fake: FakeLlm, provider: str, tmp_path: Path, content: str, instruction: str = "Descend gently."):
     fake.default = ("ok", content)
     reg = LanguageRegulator(llm_config(provider, url_of(fake, provider), tmp_path), CFG.adapt, 0.1, 1.0)
-    terrain = terrain_summary(STAIRS_DOWN, 0.0625, 0.5, CFG.adapt.prompt)
+    terrain = terrain_summary(STAIRS_DOWN, 0.0625, 0.5, 0.6, CFG.adapt.prompt)
     new, record = reg.update(instruction, 0.0, 0, np.array([0.0, 0.2, 0.0, 0.1, 0.1]), np.array([0.12, 0, 0]),
                              HISTORY, terrain, PAPER)
     reg.close()
@@ -197,7 +197,7 @@ def _answer(text: str = '{"v_ref": 0.2}') -> Completion:
 def test_replay_miss_names_the_key_and_the_prompt(tmp_path, no_network) -> None:
     req = LlmRequest("dashscope", "qwen-plus", TEMPLATE_VERSION,
                      build_messages(SYSTEM, "Descend the stairs gently.", np.zeros(5), np.zeros(3), HISTORY,
-                                    terrain_summary(STAIRS_DOWN, 0.0625, 0.5, CFG.adapt.prompt), PAPER, S), {})
+                                    terrain_summary(STAIRS_DOWN, 0.0625, 0.5, 0.6, CFG.adapt.prompt), PAPER, S), {})
     with LlmCache(tmp_path, "replay") as c, pytest.raises(CacheMiss) as err:
         c.complete(req, _never, has_json_object)
     message = str(err.value)
@@ -289,7 +289,7 @@ def test_rules_is_labelled_and_keyed_by_its_table() -> None:
     changed = OmegaConf.merge(CFG.llm, {"rules": [{"name": "x", "terrain": ["flat"], "edits": {"v_ref": 0.1}}]})
     assert rules.model != RulesClient(changed).model
     messages = build_messages(SYSTEM, "Descend the stairs gently, avoid impacts.", np.zeros(5), np.zeros(3), HISTORY,
-                              terrain_summary(STAIRS_DOWN, 0.0625, 0.5, CFG.adapt.prompt), PAPER, S)
+                              terrain_summary(STAIRS_DOWN, 0.0625, 0.5, 0.6, CFG.adapt.prompt), PAPER, S)
     text = rules(LlmRequest("rules", rules.model, TEMPLATE_VERSION, messages), 1.0).text
     assert "not an LLM" in text and "descend-gently" in text and has_json_object(text)
 

@@ -44,6 +44,26 @@ def test_tracks_the_speed_reference_within_every_bound() -> None:
     assert np.all(mpc.predicted[:, 2:] >= mpc.s_lb[2:] - 1e-6) and np.all(mpc.predicted[:, 2:] <= mpc.s_ub[2:] + 1e-6)
 
 
+def test_the_ramp_starts_at_the_measured_speed_and_du_max_limits_the_speed_alone() -> None:
+    """Eq. 14's v_0 is the measured speed (floored at the paper's initial command); Table III's Δu_max
+    rate-limits the speed channel, the flippers keep their own limit."""
+    from dataclasses import replace
+
+    cfg = config("controller=nmpc_fixed", "terrain=flat", "controller.params.du_max=0.05")
+    mpc = NeuralMpc(cfg.controller, cfg.robot, cfg.sim, analytic_model(32, 4, 0.1))
+    with Episode(cfg.sim, cfg.robot, build_terrain(cfg.terrain, D_M), 0) as ep:
+        obs = ep.reset()
+    dt, v_ref, H = mpc.dt, mpc.params.v_ref, mpc.H
+    for measured, start in ((0.42, 0.42), (0.0, cfg.controller.v0)):
+        rates = obs.rates.copy()
+        rates[0] = measured
+        s_ref, _ = mpc.references(replace(obs, rates=rates))
+        assert np.diff(s_ref[:, 0])[0] / dt == pytest.approx(start + (v_ref - start) / H)
+    alpha, flipper = mpc.params.alpha_sm, cfg.controller.flipper_du_max
+    u = mpc.rate_limited(np.array([0.5, 1.0, -1.0]), np.zeros(3))
+    assert u == pytest.approx([alpha * 0.05, alpha * flipper, -alpha * flipper])
+
+
 def test_a_lambda_change_takes_effect_without_a_rebuild() -> None:
     cfg = config("controller=nmpc_fixed", "terrain=flat")
     mpc = NeuralMpc(cfg.controller, cfg.robot, cfg.sim, analytic_model(32, 4, 0.1))

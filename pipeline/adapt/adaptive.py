@@ -1,10 +1,13 @@
 """The language-guided terrain-adaptive NMPC (Algorithm 1): the neural MPC of ``nmpc.py`` plus the
 regulator. Instructions come from the episode config (``controller.guidance``): one per terrain
-class ahead (flat / ascend / descend), issued at t = 0 and whenever the class changes and persists
-``hold_cycles`` cycles, plus optional timed instructions. On a new instruction the controller
-freezes actuation (zero command) for that cycle while the guarded update is applied — the request
-runs synchronously within ``llm.deadline_s``, so in simulated time a freeze lasts one cycle — and
-λ persists until the next instruction.
+class under the footprint (flat / ascend / descend, ``prompt.terrain_summary``), issued at t = 0 and
+whenever the class changes and persists ``hold_cycles`` cycles, never while |pitch| exceeds
+``max_pitch_rad`` (mid-climb or mid-descent: the change waits until the robot levels), plus optional
+timed instructions. On a new instruction the controller freezes actuation for that cycle — the last
+command held, the plan shifted (``NeuralMpc.hold``) — while the guarded update is applied: the request
+runs synchronously within ``llm.deadline_s``, so in simulated time a freeze lasts one cycle; λ persists
+until the next instruction. ``guidance.edits: false`` keeps every instruction and freeze but asks no
+regulator (an empty rule table: λ stays λ_0), the attribution row that prices the freezes alone.
 """
 
 import json
@@ -31,7 +34,7 @@ class AdaptiveNmpc(Controller):
     """``mpc``: the fixed NMPC (``pipeline.control.nmpc.NeuralMpc``), whose λ the regulator edits."""
 
     def __init__(self, mpc: Any, regulator: LanguageRegulator, guidance: DictConfig, adapt: DictConfig,
-                 track_length: float):
+                 track_length: float, reach: float):
         missing = set(CLASSES) - set(guidance.on_class)
         if missing:
             raise ConfigError(f"controller.guidance.on_class: no instruction for {sorted(missing)}")
@@ -39,14 +42,17 @@ class AdaptiveNmpc(Controller):
         self.mpc, self.regulator = mpc, regulator
         self.on_class = {c: str(guidance.on_class[c]) for c in CLASSES}
         self.schedule = sorted((float(e.at_s), str(e.text)) for e in guidance.schedule)
-        self.hold_cycles = int(guidance.hold_cycles)
-        self.prompt_cfg, self.track_length = adapt.prompt, track_length
+        self.hold_cycles, self.max_pitch = int(guidance.hold_cycles), float(guidance.max_pitch_rad)
+        self.edits = bool(guidance.edits)
+        self.prompt_cfg, self.track_length, self.reach = adapt.prompt, track_length, reach
         self.active_class: str | None = None
         self._candidate, self._count, self.cycle = None, 0, 0
         self.updates: list[Update] = []
         self.frozen = False  # this cycle's command was the freeze
 
     def _instruction(self, obs: Observation, terrain_class: str) -> str | None:
+        if self.active_class is not None and abs(float(obs.state[2])) > self.max_pitch:
+            return None  # mid-climb or mid-descent: whatever changed waits until the robot levels
         if self.schedule and obs.t >= self.schedule[0][0]:
             return self.schedule.pop(0)[1]
         if self.active_class is None:
@@ -63,15 +69,18 @@ class AdaptiveNmpc(Controller):
         return self.on_class[terrain_class]
 
     def __call__(self, obs: Observation) -> np.ndarray:
-        terrain = terrain_summary(obs.height_sequence, self.mpc.d_m, self.track_length, self.prompt_cfg)
+        terrain = terrain_summary(obs.height_sequence, self.mpc.d_m, self.track_length, self.reach, self.prompt_cfg)
         instruction = self._instruction(obs, terrain.terrain_class)
         self.cycle += 1
         self.frozen = instruction is not None
         if not self.frozen:
             return self.mpc(obs)
-        params, update = self.regulator.update(instruction, obs.t, self.cycle - 1, obs.state, self.mpc.u_prev,
-                                               obs.history, terrain, self.mpc.params)
-        self.mpc.set_params(params)
+        if self.edits:
+            params, update = self.regulator.update(instruction, obs.t, self.cycle - 1, obs.state, self.mpc.u_prev,
+                                                   obs.history, terrain, self.mpc.params)
+            self.mpc.set_params(params)
+        else:
+            update = self.regulator.unasked(instruction, obs.t, self.cycle - 1, terrain, self.mpc.params)
         self.updates.append(update)
         return self.mpc.hold()
 

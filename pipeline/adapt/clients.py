@@ -176,16 +176,21 @@ class RulesClient:
         table = json.dumps(self.rules, sort_keys=True, separators=(",", ":"))
         self.model = f"{llm.model}-{hashlib.sha256(table.encode()).hexdigest()[:10]}"
 
-    def __call__(self, request: LlmRequest, timeout_s: float) -> Completion:
-        t0 = time.perf_counter()
-        context = context_of(request.messages)
-        terrain, instruction = context["terrain"]["class"], context["instruction"].lower()
-        matched, edits = [], {}
+    def edits_for(self, terrain: str, instruction: str) -> tuple[list[str], dict[str, float]]:
+        """(the names of the rules that match, their edits merged in order) for a class and an instruction."""
+        matched, edits, instruction = [], {}, instruction.lower()
         for rule in self.rules:
             words = rule.get("keywords") or []
             if terrain in rule["terrain"] and (not words or any(w.lower() in instruction for w in words)):
                 matched.append(rule["name"])
                 edits.update(rule["edits"])
+        return matched, edits
+
+    def __call__(self, request: LlmRequest, timeout_s: float) -> Completion:
+        t0 = time.perf_counter()
+        context = context_of(request.messages)
+        terrain = context["terrain"]["class"]
+        matched, edits = self.edits_for(terrain, context["instruction"])
         text = (f"Rule-based regulator (not an LLM); terrain class {terrain!r}; matched rules: "
                 f"{', '.join(matched) or 'none'}.\n```json\n{json.dumps(edits, sort_keys=True)}\n```")
         return Completion(text, self.model, "stop", {}, time.perf_counter() - t0, "rules")

@@ -20,7 +20,7 @@ from omegaconf import DictConfig
 from pipeline.adapt.gate import EditableSet
 from pipeline.params import INPUT_NAMES, STATE_NAMES, NmpcParams
 
-TEMPLATE_VERSION = "nmpc-edit-v1"
+TEMPLATE_VERSION = "nmpc-edit-v2"
 
 SYSTEM = """\
 You are the terrain-adaptation assistant of an articulated tracked robot (two tracks, a front and a \
@@ -36,8 +36,9 @@ with state s = [x, z, pitch θ_p, front flipper θ_f, rear flipper θ_r], input 
 W = diag(W_fwd, W_z, W_pitch, W_front, W_rear), R = diag(R_v, R_front, R_rear), W_e = @WE@.
 The x reference ramps the speed towards v_ref; z and pitch follow the terrain; flipper references
 come from the terrain geometry. The flipper feedforward is u_ff = K_P (θ_ref − θ) − K_D θ̇ (gains
-Kp_front, Kd_front, Kp_rear, Kd_rear). Applied commands are clipped, rate-limited by du_max per step
-and smoothed: u = alpha_sm · u_new + (1 − alpha_sm) · u_prev.
+Kp_front, Kd_front, Kp_rear, Kd_rear). Applied commands are clipped, rate-limited (the speed by du_max
+per step, the flipper rates by a fixed limit) and smoothed: u = alpha_sm · u_new + (1 − alpha_sm) · u_prev.
+The terrain is summarised under the robot's footprint, flipper tip to flipper tip.
 
 Reply with exactly one JSON object. Its keys are a subset of the parameter names in the context's
 "parameters" dictionary and its values are numbers inside the given bounds. Leave out parameters
@@ -54,37 +55,47 @@ def system_message(control_dt: float, terminal_scale: float) -> str:
 
 @dataclass(frozen=True)
 class TerrainSummary:
-    """M_t ahead of the robot, relative to the ground under its centre."""
+    """M_t under the robot's footprint (flipper tip to flipper tip), relative to the ground under its centre."""
 
-    terrain_class: str      # flat | ascend | descend
-    step_height_m: float    # largest height change ahead (signed)
-    edge_distance_m: float  # distance to the first change larger than the edge tolerance (−1: none)
+    terrain_class: str      # flat | ascend | descend: the edge nearest the front tip (none: flat)
+    step_height_m: float    # that edge's height change (signed)
+    edge_distance_m: float  # its distance from the centre, negative behind it (−1 with no edge: flat)
     slope_deg: float        # terrain slope over the track length at the robot
-    profile_m: list[float]  # the height ahead every ``stride`` bins
+    profile_m: list[float]  # the height under the footprint, rear tip to front tip, every ``stride`` bins
 
     def as_dict(self) -> dict:
         return {"class": self.terrain_class, "step_height_m": self.step_height_m,
                 "edge_distance_m": self.edge_distance_m, "slope_deg": self.slope_deg,
-                "profile_ahead_m": self.profile_m}
+                "profile_footprint_m": self.profile_m}
 
 
-def terrain_summary(height_sequence: np.ndarray, d_m: float, track_length: float,
+def footprint_reach(robot: DictConfig) -> float:
+    """How far the footprint reaches either side of the centre: half the wheel base plus a flipper."""
+    return float(robot.track.wheel_base) / 2 + float(robot.flipper.length)
+
+
+def terrain_summary(height_sequence: np.ndarray, d_m: float, track_length: float, reach: float,
                     prompt_cfg: DictConfig) -> TerrainSummary:
-    """Classify M_t: a rise or drop beyond ``edge_tolerance`` within ``lookahead_m`` ahead."""
+    """Classify M_t by what lies under the footprint (± ``reach``): scanning from the front tip back, the
+    first height change beyond ``edge_tolerance`` between neighbouring bins is a rise (ascend) or a drop
+    (descend); none anywhere under the footprint is flat. So a climb is announced when the front tip
+    meets the step, and flat ground only once the rear tip has left the last step."""
     n_m = (len(height_sequence) - 1) // 2
     offsets = np.arange(-n_m, n_m + 1) * d_m
     rel = np.asarray(height_sequence, float) - height_sequence[n_m]
-    ahead = (offsets >= 0) & (offsets <= float(prompt_cfg.lookahead_m))
-    tol = float(prompt_cfg.edge_tolerance)
-    h = rel[ahead]
-    step = float(h[np.argmax(np.abs(h))])
-    beyond = np.flatnonzero(np.abs(h) > tol)
-    terrain_class = "flat" if not len(beyond) else ("ascend" if h[beyond[0]] > 0 else "descend")
+    foot = np.flatnonzero(np.abs(offsets) <= reach)
+    h = rel[foot]
+    edges = np.flatnonzero(np.abs(np.diff(h)) > float(prompt_cfg.edge_tolerance))
     half = track_length / 2
     slope = np.degrees(np.arctan2(np.interp(half, offsets, rel) - np.interp(-half, offsets, rel), 2 * half))
-    stride = int(prompt_cfg.profile_stride)
-    return TerrainSummary(terrain_class, round(step, 3), round(float(offsets[ahead][beyond[0]]), 3) if len(beyond)
-                          else -1.0, round(float(slope), 1), [round(float(v), 3) for v in h[::stride]])
+    profile = [round(float(v), 3) for v in h[::int(prompt_cfg.profile_stride)]]
+    if not len(edges):
+        return TerrainSummary("flat", 0.0, -1.0, round(float(slope), 1), profile)
+    front = edges[-1]
+    step = float(h[front + 1] - h[front])
+    where = float(offsets[foot][front] + offsets[foot][front + 1]) / 2
+    return TerrainSummary("ascend" if step > 0 else "descend", round(step, 3), round(where, 3),
+                          round(float(slope), 1), profile)
 
 
 def history_summary(history: np.ndarray) -> dict:

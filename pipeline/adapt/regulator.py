@@ -62,6 +62,11 @@ class LanguageRegulator:
             self._client = make_client(self.llm)
         return complete(self._client, request, self.llm)
 
+    def unasked(self, instruction: str, t: float, cycle: int, terrain: TerrainSummary, params: NmpcParams) -> Update:
+        """An instruction the regulator is not asked about (``guidance.edits: false``): λ_{t−1} kept."""
+        before = self.editable.values(params)
+        return Update(t, cycle, instruction, terrain.as_dict(), before=before, after=before)
+
     def update(self, instruction: str, t: float, cycle: int, state: np.ndarray, u: np.ndarray, history: np.ndarray,
                terrain: TerrainSummary, params: NmpcParams) -> tuple[NmpcParams, Update]:
         before = self.editable.values(params)

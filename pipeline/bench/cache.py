@@ -15,7 +15,7 @@ from omegaconf import DictConfig, OmegaConf
 from pipeline.adapt.cache import LlmCache, request_key
 from pipeline.adapt.clients import LlmRequest, complete, make_client
 from pipeline.adapt.gate import has_json_object
-from pipeline.adapt.prompt import TEMPLATE_VERSION, build_messages, terrain_summary
+from pipeline.adapt.prompt import TEMPLATE_VERSION, build_messages, footprint_reach, terrain_summary
 from pipeline.adapt.regulator import LanguageRegulator
 from pipeline.errors import ConfigError
 from pipeline.params import NmpcParams
@@ -39,7 +39,8 @@ def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int], list[Ro
     for _ in range(int(b.entries)):
         step = rng.uniform(-0.25, 0.25)
         heights = np.where(np.arange(2 * n_m + 1) > n_m + rng.integers(2, 12), step, 0.0)
-        terrain = terrain_summary(heights, d_m, float(cfg.robot.track.wheel_base), cfg.adapt.prompt)
+        terrain = terrain_summary(heights, d_m, float(cfg.robot.track.wheel_base), footprint_reach(cfg.robot),
+                                  cfg.adapt.prompt)
         state, u = rng.normal(size=5) * 0.1, rng.normal(size=3) * 0.1
         history = rng.normal(size=(int(cfg.sim.sensing.history), 8)) * 0.1
         contexts.append((state, u, history, terrain))

@@ -22,16 +22,15 @@ NumPy arrays: no Python between the model, the condensing, the QP and the line s
 iterations is the smallest whose closed-loop cost is level with the converged SQP's (target: within
 1 %, ``bench=nmpc``) inside the 1 ms cycle; the README has the measurements.
 
-References (GenerateReference(M)): x from the ramped speed (eq. 14), the ramp reaching v_ref at
-the last stage and starting from the last command, never below v_0 (the paper's initial command) —
-from the measured speed, as the paper writes, the first input equals that speed, so a robot slowed
-by an obstacle never accelerates again; and a ramp from a near-zero command (after a stop or the
-adaptive controller's freeze) asks for so little progress that, in front of a step, not pitching
-up is cheaper than moving: the robot stalls;
+References (GenerateReference(M)): x from the ramped speed (eq. 14), starting at the measured
+speed v_0 = v_t (clipped to [v_min, v_max]) and reaching v_ref at the last stage (from the last command
+instead, the reference ran ahead of a slipping robot and the commanded speed ratcheted past v_ref);
 z following the terrain under x_ref at the current clearance; pitch the terrain slope over the
 track length; flipper angles the geometric controller's targets for M_t (held over the horizon).
 Feedforward (eq. 13): per-pair PD on the flipper references; the speed channel is the ramp. u_ff is
-clipped to the box and rate-limited/smoothed like the applied control.
+clipped to the box and rate-limited/smoothed like the applied control. Table III has one Δu_max; it
+limits the speed channel, and the flipper channels keep their own per-step limit
+(``controller.flipper_du_max``, λ_0's Δu_max), so an edit that slows the speed does not slow the flippers.
 
 The problem is declared in ``ocp.py``, the dynamics in ``model.py`` (and ``compiled_model.py``), the
 solver in ``sqp.py``; this module is the controller that ties them together each cycle.
@@ -121,6 +120,9 @@ class NeuralMpc(Controller):
                                                    bounded))
         self.terminal_scale = float(ctrl.terminal_scale)
         self.rate_limit = float(robot.limits.flipper_rate)
+        self.flipper_du_max = float(ctrl.flipper_du_max)
+        if self.flipper_du_max <= 0:
+            raise ConfigError(f"controller.flipper_du_max={self.flipper_du_max} must be > 0")
         self.flipper_reference = FlipperRules.from_config(ctrl.flipper_reference, robot, self.d_m)
         self.track_length = float(robot.track.wheel_base)
         self.deadline_ms = float(ctrl.solver.deadline_ms)
@@ -143,15 +145,19 @@ class NeuralMpc(Controller):
     def rate_limited(self, u: np.ndarray, prev: np.ndarray) -> np.ndarray:
         """Clip to the box, limit the change to Δu_max, smooth with α_sm (applied control and u_ff)."""
         (lo, hi), p = (b.tolist() for b in self.box()), self.params
-        return np.array([_limited([float(u[i])], float(prev[i]), lo[i], hi[i], p.du_max, p.alpha_sm)[0]
-                         for i in range(3)])
+        return np.array([_limited([float(u[i])], float(prev[i]), lo[i], hi[i], du, p.alpha_sm)[0]
+                         for i, du in enumerate(self.du_limits())])
+
+    def du_limits(self) -> tuple[float, float, float]:
+        """The per-step change limit of each input channel: Δu_max on v, the fixed flipper limit on ω_f, ω_r."""
+        return self.params.du_max, self.flipper_du_max, self.flipper_du_max
 
     def references(self, obs: Observation) -> tuple[np.ndarray, np.ndarray]:
         """(s_ref for j = 0..H, u_ff for j = 0..H−1)."""
         p, H, s = self.params, self.H, obs.state
         n_m = (len(obs.height_sequence) - 1) // 2
-        # eq. 14 from the last command, reaching v_ref at the last stage (see the module docstring)
-        v0 = min(max(float(self.u_prev[0]), self.v0, p.v_min), p.v_max)
+        # eq. 14 from the measured speed, reaching v_ref at the last stage (see the module docstring)
+        v0 = min(max(float(obs.speed), self.v0, p.v_min), p.v_max)
         v_ramp = v0 + self._ramp * (p.v_ref - v0)
         x_ref = np.concatenate([[0.0], np.cumsum(v_ramp * self.dt)])  # relative to s_t's x
         half = self.track_length / 2
@@ -167,8 +173,8 @@ class NeuralMpc(Controller):
                float(p.Kp_rear * (tr - s[4]) - p.Kd_rear * obs.rear_rate))
         lo, hi = (b.tolist() for b in self.box())
         channels = (v_ramp.tolist(), [raw[0]] * H, [raw[1]] * H)
-        u_ff = np.array([_limited(channel, prev, lo[i], hi[i], p.du_max, p.alpha_sm)
-                         for i, (channel, prev) in enumerate(zip(channels, self.u_prev.tolist(), strict=True))]).T
+        u_ff = np.array([_limited(channel, prev, lo[i], hi[i], du, p.alpha_sm) for i, (channel, prev, du)
+                         in enumerate(zip(channels, self.u_prev.tolist(), self.du_limits(), strict=True))]).T
         return s_ref, u_ff
 
     def solver_vectors(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -242,9 +248,15 @@ class NeuralMpc(Controller):
         return u
 
     def hold(self) -> np.ndarray:
-        """Frozen actuation while λ is updated (Algorithm 1): a zero command; the plan, made under the
-        old λ, is dropped, so the next cycle warm-starts from a rollout."""
-        self.u_prev, self.plan, self.predicted = np.zeros(3), None, None
+        """Frozen actuation while λ is updated (Algorithm 1): the last command again, through the new
+        λ's box and rate limit, so the robot neither jolts nor stops and B_t only ever holds commands
+        like those of the training data; the plan, made under the old λ, is shifted by the cycle it
+        spent and warm-starts the next solve."""
+        self.u_prev = self.rate_limited(self.u_prev, self.u_prev)
+        if self.plan is not None:
+            self.plan = np.concatenate([self.plan[1:], self.plan[-1:]])
+        if self.predicted is not None:
+            self.predicted = np.concatenate([self.predicted[1:], self.predicted[-1:]])
         return self.u_prev.copy()
 
     def _fallback(self) -> None:

@@ -1,5 +1,10 @@
 """The Table II analogue from a controller multirun: penalties per terrain and method, the aggregate
-and the improvements, as CSV, Markdown, JSON and figures (grouped bars, raw indicators)."""
+and the improvements, as CSV, Markdown, JSON and figures (grouped bars with intervals, raw indicators).
+
+Methods are compared on paired seeds: repeat r of every method on a terrain shares its episode seed.
+Each (terrain, method) cell carries 90 % paired-bootstrap intervals of its mean indicators and
+physical terms, and ``statistics`` the percent improvement of the physical aggregate between methods
+with its interval (``metrics.statistics``); the paper normalisation, a min–max on means, has none."""
 
 import json
 from pathlib import Path
@@ -8,11 +13,23 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
+import numpy as np
 import pandas as pd
 
 from pipeline.errors import InputError
+from pipeline.metrics.events import event_rows, event_summary
 from pipeline.metrics.indicators import LABELS
-from pipeline.metrics.penalties import INDICATORS, PAIRS, TERMS, aggregate, finite_or_none, improvements, penalties
+from pipeline.metrics.penalties import (
+    INDICATORS,
+    PAIRS,
+    TERMS,
+    aggregate,
+    finite_or_none,
+    improvements,
+    penalties,
+    physical_terms,
+)
+from pipeline.metrics.statistics import improvement_pct, mean_with_interval, resample_indices
 from pipeline.results import sweep_rows
 
 READINGS = ("paper", "physical")
@@ -26,18 +43,68 @@ def runs_of(sweep_dir: Path) -> pd.DataFrame:
                          "the raw indicators)")
     runs = pd.DataFrame(rows).rename(columns={"controller": "method"})
     runs["success"] = runs["success"].astype(float)
+    runs["job_dir"] = [str(Path(sweep_dir) / str(job)) for job in runs["job"]]
     return runs
 
 
-def markdown(table: pd.DataFrame, reading: str) -> str:
+PHYSICAL = [f"{t}_physical" for t in TERMS]
+
+
+def paired_runs(runs: pd.DataFrame, scales: dict[str, float]) -> pd.DataFrame:
+    """The runs of the repeats every method of a terrain finished, sorted by (terrain, repeat, method), with
+    each run's physical terms: the pairs the intervals resample."""
+    runs = runs.assign(**pd.DataFrame([physical_terms(r, scales) for r in runs.to_dict("records")],
+                                      index=runs.index))
+    methods = runs.groupby("terrain", sort=False)["method"].nunique()
+    complete = runs.groupby(["terrain", "repeat"])["method"].transform("nunique") == runs.terrain.map(methods)
+    return runs[complete].sort_values(["terrain", "repeat", "method"], kind="stable")
+
+
+def statistics(runs: pd.DataFrame, scales: dict[str, float], resamples: int, seed: int, ours: str = "nmpc_adaptive",
+               reference: str = "nmpc_fixed") -> tuple[dict, dict]:
+    """(intervals per terrain, method and column; the ``statistics`` block): 90 % paired-bootstrap
+    intervals over the pairs (terrain, repeat), terrains as strata, the same resamples for every method;
+    improvements of every method over ``reference`` and of ``ours`` over every other."""
+    pairs = paired_runs(runs, scales)
+    first = pairs.method.iloc[0] if len(pairs) else None
+    keys = pairs[pairs.method == first][["terrain", "repeat"]]
+    idx = resample_indices(keys.terrain.to_numpy(), resamples, seed)
+    column = {m: g.set_index(["terrain", "repeat"]).loc[list(keys.itertuples(index=False, name=None))]
+              for m, g in pairs.groupby("method", sort=False)}
+    cells: dict = {}
+    for terrain in dict.fromkeys(keys.terrain):
+        inside = np.flatnonzero(keys.terrain.to_numpy() == terrain)
+        local = np.searchsorted(inside, idx[:, inside])  # the terrain's own draws, as indices into it
+        for m, runs_m in column.items():
+            sub = runs_m.iloc[inside]
+            cells.setdefault(terrain, {})[m] = {c: mean_with_interval(sub[c].to_numpy(), local)["ci90"]
+                                                for c in [*INDICATORS, *PHYSICAL]}
+    agg = {m: r["aggregate_physical"].to_numpy() for m, r in column.items()}
+    wanted = [(m, reference) for m in agg if m != reference] + \
+             [(ours, m) for m in agg if m not in (ours, reference)]
+    block = {"repeats_per_cell": int(keys.groupby("terrain").size().min()) if len(keys) else 0,
+             "pairs": "episodes of each method on the same seed (terrain, repeat), every method finished",
+             "interval": f"90 % percentile bootstrap over pairs, terrains as strata ({resamples} resamples)",
+             "aggregate_physical": {m: mean_with_interval(v, idx) for m, v in agg.items()},
+             "improvement_physical_pct": {f"{a}_vs_{b}": improvement_pct(agg[a], agg[b], idx)
+                                          for a, b in wanted if a in agg and b in agg}}
+    return cells, block
+
+
+def markdown(table: pd.DataFrame, reading: str, cells: dict) -> str:
     lines = ["| Terrain | Method | Stability | Swing | Shock | Aggregate | success | repeats |", "|---" * 8 + "|"]
     for _, r in table.iterrows():
-        cells = [f"{r[f'{t}_{reading}']:.3g}" for t in TERMS]
-        lines.append(f"| {r.terrain} | {r.method} | {' | '.join(cells)} | {r.success_rate:.2f} | {r.repeats} |")
+        if not np.isfinite(r[f"aggregate_{reading}"]):
+            continue  # no paper reading outside the paper's three methods
+        ci = cells.get(r.terrain, {}).get(r.method, {})
+        values = [f"{r[f'{t}_{reading}']:.3g}" + (" [{:.3g}, {:.3g}]".format(*ci[f"{t}_{reading}"])
+                                                  if f"{t}_{reading}" in ci else "") for t in TERMS]
+        lines.append(f"| {r.terrain} | {r.method} | {' | '.join(values)} | {r.success_rate:.2f} | {r.repeats} |")
     return "\n".join(lines) + "\n"
 
 
-def figures(table: pd.DataFrame, out_dir: Path) -> list[Path]:
+def figures(table: pd.DataFrame, out_dir: Path, cells: dict) -> list[Path]:
+    """Grouped bars per terrain (the physical reading with 90 % intervals as error bars), raw indicators."""
     paths = []
     terrains, methods = list(dict.fromkeys(table.terrain)), list(dict.fromkeys(table.method))
     width = 0.8 / max(len(methods), 1)
@@ -46,9 +113,12 @@ def figures(table: pd.DataFrame, out_dir: Path) -> list[Path]:
         for ax, terrain in zip(axes[0], terrains, strict=True):
             sub = table[table.terrain == terrain].set_index("method")
             for i, m in enumerate(methods):
-                if m in sub.index:
-                    ax.bar([t + i * width for t in range(len(TERMS))], [sub.loc[m, f"{t}_{reading}"] for t in TERMS],
-                           width, label=m)
+                if m in sub.index and np.isfinite(sub.loc[m, f"aggregate_{reading}"]):
+                    heights = np.array([sub.loc[m, f"{t}_{reading}"] for t in TERMS])
+                    ci = cells.get(terrain, {}).get(m, {})
+                    err = np.abs(np.array([ci[f"{t}_{reading}"] for t in TERMS]).T - heights) \
+                        if f"aggregate_{reading}" in ci else None
+                    ax.bar([t + i * width for t in range(len(TERMS))], heights, width, yerr=err, capsize=2, label=m)
             ax.set_xticks([t + width * (len(methods) - 1) / 2 for t in range(len(TERMS))], TERMS)
             ax.set_title(terrain)
         axes[0][0].set_ylabel(f"penalty ({reading} normalisation, lower is better)")
@@ -75,26 +145,69 @@ def figures(table: pd.DataFrame, out_dir: Path) -> list[Path]:
     return paths
 
 
-def write_comparison(runs: pd.DataFrame, scales: dict[str, float], out_dir: Path) -> tuple[dict, list[Path]]:
-    """comparison.{csv,md,json} and the figures in ``out_dir``; returns (summary, paths)."""
+def write_comparison(runs: pd.DataFrame, compare: dict, seed: int, out_dir: Path) -> tuple[dict, list[Path]]:
+    """comparison.{csv,md,json} and the figures in ``out_dir`` (``compare``: the ``compare`` config, ``seed``
+    the bootstrap's); returns (summary, paths)."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    table = penalties(runs, scales)
+    scales = {k: float(v) for k, v in compare["scales"].items()}
+    table = penalties(runs, scales, list(compare["paper_methods"]))
+    cells, block = statistics(runs, scales, int(compare["bootstrap"]["resamples"]), seed)
+    events = event_rows(runs, scales, float(compare["event_window_s"]))
     table.to_csv(out_dir / "comparison.csv", index=False)
     runs.to_csv(out_dir / "runs.csv", index=False)
     (out_dir / "comparison.md").write_text("".join(
-        f"### Penalties, {reading} normalisation\n\n{markdown(table, reading)}\n" for reading in READINGS))
+        f"### Penalties, {reading} normalisation\n\n{markdown(table, reading, cells)}\n" for reading in READINGS))
     summary = {
         "aggregate": aggregate(table, "paper"),
         "aggregate_physical": aggregate(table, "physical"),
         "improvement_pct": {a: {b: finite_or_none(v) for b, v in row.items()}
                             for a, row in improvements(aggregate(table, "paper")).items()},
-        "terrains": {t: {r.method: {**{f"{term}_{reading}": float(r[f"{term}_{reading}"]) for term in TERMS
+        "paper_methods": list(compare["paper_methods"]),
+        "terrains": {t: {r.method: {**{f"{term}_{reading}": finite_or_none(r[f"{term}_{reading}"]) for term in TERMS
                                        for reading in READINGS},
                                     **{k: float(r[k]) for k in INDICATORS}, "success_rate": float(r.success_rate),
-                                    "repeats": int(r.repeats)}
+                                    "repeats": int(r.repeats), "ci90": cells.get(t, {}).get(r.method, {})}
                          for _, r in sub.iterrows()} for t, sub in table.groupby("terrain", sort=False)},
-        "scales": dict(scales), "pairs": {k: list(v) for k, v in PAIRS.items()},
+        "statistics": block,
+        "events": event_summary(events, int(compare["bootstrap"]["resamples"]), seed) if len(events) else {},
+        "event_window_s": float(compare["event_window_s"]),
+        "scales": scales, "pairs": {k: list(v) for k, v in PAIRS.items()},
     }
     (out_dir / "comparison.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
     paths = [out_dir / f for f in ("comparison.csv", "comparison.md", "comparison.json", "runs.csv")]
-    return summary, paths + figures(table, out_dir)
+    return summary, paths + figures(table, out_dir, cells)
+
+
+def write_sensitivity(runs: pd.DataFrame, scales: dict[str, float], resamples: int, seed: int,
+                      out_dir: Path) -> tuple[dict, list[Path]]:
+    """The one-at-a-time sensitivity of a class's edits (``+experiment=sensitivity_<class>``): for each probe
+    (the edited keys, ``probe``; ``[]`` is λ_0), the physical penalty and its paired difference to λ_0 on
+    the same repeats, as sensitivity.{json,md} in ``out_dir``; returns (summary, paths)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    runs = runs.rename(columns={"method": "controller"}).assign(method=runs["probe"])
+    pairs = paired_runs(runs, scales)
+    base = pairs[pairs.method == "[]"].set_index("repeat")
+    if base.empty:
+        raise InputError("sensitivity: no λ_0 jobs (controller.oracle_keys=[]) to compare the probes with")
+    idx = resample_indices(np.zeros(len(base)), resamples, seed)
+    probes = {}
+    for probe, group in pairs.groupby("method", sort=False):
+        g = group.set_index("repeat").loc[base.index]
+        probes[probe] = {"episodes": len(g), "success_rate": float(g.success.mean()),
+                         **{c: mean_with_interval(g[c].to_numpy(), idx) for c in PHYSICAL},
+                         "improvement_physical_pct": improvement_pct(g.aggregate_physical.to_numpy(),
+                                                                     base.aggregate_physical.to_numpy(), idx),
+                         "time_to_goal_s": finite_or_none(g["time_to_goal_s"].mean())
+                         if "time_to_goal_s" in g else None}
+    summary = {"terrain": str(runs.terrain.iloc[0]), "class": str(runs["oracle_class"].iloc[0]),
+               "repeats": sorted(int(r) for r in base.index), "probes": probes,
+               "interval": f"90 % percentile bootstrap over paired repeats ({resamples} resamples)"}
+    (out_dir / "sensitivity.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
+    lines = [f"### Sensitivity of the {summary['class']} edits on {summary['terrain']} ({len(base)} paired repeats)",
+             "", "| probe | success | aggregate (physical) | improvement vs λ_0 [90 % CI] |", "|---|---|---|---|"]
+    for probe, r in probes.items():
+        imp = r["improvement_physical_pct"]
+        lines.append(f"| {probe} | {r['success_rate']:.2f} | {r['aggregate_physical']['mean']:.3f} | "
+                     f"{imp['mean']:+.1f} % [{imp['ci90'][0]:+.1f}, {imp['ci90'][1]:+.1f}] |")
+    (out_dir / "sensitivity.md").write_text("\n".join(lines) + "\n")
+    return summary, [out_dir / "sensitivity.json", out_dir / "sensitivity.md"]

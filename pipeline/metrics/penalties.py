@@ -6,9 +6,10 @@ normalised and paired:
   Stability = ½(norm|φ|max + norm|θ_p|max), Swing = ½(norm|φ̇|max + norm|θ̇_p|max),
   Shock = ½(norm|a_x|max + norm|a_z|max); aggregate = mean of the three (lower is better).
 
-``paper``: min–max over the compared methods within a terrain (the paper's reading). A tie (every
-method equal, or a single method) normalises to 0: no method is worse than another. These numbers
-change when a method is added or removed.
+``paper``: min–max within a terrain over the paper's three methods (adaptive, fixed NMPC, PPO: the
+paper's reading); every other row (baselines, attribution) has no paper reading. A tie (every method
+equal, or a single method) normalises to 0: no method is worse than another. These numbers change
+when a method is added or removed, which is why only the paper's three enter them.
 ``physical``: each indicator divided by a fixed reference scale from config (``compare.scales``),
 independent of which methods are compared.
 """
@@ -30,9 +31,10 @@ def _minmax(values: pd.Series) -> pd.Series:
     return (values - values.min()) / span if span > 0 else values * 0.0
 
 
-def penalties(runs: pd.DataFrame, scales: dict[str, float]) -> pd.DataFrame:
+def penalties(runs: pd.DataFrame, scales: dict[str, float], paper_methods: list[str] | None = None) -> pd.DataFrame:
     """One row per (terrain, method): mean raw indicators, success rate, and every penalty term under
-    both normalisations (columns ``<term>_paper``, ``<term>_physical``)."""
+    both normalisations (columns ``<term>_paper``, ``<term>_physical``). ``paper_methods``: the methods
+    the paper normalisation ranges over (None: every method); the others' paper columns are NaN."""
     missing = {"terrain", "method", *INDICATORS} - set(runs.columns)
     if missing:
         raise ValueError(f"runs lack {sorted(missing)}")
@@ -41,8 +43,11 @@ def penalties(runs: pd.DataFrame, scales: dict[str, float]) -> pd.DataFrame:
         agg["time_to_goal_s"] = "mean"
     table = runs.groupby(["terrain", "method"], sort=False).agg(agg).rename(columns={"repeat": "repeats",
                                                                                      "success": "success_rate"})
-    normed = {"paper": table[INDICATORS].groupby(level="terrain", group_keys=False).transform(_minmax),
-              "physical": table[INDICATORS] / pd.Series({k: float(scales[k]) for k in INDICATORS})}
+    methods = table.index.get_level_values("method")
+    among = methods.isin(paper_methods) if paper_methods is not None else np.ones(len(table), bool)
+    paper = (table[INDICATORS].where(pd.Series(among, index=table.index), axis=0)
+             .groupby(level="terrain", group_keys=False).transform(_minmax))
+    normed = {"paper": paper, "physical": table[INDICATORS] / pd.Series({k: float(scales[k]) for k in INDICATORS})}
     for reading, norm in normed.items():
         for term, (a, b) in PAIRS.items():
             table[f"{term}_{reading}"] = (norm[a] + norm[b]) / 2
@@ -63,8 +68,9 @@ def run_penalty(indicators: dict, scales: dict[str, float]) -> float:
 
 
 def aggregate(table: pd.DataFrame, reading: str) -> dict[str, float]:
-    """Mean aggregate penalty per method over terrains."""
-    return {m: float(v) for m, v in table.groupby("method", sort=False)[f"aggregate_{reading}"].mean().items()}
+    """Mean aggregate penalty per method over terrains (the methods that have this reading)."""
+    means = table.groupby("method", sort=False)[f"aggregate_{reading}"].mean(numeric_only=True)
+    return {m: float(v) for m, v in means.items() if np.isfinite(v)}
 
 
 def improvements(means: dict[str, float]) -> dict[str, dict[str, float]]:

@@ -11,6 +11,7 @@ from typing import Any
 from omegaconf import DictConfig
 
 from pipeline.metrics.penalties import TERMS
+from pipeline.metrics.statistics import verdict
 from pipeline.params import STATE_NAMES
 from pipeline.report.page import Section
 from pipeline.results import read_metrics
@@ -22,15 +23,19 @@ def _missing(section: Section, command: str) -> Section:
     return section
 
 
-def verdict(ours: float | None, theirs: float, what: str) -> str:
-    """Whether a paper claim (a signed percentage) is reproduced, in plain words."""
-    if ours is None:
-        return f"not measured ({what})"
-    if ours * theirs <= 0:
-        return (f"**not reproduced**: {what} is {ours:+.0f} % here against the paper's {theirs:+.0f} %, "
-                "the other direction")
-    size = "a smaller effect" if abs(ours) < abs(theirs) / 2 else "an effect of similar or larger size"
-    return f"**reproduced in direction**, with {size}: {what} is {ours:+.0f} % here against the paper's {theirs:+.0f} %"
+ATTRIBUTION = {"nmpc_freeze_only": "the adaptive controller's instructions and freezes, no edits (an empty rule table)",
+               "nmpc_oracle_ascend": "the fixed NMPC with the ascend class's λ from the start (no switching)",
+               "nmpc_oracle_descend": "the fixed NMPC with the descend class's λ from the start (no switching)",
+               "geometric": "the geometric flipper controller (a baseline outside the paper's table)"}
+
+
+def _ci(stat: dict | None, unit: str = "") -> str:
+    """A mean with its 90 % interval, as a table cell."""
+    if not stat:
+        return "–"
+    lo, hi = stat["ci90"]
+    return f"{stat['mean']:+.1f}{unit} [{lo:+.1f}, {hi:+.1f}]" if unit else \
+        f"{stat['mean']:.3f} [{lo:.3f}, {hi:.3f}]"
 
 
 def comparison(src: Source | None, paper: DictConfig, regulator: str) -> tuple[Section, dict]:
@@ -43,39 +48,58 @@ def comparison(src: Source | None, paper: DictConfig, regulator: str) -> tuple[S
 
     summary = json.loads((src.directory / "comparison.json").read_text())
     runs = pd.read_csv(src.directory / "runs.csv")
+    stats = summary["statistics"]
+    n = stats["repeats_per_cell"]
     s.text(f"The language-guided NMPC (nmpc_adaptive) here is guided by {regulator}.")
-    s.text(f"Source: {src.line(f'1–{len(runs)}')}. Penalties are means over repeats; lower is better. "
-           "*paper*: each indicator "
-           "min–max normalised across the compared methods within a terrain (the paper's reading; a tie is 0); "
-           "*physical*: each indicator divided by a fixed reference scale (`compare.scales`), comparable when "
-           "methods change. The paper's Table II values stand beside ours (its PPO and NMPCs, its simulator).")
+    s.text(f"Source: {src.line(f'1–{len(runs)}')}. {n} repeats per terrain and method; repeat r of every method "
+           "runs on the same episode seed (sensor noise, start pose), so methods are compared on paired seeds. "
+           "Penalties are means over repeats; lower is better. *physical*: each indicator divided by a fixed "
+           "reference scale (`compare.scales`), with its 90 % paired-bootstrap interval "
+           f"({stats['interval']}); *paper*: each indicator min–max normalised within a terrain over the paper's "
+           f"three methods ({', '.join(summary['paper_methods'])}; a min–max of means, no interval), the other "
+           "rows in physical units only. The paper's Table II values stand beside ours.")
     rows = []
     for terrain, methods in summary["terrains"].items():
         for method, r in methods.items():
             theirs = paper.table_ii.get(terrain, {}).get(method)
-            rows.append([terrain, method, *[r[f"{t}_paper"] for t in TERMS],
+            lo, hi = r["ci90"].get("aggregate_physical", [None, None])
+            rows.append([terrain, method, *[r[f"{t}_paper"] if r[f"{t}_paper"] is not None else "–" for t in TERMS],
                          " / ".join(f"{v:.3g}" for v in theirs) if theirs is not None else "–",
-                         r["aggregate_physical"], r["success_rate"], r["repeats"]])
+                         f"{r['aggregate_physical']:.3f} [{lo:.3f}, {hi:.3f}]" if lo is not None
+                         else f"{r['aggregate_physical']:.3f}", r["success_rate"], r["repeats"]])
     s.table(["terrain", "method", "Stability", "Swing", "Shock", "aggregate", "paper S / Sw / Sh",
-             "aggregate (physical)", "success", "repeats"], rows)
-    imp = summary["improvement_pct"].get("nmpc_adaptive", {})
-    if imp:
-        claims = [f"{imp[m]:+.0f} % over {m} (paper: {paper.improvement_pct[m]:+d} %)" if m in paper.improvement_pct
-                  else f"{imp[m]:+.0f} % over {m}" for m in imp if imp[m] is not None]
-        s.text("The adaptive NMPC's mean aggregate penalty (paper normalisation) changes by " + "; ".join(claims)
-               + " — positive is an improvement.")
-        repeats = sorted({r["repeats"] for rows in summary["terrains"].values() for r in rows.values()})
-        for m, theirs in paper.improvement_pct.items():
-            s.text(f"Paper claim, adaptive vs {m}: " + verdict(imp.get(m), float(theirs), f"the improvement over {m}")
-                   + f". From {'/'.join(map(str, repeats))} repeat(s) per terrain and method, without a confidence "
-                   "interval: a point estimate, which single contact events move by tens of percent.")
-    s.table(["method", "mean aggregate (paper)", "mean aggregate (physical)", "adaptive's improvement over it",
-             "paper's improvement"],
-            [[m, v, summary["aggregate_physical"][m], f"{imp[m]:.0f} %" if imp.get(m) is not None else "–",
-              f"{paper.improvement_pct[m]} %" if m in paper.improvement_pct else "–"]
-             for m, v in summary["aggregate"].items()])
-    s.figures_present(src.directory, (("penalties_paper.png", "Penalties per terrain, paper normalisation"),
-                                      ("penalties_physical.png", "Penalties per terrain, physical normalisation"),
+             "aggregate (physical) [90 % CI]", "success", "repeats"], rows)
+    imp = stats["improvement_physical_pct"]
+    for m, claim in paper.improvement_pct.items():
+        got = imp.get(f"nmpc_adaptive_vs_{m}")
+        if got is None:
+            continue
+        where = verdict(float(claim), got["ci90"])
+        s.text(f"Paper claim, adaptive vs {m}: the physical aggregate is {_ci(got, ' %')} lower here "
+               f"({got['n_pairs']} pairs; positive: adaptive better). The paper's +{claim} % is **{where} the "
+               "interval**: "
+               + ("reproduced." if where == "inside" else "not reproduced." if where == "above" else
+                  "the effect here is larger than the paper's.")
+               + f" Paper normalisation, point estimate: {summary['improvement_pct']['nmpc_adaptive'][m]:+.0f} %.")
+    s.text("Attribution: each row against the paper-default fixed NMPC, and the adaptive controller against it — "
+           "the freezes' cost (freeze-only vs fixed), the edits' value (adaptive vs freeze-only) and switching "
+           "online against holding one class's λ (adaptive vs the oracles).")
+    s.table(["method", "what it is", "aggregate (physical) [90 % CI]", "improvement over nmpc_fixed [90 % CI]",
+             "adaptive's improvement over it [90 % CI]"],
+            [[m, ATTRIBUTION.get(m, "the paper's method"), _ci(stats["aggregate_physical"][m]),
+              _ci(imp.get(f"{m}_vs_nmpc_fixed"), " %"), _ci(imp.get(f"nmpc_adaptive_vs_{m}"), " %")]
+             for m in stats["aggregate_physical"]])
+    if summary.get("events"):
+        s.text(f"Event-aligned view: the indicators within ±{summary['event_window_s']:g} s of each instruction "
+               "(after t = 0) of the adaptive controller, against the fixed NMPC over the same stretch of x on the "
+               "same seed; physical aggregate of the window's maxima, interval over instructions.")
+        s.table(["terrain", "class", "instructions", "adaptive", "fixed", "improvement [90 % CI]"],
+                [[t, c, e["instructions"], e["adaptive"], e["fixed"], _ci(e["improvement_physical_pct"], " %")]
+                 for t, classes in summary["events"].items() for c, e in classes.items()])
+    s.figures_present(src.directory, (("penalties_physical.png", "Penalties per terrain, physical normalisation, "
+                                       "90 % paired-bootstrap intervals"),
+                                      ("penalties_paper.png", "Penalties per terrain, paper normalisation (the "
+                                       "paper's three methods)"),
                                       ("raw_indicators.png", "Raw indicators in SI units (means over repeats)")))
     per: dict = {}
     for row, (_, r) in enumerate(runs.iterrows(), start=1):
@@ -83,6 +107,26 @@ def comparison(src: Source | None, paper: DictConfig, regulator: str) -> tuple[S
             {"ledger_row": row, "repeat": int(r["repeat"]), "seed": int(r["seed"])})
     provenance = {"ledger": "runs.csv", "config_hash": src.config_hash, "directory": src.where, "runs": per}
     return s, {**summary, "provenance": provenance}
+
+
+def sensitivity(directory: Path) -> Section:
+    """The one-at-a-time sensitivity behind the rule table (``make sensitivity``, committed JSON)."""
+    s = Section("Sensitivity of the rule table's edits (the evidence behind conf/llm/rules.yaml)")
+    found = sorted(directory.glob("*.json")) if directory.is_dir() else []
+    if not found:
+        return _missing(s, "make sensitivity")
+    s.text("Each class's edits, one at a time (a flipper pair together), applied from the start to the fixed NMPC "
+           "on the class's terrain, against λ_0 on the same seeds — repeats 100–109, apart from the comparison's "
+           "0–9, so no rule is chosen on the seeds it is judged on. Positive improvement: the edit lowers the "
+           "physical aggregate; a failed run's maxima stop where it stalled, so read success first.")
+    for path in found:
+        r = json.loads(path.read_text())
+        s.text(f"**{r['class']}** on {r['terrain']} ({len(r['repeats'])} paired repeats, {r['interval']}):")
+        s.table(["probe", "success", "aggregate (physical) [90 % CI]", "improvement vs λ_0 [90 % CI]",
+                 "time to goal (s)"],
+                [[probe, p["success_rate"], _ci(p["aggregate_physical"]), _ci(p["improvement_physical_pct"], " %"),
+                  p["time_to_goal_s"] if p["time_to_goal_s"] is not None else "–"] for probe, p in r["probes"].items()])
+    return s
 
 
 def best_trials(found: list[Source]) -> list[tuple[Source, Any, Any]]:

@@ -11,15 +11,19 @@ from pathlib import Path
 from typing import Any
 
 from hydra.experimental.callback import Callback
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from pipeline.errors import InputError
-from pipeline.metrics.comparison import runs_of, write_comparison
+from pipeline.metrics.comparison import runs_of, write_comparison, write_sensitivity
 from pipeline.results import Scalar
 from pipeline.tracking import mlflow as tracking
 from pipeline.tracking.mlflow import MlflowRun
 
 log = logging.getLogger(__name__)
+
+
+def compare_config(cfg: DictConfig) -> dict:
+    return OmegaConf.to_container(cfg.compare, resolve=True)
 
 
 def latest_sweep(root: Path) -> Path:
@@ -32,7 +36,7 @@ def latest_sweep(root: Path) -> Path:
 
 def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     sweep_dir = Path(cfg.compare.sweep_dir) if cfg.compare.sweep_dir else latest_sweep(Path(cfg.paths.root))
-    summary, paths = write_comparison(runs_of(sweep_dir), dict(cfg.compare.scales), out_dir)
+    summary, paths = write_comparison(runs_of(sweep_dir), compare_config(cfg), int(cfg.seed), out_dir)
     for path in paths:
         run.log_artifact(path)
     metrics: dict[str, Scalar] = {"sweep_dir": str(sweep_dir)}
@@ -51,8 +55,26 @@ class ComparisonCallback(Callback):
 
     def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
         sweep_dir = Path(config.hydra.sweep.dir)
-        summary, paths = write_comparison(runs_of(sweep_dir), dict(config.compare.scales), sweep_dir / "comparison")
+        summary, paths = write_comparison(runs_of(sweep_dir), compare_config(config), int(config.seed),
+                                          sweep_dir / "comparison")
         parent = tracking.parent_run_id_for(sweep_dir)
         if parent is not None:
             tracking.log_artifacts(config, parent, paths)
         log.info("comparison: %s; aggregate penalty (paper normalisation) %s", paths[1], summary["aggregate"])
+
+
+class SensitivityCallback(Callback):
+    """At the end of a ``+experiment=sensitivity_<class>`` multirun: the probes against λ_0 in
+    ``<sweep dir>/sensitivity/`` (``make sensitivity`` copies them to ``reports/sensitivity/``)."""
+
+    def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
+        sweep_dir = Path(config.hydra.sweep.dir)
+        runs = runs_of(sweep_dir)
+        runs["probe"] = runs["overrides"].str.extract(r"controller\.oracle_keys=(\[[^\]]*\])", expand=False)
+        runs["oracle_class"] = str(config.controller.oracle_class)
+        _, paths = write_sensitivity(runs, compare_config(config)["scales"], int(config.compare.bootstrap.resamples),
+                                     int(config.seed), sweep_dir / "sensitivity")
+        parent = tracking.parent_run_id_for(sweep_dir)
+        if parent is not None:
+            tracking.log_artifacts(config, parent, paths)
+        log.info("sensitivity: %s", paths[1])

@@ -3,19 +3,21 @@ build the controller and the terrain, reset, drive the loop (``pipeline.sim.loop
 Rerun recording next to it, then the raw indicators (Sec. V-D) and the controller's own numbers."""
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from pipeline.adapt.adaptive import AdaptiveNmpc
+from pipeline.adapt.clients import RulesClient
+from pipeline.adapt.prompt import footprint_reach
 from pipeline.adapt.regulator import LanguageRegulator
 from pipeline.control.geometric import GeometricController
 from pipeline.control.nmpc import neural_mpc
 from pipeline.errors import ConfigError
 from pipeline.imu.readers import write_sim_log
-from pipeline.metrics.indicators import raw_indicators
+from pipeline.metrics.indicators import indicator_signals, raw_indicators
 from pipeline.metrics.penalties import run_penalty
 from pipeline.progress import Progress
 from pipeline.results import Scalar
@@ -27,23 +29,49 @@ from pipeline.tracking.mlflow import MlflowRun, config_hash
 from pipeline.tracking.rerun import recording as rerun_recording
 
 
+def oracle_mpc(cfg: DictConfig) -> Controller:
+    """The fixed NMPC with a class's λ from the start: λ_0 plus ``controller.oracle_edits`` (null: the edits
+    the rule table gives ``oracle_class``'s instruction), or only their ``oracle_keys``."""
+    c = cfg.controller
+    edits = OmegaConf.to_container(c.oracle_edits, resolve=True) if c.oracle_edits is not None else None
+    if edits is None:
+        if cfg.llm.provider != "rules":
+            raise ConfigError(f"controller={c.name}: a class's λ is the rule table's (llm=rules), not "
+                              f"llm.provider={cfg.llm.provider!r}; or give controller.oracle_edits")
+        terrain_class, classes = str(c.oracle_class), list(c.guidance.on_class)
+        if terrain_class not in classes:
+            raise ConfigError(f"controller.oracle_class={terrain_class!r}: one of {', '.join(classes)}")
+        _, edits = RulesClient(cfg.llm).edits_for(terrain_class, str(c.guidance.on_class[terrain_class]))
+    if c.oracle_keys is not None:
+        if unknown := set(c.oracle_keys) - set(edits):
+            raise ConfigError(f"controller.oracle_keys: {sorted(unknown)} are not among the edits {sorted(edits)}")
+        edits = {k: edits[k] for k in c.oracle_keys}
+    mpc = neural_mpc(cfg)
+    mpc.set_params(replace(mpc.params, **edits))
+    return mpc
+
+
 def make_controller(cfg: DictConfig) -> Controller:
-    name = cfg.controller.name
-    if name == "geometric":
+    # the NMPC variants name the controller they build (``kind``); geometric and ppo are their own kind
+    # (a key in geometric.yaml would change the dataset's hash: its driver is the geometric controller)
+    kind = cfg.controller.get("kind", cfg.controller.name)
+    if kind == "geometric":
         return GeometricController.from_config(cfg.controller, cfg.robot, float(cfg.sim.sensing.d_m))
-    if name == "nmpc_fixed":
+    if kind == "nmpc_fixed":
         return neural_mpc(cfg)
-    if name == "ppo":
+    if kind == "nmpc_oracle":
+        return oracle_mpc(cfg)
+    if kind == "ppo":
         from pipeline.baselines.ppo import PpoController
 
         return PpoController(cfg.controller, cfg)
-    if name == "nmpc_adaptive":
+    if kind == "nmpc_adaptive":
         regulator = LanguageRegulator(cfg.llm, cfg.adapt, float(cfg.sim.control_dt),
                                       float(cfg.controller.terminal_scale))
         return AdaptiveNmpc(neural_mpc(cfg), regulator, cfg.controller.guidance, cfg.adapt,
-                            float(cfg.robot.track.wheel_base))
-    raise ConfigError(f"controller={name!r} is not a controller; available: geometric, nmpc_fixed, "
-                      "nmpc_adaptive, ppo")
+                            float(cfg.robot.track.wheel_base), footprint_reach(cfg.robot))
+    raise ConfigError(f"controller.kind={kind!r} is not a controller; available: geometric, nmpc_fixed, "
+                      "nmpc_oracle, nmpc_adaptive, ppo")
 
 
 @dataclass
@@ -86,6 +114,9 @@ def run_episode(cfg: DictConfig, out_dir: Path, run: MlflowRun, terrain_cfg: Dic
         np.savez_compressed(out_dir / "episode.npz", **{k: log[k] for k in (
             "t", "state", "command", "height_sequence", "history", "rates", "chassis_impulse")})
         write_sim_log(out_dir / "imu.npz", log["imu_t"], log["imu"][:, :3], log["imu"][:, 3:], log["true_speed"])
+        # the indicators' signals against time and x at IMU rate: windows of an episode (the event-aligned view)
+        np.savez_compressed(out_dir / "indicators.npz", t=log["imu_t"],
+                            x=np.interp(log["imu_t"], log["t"], log["state"][:, 0]), **indicator_signals(log))
         success, tipped, sim_t = episode.success, episode.tipped, episode.t
     metrics: dict[str, Scalar] = {
         "controller": cfg.controller.name, "terrain": terrain.name, "seed": int(cfg.seed), "repeat": int(cfg.repeat),

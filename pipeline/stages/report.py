@@ -91,7 +91,7 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     compare_section, summary = report_sections.comparison(sources["compare"], paper, regulator)
     generalize_row = sum(r["section"] == "comparison" for r in rows) + 1  # the ledger's order: ledger_rows
     ablation_section, ablation = report_sections.ablation(sources["ablation"], paper, Path(cfg.report.loss_search))
-    sections = [compare_section,
+    sections = [compare_section, report_sections.sensitivity(Path(cfg.report.sensitivity)),
                 report_sections.sweep(found_sweeps, sources["compare"], generalize_row + 1, regulator),
                 report_sections.generalization(sources["generalize"], paper, generalize_row, regulator,
                                                trained_heights(cfg.data)),

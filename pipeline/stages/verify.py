@@ -58,7 +58,7 @@ def selected(rows: list[dict[str, str]], v: DictConfig) -> list[tuple[int, dict[
 def ensure_inputs(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> list[str]:
     """Rebuild from config whatever the row's controller needs and the stores lack; the stages run."""
     built = []
-    needs_model = cfg.controller.name in ("nmpc_fixed", "nmpc_adaptive")
+    needs_model = cfg.controller.get("kind") in ("nmpc_fixed", "nmpc_oracle", "nmpc_adaptive")
     if needs_model and not weights_path(cfg).exists():
         if not cfg.data.get("path") and not ds.store_path(cfg).exists():
             built.append("datagen")

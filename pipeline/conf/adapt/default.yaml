@@ -13,7 +13,7 @@ editable:
   Kd_front: {lb: 0.0,    ub: 1.0,   unit: "-",     meaning: "front flipper feedforward D gain"}
   Kp_rear:  {lb: 0.5,    ub: 5.0,   unit: "1/s",   meaning: "rear flipper feedforward P gain"}
   Kd_rear:  {lb: 0.0,    ub: 1.0,   unit: "-",     meaning: "rear flipper feedforward D gain"}
-  du_max:   {lb: 0.05,   ub: 0.4,   unit: "per step", meaning: "input rate limit"}
+  du_max:   {lb: 0.05,   ub: 0.4,   unit: "m/s per step", meaning: "speed rate limit"}
   alpha_sm: {lb: 0.3,    ub: 1.0,   unit: "-",     meaning: "input smoothing factor"}
   v_ref:    {lb: 0.05,   ub: 0.45,  unit: "m/s",   meaning: "speed target"}
   v_min:    {lb: 0.0,    ub: 0.2,   unit: "m/s",   meaning: "lower speed bound"}
@@ -23,7 +23,7 @@ gate:
   # scales, so the cap is read per parameter as rate_fraction × (ub − lb) of its range
   rate_fraction: 0.25
 prompt:
-  # the terrain summary of M_t in the prompt (and the terrain class that triggers guidance)
-  lookahead_m: 0.8       # how far ahead of the robot's centre a rise or drop counts
-  edge_tolerance: 0.04   # height changes below this are flat (m)
-  profile_stride: 2      # the height profile ahead, every this many bins
+  # the terrain summary of M_t in the prompt (and the terrain class that triggers guidance), under the
+  # robot's footprint: flipper tip to flipper tip (robot.track.wheel_base / 2 + robot.flipper.length)
+  edge_tolerance: 0.04   # height changes between neighbouring bins below this are flat (m)
+  profile_stride: 2      # the height profile under the footprint, every this many bins

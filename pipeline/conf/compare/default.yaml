@@ -8,4 +8,8 @@ scales:                     # the method-independent normalisation: each indicat
   max_abs_pitch_rate: 2.0   # rad/s
   max_abs_ax: 20.0          # m/s² (≈ 2 g)
   max_abs_az: 20.0          # m/s²
+paper_methods: [nmpc_adaptive, nmpc_fixed, ppo]   # the paper normalisation's min–max ranges over these only
+bootstrap:
+  resamples: 2000           # paired bootstrap over (terrain, repeat) pairs: the 90 % intervals
+event_window_s: 1.0         # the event-aligned view: indicators within ± this of each instruction (s)
 failure_cost: 10.0          # added to a run's physical penalty when it fails (sweep_objective, λ sweeps)

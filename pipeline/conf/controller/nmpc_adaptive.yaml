@@ -6,6 +6,7 @@ defaults:
   - _self_
 
 name: nmpc_adaptive
+kind: nmpc_adaptive  # which controller make_controller builds (name: the method's label)
 tracked_groups: [model, llm, adapt]   # the config groups it reads, logged as MLflow params with the stage's
 guidance:
   on_class:     # the operator's instruction for the terrain class ahead: at t = 0 and on every class change
@@ -13,4 +14,6 @@ guidance:
     ascend: "Climb the step steadily: keep the pitch moderate and both flipper pairs in contact."
     descend: "Descend the stairs gently, avoid impacts."
   hold_cycles: 3  # a new class counts once it persists this many control cycles
+  max_pitch_rad: 0.15  # and only while |pitch| ≤ this: no instruction mid-climb or mid-descent
+  edits: true     # false: the instructions and freezes without the regulator (λ stays λ_0; attribution)
   schedule: []    # extra timed instructions, e.g. [{at_s: 4.0, text: "slow down, people ahead"}]

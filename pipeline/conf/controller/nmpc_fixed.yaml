@@ -4,6 +4,7 @@ defaults:
   - _self_
 
 name: nmpc_fixed
+kind: nmpc_fixed  # which controller make_controller builds (name: the method's label)
 tracked_groups: [model]   # the config groups it reads, logged as MLflow params with the stage's
 horizon: 12                 # H
 params:                     # λ: every entry is a run-time solver parameter (Table III)
@@ -19,12 +20,13 @@ params:                     # λ: every entry is a run-time solver parameter (Ta
   Kd_front: 0.3
   Kp_rear: 2.0
   Kd_rear: 0.3
-  du_max: 0.18              # per control step, every input
+  du_max: 0.18              # Δu_max: the speed channel's change per control step (m/s)
   alpha_sm: 0.8
   v_ref: 0.30
   v_min: 0.0
   v_max: 0.5
 v0: 0.12                    # the command before the first cycle (m/s)
+flipper_du_max: 0.18        # the flipper channels' change per control step (rad/s): λ_0's Δu_max, not edited
 terminal_scale: 1.0         # W_e = terminal_scale · W
 state_bounds:               # s_lb ≤ ŝ ≤ s_ub on [x, z, θ_p, θ_f, θ_r]; x, z unbounded (no QP rows)
   lower: [-.inf, -.inf, -1.2, -1.0472, -1.0472]

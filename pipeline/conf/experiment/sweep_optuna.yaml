@@ -9,6 +9,7 @@ defaults:
   - override /hydra/sweeper: optuna
 
 objective: sweep_objective
+repeat: 100   # tuning episodes seeded apart from the comparison's (repeats 0–9): nothing is tuned on its seeds
 hydra:
   mode: MULTIRUN
   sweeper:

@@ -5,18 +5,21 @@ provider: rules
 model: rules-v1          # the cache key's model is this plus a hash of the rule table
 # Every rule whose `terrain` holds the class ahead and any of whose `keywords` occurs in the
 # instruction (none: always) contributes its edits; later rules override earlier ones.
+# Revised on evidence (make sensitivity, reports/sensitivity/: each candidate edit alone on the fixed NMPC,
+# 10 repeats paired with λ_0 on seeds apart from the comparison's; improvement of the physical aggregate,
+# 90 % interval): an edit stays when it keeps every run succeeding and its point estimate helps.
 rules:
-  - name: flat-efficient
-    terrain: [flat]
-    edits: {v_ref: 0.35, v_max: 0.5, W_pitch: 15.0, W_z: 0.5, du_max: 0.18, alpha_sm: 0.8}
-  - name: climb-steady
-    terrain: [ascend]
-    edits: {v_ref: 0.25, W_pitch: 20.0, W_front: 8.0, W_rear: 8.0, Kp_front: 2.5, Kp_rear: 2.5}
-  - name: descend-gently
-    terrain: [descend]
-    keywords: [gentl, impact, careful, slow, smooth]
-    edits: {v_ref: 0.15, v_max: 0.25, W_pitch: 25.0, W_z: 1.0, R_v: 0.01, du_max: 0.10, alpha_sm: 0.6,
-            Kp_front: 2.5, Kp_rear: 2.5}
+  - name: flat-efficient    # flat under the whole footprint: back to λ_0, the paper's defaults, for all the
+    terrain: [flat]         # climb and descent edit (the earlier v_ref 0.35 here sped the robot into obstacles)
+    edits: {v_ref: 0.30, v_max: 0.5, du_max: 0.18, W_pitch: 15.0, W_front: 5.0, W_rear: 5.0, Kp_front: 2.0,
+            Kp_rear: 2.0}
+  - name: climb-steady      # stairs_up: W_front/W_rear 8 +5.1 % [−0.8, +10.9], Kp 2.5 +3.2 % [−6.2, +12.3],
+    terrain: [ascend]       # W_pitch 20 +0.9 % [−7.9, +8.9]; v_ref 0.25 dropped: 6 of 10 runs stall at a riser
+    edits: {W_pitch: 20.0, W_front: 8.0, W_rear: 8.0, Kp_front: 2.5, Kp_rear: 2.5}
+  - name: descend-gently    # stairs_down: v_ref 0.15 / v_max 0.25 +19.4 % [+11.1, +26.0], du_max 0.10 +1.8 %
+    terrain: [descend]      # [−8.0, +11.1]; dropped (each made it worse): W_pitch 25 −3.2 %, W_z 1.0 −1.0 %,
+    keywords: [gentl, impact, careful, slow, smooth]   # R_v 0.01 −0.5 %, α_sm 0.6 −4.9 %, Kp 2.5 −0.7 %
+    edits: {v_ref: 0.15, v_max: 0.25, du_max: 0.10}
   - name: hurry
     terrain: [flat, ascend, descend]
     keywords: [fast, quick, hurry]

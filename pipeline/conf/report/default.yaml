@@ -31,3 +31,6 @@ llm_records: ${report.dir}/../cache/llm
 # The loss-weight search behind conf/model/residual_mlp.yaml's weights: the summary.csv of a
 # `+experiment=loss_search` multirun, committed (the search is not part of `make run`).
 loss_search: ${paths.root}/reports/loss_search.csv
+# The one-at-a-time sensitivity behind conf/llm/rules.yaml: the sensitivity.json of each
+# `+experiment=sensitivity_<class>` multirun, committed by `make sensitivity` (not part of `make run`).
+sensitivity: ${paths.root}/reports/sensitivity

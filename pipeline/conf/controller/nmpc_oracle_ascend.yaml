@@ -1,0 +1,6 @@
+# The fixed NMPC with the ascend class's λ from the start (nmpc_oracle.yaml).
+defaults:
+  - nmpc_oracle
+  - _self_
+
+oracle_class: ascend
