@@ -23,7 +23,7 @@ $(STAMP): pyproject.toml
 	@touch $(STAMP)
 
 # The main job: datagen → train → ablation → train_ppo → generalize → imu, the comparison multirun
-# (3 terrains × 4 controllers × 3 repeats), an Optuna λ search per terrain, then the report in reports/
+# (3 terrains × 7 controllers × 10 paired repeats), an Optuna λ search per terrain, then the report in reports/
 # with its ledger reports/runs.csv and exactly the LLM cache records its episodes used (cache/llm/).
 # The episodes record missing LLM answers (llm.cache.mode=record); verify and CI only replay.
 run: $(STAMP)

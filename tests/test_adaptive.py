@@ -81,11 +81,13 @@ def test_closed_loop_records_then_replays_offline_identically(tmp_path, trained_
     """On the block (flat, ascend, descend, flat), the terrain the small test model was trained on. On
     stairs_down that model predicts a nose-dive off the last step dearer than stopping: a converged
     SQP stops there on 6 of 6 seeds, three iterations a cycle on 4, two on none (with the model that
-    `make run` trains, every bench seed and comparison repeat descends)."""
-    cache_dir = tmp_path / "cache"
-    first, updates = _adaptive_run(tmp_path / "a", trained_weights, cache_dir, mlflow_db, "terrain=block",
+    `make run` trains, every bench seed and comparison repeat descends). The small model also stalls at
+    the block's face when eq. 14's ramp starts below v_ref (the trained one does not: every comparison
+    run reaches the goal), so the ramp's floor is v_ref here."""
+    cache_dir, floor = tmp_path / "cache", "controller.v0=0.3"
+    first, updates = _adaptive_run(tmp_path / "a", trained_weights, cache_dir, mlflow_db, "terrain=block", floor,
                                    "llm.cache.mode=record")
-    second, replayed = _adaptive_run(tmp_path / "b", trained_weights, cache_dir, mlflow_db, "terrain=block",
+    second, replayed = _adaptive_run(tmp_path / "b", trained_weights, cache_dir, mlflow_db, "terrain=block", floor,
                                      "llm.cache.mode=replay", env=offline_env())
     assert first["success"] and first["adapt_instructions"] >= 2 and first["adapt_applied"] >= 2
     assert any(u["after"] != u["before"] for u in updates)  # guidance changed λ

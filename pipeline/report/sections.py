@@ -29,7 +29,7 @@ ATTRIBUTION = {"nmpc_freeze_only": "the adaptive controller's instructions and f
                "geometric": "the geometric flipper controller (a baseline outside the paper's table)"}
 
 
-def _ci(stat: dict | None, unit: str = "") -> str:
+def _interval(stat: dict | None, unit: str = "") -> str:
     """A mean with its 90 % interval, as a table cell."""
     if not stat:
         return "–"
@@ -75,7 +75,7 @@ def comparison(src: Source | None, paper: DictConfig, regulator: str) -> tuple[S
         if got is None:
             continue
         where = verdict(float(claim), got["ci90"])
-        s.text(f"Paper claim, adaptive vs {m}: the physical aggregate is {_ci(got, ' %')} lower here "
+        s.text(f"Paper claim, adaptive vs {m}: the physical aggregate is {_interval(got, ' %')} lower here "
                f"({got['n_pairs']} pairs; positive: adaptive better). The paper's +{claim} % is **{where} the "
                "interval**: "
                + ("reproduced." if where == "inside" else "not reproduced." if where == "above" else
@@ -83,18 +83,21 @@ def comparison(src: Source | None, paper: DictConfig, regulator: str) -> tuple[S
                + f" Paper normalisation, point estimate: {summary['improvement_pct']['nmpc_adaptive'][m]:+.0f} %.")
     s.text("Attribution: each row against the paper-default fixed NMPC, and the adaptive controller against it — "
            "the freezes' cost (freeze-only vs fixed), the edits' value (adaptive vs freeze-only) and switching "
-           "online against holding one class's λ (adaptive vs the oracles).")
-    s.table(["method", "what it is", "aggregate (physical) [90 % CI]", "improvement over nmpc_fixed [90 % CI]",
-             "adaptive's improvement over it [90 % CI]"],
-            [[m, ATTRIBUTION.get(m, "the paper's method"), _ci(stats["aggregate_physical"][m]),
-              _ci(imp.get(f"{m}_vs_nmpc_fixed"), " %"), _ci(imp.get(f"nmpc_adaptive_vs_{m}"), " %")]
+           "online against holding one class's λ (adaptive vs the oracles). Read success first: a run that stalls "
+           "stops collecting maxima where it stalled, so a failing row's penalty looks low.")
+    success = {m: sum(rows[m]["success_rate"] for rows in summary["terrains"].values() if m in rows)
+               / sum(m in rows for rows in summary["terrains"].values()) for m in stats["aggregate_physical"]}
+    s.table(["method", "what it is", "success", "aggregate (physical) [90 % CI]",
+             "improvement over nmpc_fixed [90 % CI]", "adaptive's improvement over it [90 % CI]"],
+            [[m, ATTRIBUTION.get(m, "the paper's method"), success[m], _interval(stats["aggregate_physical"][m]),
+              _interval(imp.get(f"{m}_vs_nmpc_fixed"), " %"), _interval(imp.get(f"nmpc_adaptive_vs_{m}"), " %")]
              for m in stats["aggregate_physical"]])
     if summary.get("events"):
         s.text(f"Event-aligned view: the indicators within ±{summary['event_window_s']:g} s of each instruction "
                "(after t = 0) of the adaptive controller, against the fixed NMPC over the same stretch of x on the "
                "same seed; physical aggregate of the window's maxima, interval over instructions.")
         s.table(["terrain", "class", "instructions", "adaptive", "fixed", "improvement [90 % CI]"],
-                [[t, c, e["instructions"], e["adaptive"], e["fixed"], _ci(e["improvement_physical_pct"], " %")]
+                [[t, c, e["instructions"], e["adaptive"], e["fixed"], _interval(e["improvement_physical_pct"], " %")]
                  for t, classes in summary["events"].items() for c, e in classes.items()])
     s.figures_present(src.directory, (("penalties_physical.png", "Penalties per terrain, physical normalisation, "
                                        "90 % paired-bootstrap intervals"),
@@ -124,7 +127,8 @@ def sensitivity(directory: Path) -> Section:
         s.text(f"**{r['class']}** on {r['terrain']} ({len(r['repeats'])} paired repeats, {r['interval']}):")
         s.table(["probe", "success", "aggregate (physical) [90 % CI]", "improvement vs λ_0 [90 % CI]",
                  "time to goal (s)"],
-                [[probe, p["success_rate"], _ci(p["aggregate_physical"]), _ci(p["improvement_physical_pct"], " %"),
+                [[probe, p["success_rate"], _interval(p["aggregate_physical"]),
+                  _interval(p["improvement_physical_pct"], " %"),
                   p["time_to_goal_s"] if p["time_to_goal_s"] is not None else "–"] for probe, p in r["probes"].items()])
     return s
 
