@@ -104,6 +104,23 @@ def test_the_committed_protocols_are_honest() -> None:
     assert "| held-out | random |" in page and "| FTR-Bench |" in page
 
 
+def test_the_committed_comparison_can_resolve_the_effect() -> None:
+    """≥ 10 paired repeats per cell, the adaptive-vs-fixed interval at most 10 points wide, the paper
+    normalisation over the paper's three methods, the attribution rows and a verdict on each claim."""
+    c = json.loads((REPO / "reports" / "comparison.json").read_text())
+    stats = c["statistics"]
+    assert stats["repeats_per_cell"] >= 10 and set(c["aggregate"]) == {"nmpc_adaptive", "nmpc_fixed", "ppo"}
+    for versus in ("nmpc_fixed", "ppo"):
+        imp = stats["improvement_physical_pct"][f"nmpc_adaptive_vs_{versus}"]
+        assert imp["n_pairs"] >= 30 and imp["ci90"][0] <= imp["mean"] <= imp["ci90"][1]
+    lo, hi = stats["improvement_physical_pct"]["nmpc_adaptive_vs_nmpc_fixed"]["ci90"]
+    assert hi - lo <= 10
+    assert {"nmpc_freeze_only", "nmpc_oracle_ascend", "nmpc_oracle_descend"} <= set(c["aggregate_physical"])
+    page = (REPO / "reports" / "report.md").read_text()
+    assert re.search(r"The paper's \+42 % is \*\*(inside|below|above) the interval\*\*", page)
+    assert "Event-aligned view" in page and "**descend** on stairs_down" in page
+
+
 def test_course_segments_split_at_the_gaps() -> None:
     cfg = config()
     terrain = build_terrain(cfg.generalize.course, 0.0625)
