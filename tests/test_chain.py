@@ -16,7 +16,10 @@ from tests.conftest import REPO, mlflow_runs, run_cli
 from tests.test_sim import config
 
 
+@pytest.mark.slow
 def test_the_smoke_chain_end_to_end(tmp_path) -> None:
+    """~12 min on 2 cores, so outside the CI set (`make test-slow`; `make golden` runs the same chain and CI
+    replays its ledger, tests/golden/)."""
     db = f"sqlite:///{tmp_path / 'mlflow.db'}"
     proc = run_cli("stage=all", "+experiment=smoke", "llm.cache.mode=record", f"llm.cache.dir={tmp_path / 'cache'}",
                    mlflow_uri=db, out_dir=tmp_path / "all")

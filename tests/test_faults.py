@@ -17,6 +17,12 @@ from tests.conftest import REPO, error_lines, mlflow_runs, run_cli
 LONG = ("stage=control", "controller=geometric", "terrain=flat", "terrain.goal_x=100", "sim.timeout_s=300")
 
 
+def _interruptible() -> None:
+    """In the child before exec: Ctrl-C's default disposition, whatever the test runner inherited (a shell
+    starts background jobs with SIGINT ignored, and Python then installs no KeyboardInterrupt handler)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _statuses(db: Path) -> list[str]:
     if not db.exists():
         return []
@@ -31,7 +37,8 @@ def _start(tmp_path: Path, *overrides: str) -> tuple[subprocess.Popen, Path]:
     db = tmp_path / "mlflow.db"
     proc = subprocess.Popen([sys.executable, "-m", "pipeline", *overrides, f"tracking.mlflow.uri=sqlite:///{db}",
                              f"hydra.run.dir={tmp_path / 'run'}"], cwd=REPO, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+                            stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=_interruptible)
     deadline = time.monotonic() + 120
     while "RUNNING" not in _statuses(db) or not (tmp_path / "run" / "episode.rrd").exists():
         assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
@@ -115,7 +122,8 @@ def test_ctrl_c_on_a_multirun_ends_the_parent_and_every_child_killed(tmp_path, l
     proc = subprocess.Popen([sys.executable, "-m", "pipeline", "-m", *LONG[:3], "terrain.goal_x=400",
                              "sim.timeout_s=1200", "seed=0,1", f"hydra/launcher={launcher}", f"tracking.mlflow.uri=sqlite:///{db}",
                              f"hydra.sweep.dir={tmp_path / 'sweep'}"], cwd=REPO, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+                            stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=_interruptible)
     running = 3 if launcher == "local_parallel" else 2  # the parent and the jobs under way
     deadline = time.monotonic() + 180
     while _statuses(db).count("RUNNING") < running:

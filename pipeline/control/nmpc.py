@@ -23,8 +23,10 @@ iterations is the smallest whose closed-loop cost is level with the converged SQ
 1 %, ``bench=nmpc``) inside the 1 ms cycle; the README has the measurements.
 
 References (GenerateReference(M)): x from the ramped speed (eq. 14), starting at the measured
-speed v_0 = v_t (clipped to [v_min, v_max]) and reaching v_ref at the last stage (from the last command
-instead, the reference ran ahead of a slipping robot and the commanded speed ratcheted past v_ref);
+speed v_0 = v_t — floored at the paper's initial command ``controller.v0`` (from a standstill the
+learned model's ramp asks for so little progress that the robot never starts) and clipped to
+[v_min, v_max] — and reaching v_ref at the last stage (from the last command instead, the reference
+ran ahead of a slipping robot and the commanded speed ratcheted past v_ref);
 z following the terrain under x_ref at the current clearance; pitch the terrain slope over the
 track length; flipper angles the geometric controller's targets for M_t (held over the horizon).
 Feedforward (eq. 13): per-pair PD on the flipper references; the speed channel is the ramp. u_ff is
