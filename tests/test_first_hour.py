@@ -45,7 +45,8 @@ def test_tab_completion_of_the_console_script() -> None:
               'COMP_CWORD=1; hydra_bash_completion; echo "${COMPREPLY[@]}"')
     env = {**os.environ, "PATH": f"{BIN}{os.pathsep}{os.environ['PATH']}"}
     proc = subprocess.run(["bash", "-c", script], capture_output=True, text=True, cwd=REPO, env=env, timeout=60)
-    assert proc.stdout.split() == ["controller=nmpc_adaptive", "controller=nmpc_fixed"], proc.stderr
+    nmpc = ("adaptive", "fixed", "freeze_only", "oracle", "oracle_ascend", "oracle_descend", "oracle_flat")
+    assert proc.stdout.split() == [f"controller=nmpc_{c}" for c in nmpc], proc.stderr
 
 
 def test_a_wheel_install_runs_a_stage_outside_the_checkout(tmp_path) -> None:
