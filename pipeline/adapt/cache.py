@@ -4,7 +4,8 @@ Key = SHA-256 of canonical JSON (sorted keys, fixed separators, no NaN; integral
 numpy scalars as Python numbers) of {key schema, provider, model, prompt template version,
 messages, the allow-listed sampling parameters}. Entries hold the request, the response text, the
 SHA-256 of the response (so an edited answer is caught as surely as an edited prompt) and metadata
-(returned model, created, SDK, latency, token usage) — never keys, headers or base URLs — and only
+(returned model, created, SDK, latency, token usage; a local server's model file SHA-256 and
+runtime version) — never keys, headers or base URLs — and only
 successful, parseable answers are stored.
 
 Modes (``llm.cache.mode``): ``replay`` never calls the client, a miss is an error naming the key;
@@ -102,7 +103,8 @@ def make_entry(request: LlmRequest, completion: Completion) -> dict[str, Any]:
     return canonical({"key": request_key(request), "request": doc, "response": response,
                       "response_sha256": response_digest(response),
                       "meta": {"created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
-                               "sdk": completion.sdk, "latency_s": round(completion.latency_s, 4)}})
+                               "sdk": completion.sdk, "latency_s": round(completion.latency_s, 4),
+                               **({"runtime": completion.runtime} if completion.runtime else {})}})
 
 
 def integrity_problem(entry: Any) -> str | None:
@@ -124,7 +126,7 @@ def integrity_problem(entry: Any) -> str | None:
 def completion_of(entry: dict) -> Completion:
     r = entry["response"]
     return Completion(r["text"], r["returned_model"], r["finish_reason"], r["usage"],
-                      float(entry["meta"]["latency_s"]), entry["meta"]["sdk"])
+                      float(entry["meta"]["latency_s"]), entry["meta"]["sdk"], entry["meta"].get("runtime", {}))
 
 
 def problems(entry: Any, parseable: Callable[[str], bool]) -> list[str]:

@@ -9,6 +9,7 @@ import json
 import os
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Protocol
 
 from omegaconf import DictConfig, OmegaConf
@@ -38,6 +39,7 @@ class Completion:
     usage: dict[str, int]
     latency_s: float
     sdk: str
+    runtime: dict[str, str] = field(default_factory=dict)  # a local server's model file SHA-256 and version
 
 
 class LlmError(RuntimeError):
@@ -204,9 +206,15 @@ def model_id(llm: DictConfig) -> str:
     return RulesClient(llm).model if llm.provider == "rules" else str(llm.model)
 
 
-def make_client(llm: DictConfig) -> Client:
+def make_client(llm: DictConfig, log_dir: Path | None = None) -> Client:
+    """The provider's client; with ``llm.server``, a managed local server first (its log in ``log_dir``,
+    default the working directory)."""
     if llm.provider not in CLIENTS:
         raise ConfigError(f"llm.provider={llm.provider!r}: one of {', '.join(CLIENTS)}")
+    if llm.get("server"):
+        from pipeline.adapt.server import ManagedClient
+
+        return ManagedClient(llm, log_dir or Path.cwd())
     return CLIENTS[str(llm.provider)](llm)
 
 

@@ -61,6 +61,13 @@ class EditableSet:
     def values(self, params: NmpcParams) -> dict[str, float]:
         return {n: float(getattr(params, n)) for n in self.names}
 
+    def json_schema(self) -> dict:
+        """The answer's shape as a JSON Schema (eq. 16b made a grammar by a server that supports it): keys
+        ⊂ S, numbers within Table III's bounds, nothing else. The gate still checks every answer."""
+        return {"type": "object", "additionalProperties": False,
+                "properties": {n: {"type": "number", "minimum": float(lo), "maximum": float(hi)}
+                               for n, lo, hi in zip(self.names, self.lb, self.ub, strict=True)}}
+
 
 def _json_objects(text: str) -> list[str]:
     """Candidate JSON objects: fenced blocks first, then every balanced {...} span in the text."""

@@ -12,7 +12,8 @@ from omegaconf import DictConfig
 from pipeline.adapt.cache import LlmCache
 from pipeline.adapt.clients import Client, LlmError, LlmRequest, complete, make_client, model_id, sampling_of
 from pipeline.adapt.gate import EditableSet, extract_edits, guarded_update, has_json_object
-from pipeline.adapt.prompt import TEMPLATE_VERSION, TerrainSummary, build_messages, system_message
+from pipeline.adapt.prompt import TEMPLATES, TerrainSummary, build_messages, system_message
+from pipeline.errors import ConfigError
 from pipeline.params import NmpcParams
 
 log = logging.getLogger(__name__)
@@ -45,21 +46,35 @@ class Update:
 
 
 class LanguageRegulator:
-    """``control_dt`` and ``terminal_scale``: the controller's cycle and W_e, as the prompt states them."""
+    """``control_dt`` and ``terminal_scale``: the controller's cycle and W_e, as the prompt states them;
+    ``log_dir``: where a managed local server writes its log (the job folder).
 
-    def __init__(self, llm: DictConfig, adapt: DictConfig, control_dt: float, terminal_scale: float):
-        self.llm, self.editable = llm, EditableSet.from_config(adapt)
+    ``llm.template`` picks the prompt (``full`` by default); ``llm.schema: true`` sends the editable set's
+    JSON Schema as ``response_format``, which reaches the cache key with the other sampling settings."""
+
+    def __init__(self, llm: DictConfig, adapt: DictConfig, control_dt: float, terminal_scale: float,
+                 log_dir: Path | None = None):
+        self.llm, self.editable, self.log_dir = llm, EditableSet.from_config(adapt), log_dir
         self.system = system_message(control_dt, terminal_scale)
+        self.template = str(llm.get("template", "full"))
+        if self.template not in TEMPLATES:
+            raise ConfigError(f"llm.template={self.template!r}: one of {', '.join(TEMPLATES)}")
         self.model, self.sampling = model_id(llm), sampling_of(llm)
+        if llm.get("schema"):
+            self.sampling["response_format"] = {"type": "json_object", "schema": self.editable.json_schema()}
         self.cache = LlmCache(Path(llm.cache.dir), str(llm.cache.mode), Path(llm.cache.records))
-        self._client: Client | None = None  # built on the first miss: replay needs no key and no SDK
+        self._client: Client | None = None  # built on the first miss: replay needs no key, no SDK, no server
 
     def close(self) -> None:
+        """The cache, and the client's local server if it started one."""
         self.cache.close()
+        if self._client is not None and hasattr(self._client, "close"):
+            self._client.close()
+        self._client = None
 
     def _call(self, request: LlmRequest):
         if self._client is None:
-            self._client = make_client(self.llm)
+            self._client = make_client(self.llm, self.log_dir)
         return complete(self._client, request, self.llm)
 
     def unasked(self, instruction: str, t: float, cycle: int, terrain: TerrainSummary, params: NmpcParams) -> Update:
@@ -71,8 +86,9 @@ class LanguageRegulator:
                terrain: TerrainSummary, params: NmpcParams) -> tuple[NmpcParams, Update]:
         before = self.editable.values(params)
         record = Update(t, cycle, instruction, terrain.as_dict(), before=before, after=before)
-        messages = build_messages(self.system, instruction, state, u, history, terrain, params, self.editable)
-        request = LlmRequest(str(self.llm.provider), self.model, TEMPLATE_VERSION, messages, self.sampling)
+        messages = build_messages(self.system, instruction, state, u, history, terrain, params, self.editable,
+                                  self.template)
+        request = LlmRequest(str(self.llm.provider), self.model, TEMPLATES[self.template], messages, self.sampling)
         try:
             completion, record.key, record.cached = self.cache.complete(request, lambda: self._call(request),
                                                                         has_json_object)

@@ -211,3 +211,11 @@ def write_sensitivity(runs: pd.DataFrame, scales: dict[str, float], resamples: i
                      f"{imp['mean']:+.1f} % [{imp['ci90'][0]:+.1f}, {imp['ci90'][1]:+.1f}] |")
     (out_dir / "sensitivity.md").write_text("\n".join(lines) + "\n")
     return summary, [out_dir / "sensitivity.json", out_dir / "sensitivity.md"]
+
+
+def regulator_statistics(runs: pd.DataFrame, scales: dict[str, float], resamples: int, seed: int,
+                         reference: str = "rules") -> tuple[dict, dict]:
+    """The adaptive controller under each regulator (``runs.method`` = the regulator's name, beside
+    ``nmpc_fixed``): ``statistics`` on the same paired seeds, improvements over ``reference``."""
+    others = [m for m in dict.fromkeys(runs.method) if m not in (reference, "nmpc_fixed")]
+    return statistics(runs, scales, resamples, seed, ours=others[0] if others else reference, reference=reference)

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-Block = tuple[str, Any]  # ("text", str) | ("table", (header, rows)) | ("figure", (path, caption))
+Block = tuple[str, Any]  # ("text", str) | ("code", str) | ("table", (header, rows)) | ("figure", (path, caption))
 
 
 @dataclass
@@ -22,6 +22,10 @@ class Section:
 
     def text(self, s: str) -> None:
         self.blocks.append(("text", s))
+
+    def code(self, s: str) -> None:
+        """Verbatim text (a prompt, an answer), quoted as it is."""
+        self.blocks.append(("code", s))
 
     def table(self, header: list[str], rows: list[list[Any]]) -> None:
         self.blocks.append(("table", (header, rows)))
@@ -56,6 +60,9 @@ def markdown(title: str, sections: list[Section], figures: dict[Path, str]) -> s
         for kind, value in s.blocks:
             if kind == "text":
                 out.append(f"\n{value}\n")
+            elif kind == "code":
+                fence = "````" if "```" in value else "```"
+                out.append(f"\n{fence}text\n{value}\n{fence}\n")
             elif kind == "table":
                 header, rows = value
                 out.append("\n| " + " | ".join(_cell(h) for h in header) + " |\n|" + "---|" * len(header) + "\n")
@@ -84,6 +91,8 @@ def to_html(title: str, sections: list[Section], figures: dict[Path, str]) -> st
         for kind, value in s.blocks:
             if kind == "text":
                 body.append(f"<p>{_inline(value)}</p>")
+            elif kind == "code":
+                body.append(f"<pre>{html.escape(value)}</pre>")
             elif kind == "table":
                 header, rows = value
                 head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
@@ -96,7 +105,8 @@ def to_html(title: str, sections: list[Section], figures: dict[Path, str]) -> st
     style = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}"
              "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:3px 8px;"
              "font-size:90%}th{background:#f3f3f3}img{max-width:100%}figcaption{font-style:italic;"
-             "font-size:90%}code{background:#f3f3f3;padding:0 3px}")
+             "font-size:90%}code{background:#f3f3f3;padding:0 3px}"
+             "pre{background:#f6f6f6;padding:.5em;white-space:pre-wrap}")
     return (f"<!DOCTYPE html>\n<html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
             f"<style>{style}</style></head><body>\n" + "\n".join(body) + "\n</body></html>\n")
 

@@ -8,9 +8,10 @@ import json
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from omegaconf import DictConfig
 
-from pipeline.metrics.penalties import TERMS
+from pipeline.metrics.penalties import TERMS, physical_terms
 from pipeline.metrics.statistics import verdict
 from pipeline.params import STATE_NAMES
 from pipeline.report.page import Section
@@ -353,3 +354,146 @@ def imu(src: Source | None) -> Section:
     return s
 
 
+
+
+def answer_counts(job_dir: Path) -> dict[str, int]:
+    """One episode's regulator passes (``adaptation.jsonl``): asked, valid (a JSON object of numbers, every key
+    in S, at least one), applied (λ changed), rejected by the gate, keys dropped, transport errors."""
+    updates = _updates(job_dir)
+    changed = [any(u["after"][k] != v for k, v in u["before"].items()) for u in updates]
+    return {"asked": len(updates), "valid": sum(u["error"] is None and bool(u["edits"]) and not u["dropped"]
+                                                for u in updates),
+            "applied": sum(changed), "rejected": sum(bool(u["gate"].get("rejected")) for u in updates),
+            "dropped": sum(len(u["dropped"]) for u in updates), "errors": sum(u["error"] is not None for u in updates)}
+
+
+def _quote(s: Section, update: dict, record: dict) -> None:
+    """One prompt → answer → gate outcome, in full."""
+    changed = {k: [v, update["after"][k]] for k, v in update["before"].items() if update["after"][k] != v}
+    gate = {"edits": update["edits"], "dropped": update["dropped"], **update["gate"],
+            "changed (before, after)": changed}
+    usage = record["response"]["usage"]
+    s.text(f"Prompt (key `{record['key'][:16]}…`, template `{record['request']['template_version']}`, "
+           f"{usage.get('prompt_tokens', '?')} prompt tokens):")
+    s.code("\n\n".join(f"[{m['role']}]\n{m['content']}" for m in record["request"]["messages"]))
+    s.text(f"Answer ({usage.get('completion_tokens', '?')} tokens, {record['meta']['latency_s']:.1f} s, finish "
+           f"reason `{record['response']['finish_reason']}`):")
+    s.code(record["response"]["text"])
+    s.text("Gate outcome:")
+    s.code(json.dumps(gate, indent=1))
+
+
+def regulators(compare_src: Source | None, found: dict[str, Source | None], course: dict[str, Source | None],
+               compare: dict, seed: int, first_row: int, records: Path, bench: Path) -> Section:
+    """The adaptive NMPC under each regulator on the comparison's paired seeds: ``found`` maps a regulator
+    (an ``llm`` group) to its ``+experiment=regulators`` multirun (the rule table's episodes are the
+    comparison's); ``course``: the generalisation course per regulator; ``first_row``: the ledger row of the
+    first regulator episode; ``records``: the committed cache records; ``bench``: ``stage=bench bench=llm``'s
+    metrics.json, committed."""
+    s = Section("Regulators side by side")
+    if compare_src is None or not any(found.values()):
+        return _missing(s, "python -m pipeline +experiment=regulators llm.cache.mode=record (make local-llm first)")
+    import pandas as pd
+
+    from pipeline.metrics.comparison import regulator_statistics, runs_of
+
+    base = pd.read_csv(compare_src.directory / "runs.csv")
+    runs = [base[base.method == "nmpc_fixed"], base[base.method == "nmpc_adaptive"].assign(method="rules")]
+    rows_of: dict[str, str] = {}
+    for name, src in found.items():
+        if src is not None:
+            mine = runs_of(src.directory).assign(method=name)
+            rows_of[name] = f"{first_row}–{first_row + len(mine) - 1}"
+            first_row += len(mine)
+            runs.append(mine)
+    runs = pd.concat(runs, ignore_index=True)
+    scales = {k: float(v) for k, v in compare["scales"].items()}
+    cells, block = regulator_statistics(runs, scales, int(compare["bootstrap"]["resamples"]), seed)
+    model = {name: str(r.llm_model) for name, r in runs.groupby("method").first().iterrows() if "llm_model" in r}
+    s.text("The same adaptive NMPC, instructions and gate, with a different regulator answering eq. 15b: `rules`, "
+           f"the deterministic rule table (`{model.get('rules', '?')}`, not a language model), and "
+           + ", ".join(f"`{n}`, the language model `{model.get(n, '?')}` (ledger rows {rows_of[n]})"
+                       for n in rows_of)
+           + f". Every terrain × the comparison's {block['repeats_per_cell']} paired repeats; the fixed NMPC "
+           "(paper λ) for reference. Physical aggregate, lower is better, 90 % paired-bootstrap intervals. "
+           "*valid*: an answer holding one JSON object of numbers whose keys are all in S (at least one); "
+           "*applied*: the gate changed λ; *rejected*: the gate refused the whole update; *dropped*: keys or "
+           "values the extraction removed.")
+    table = []
+    for terrain in dict.fromkeys(runs.terrain):
+        for method in dict.fromkeys(runs.method):
+            sel = runs[(runs.terrain == terrain) & (runs.method == method)]
+            counts = pd.DataFrame([answer_counts(Path(j)) for j in sel.job_dir]).sum() if method != "nmpc_fixed" \
+                else None
+            lo, hi = cells.get(terrain, {}).get(method, {}).get("aggregate_physical", [float("nan")] * 2)
+            agg = np.mean([physical_terms(r, scales)["aggregate_physical"] for r in sel.to_dict("records")])
+            table.append([terrain, method, f"{agg:.3f} [{lo:.3f}, {hi:.3f}]", float(sel.success.mean()),
+                          *([int(counts[k]) for k in ("asked", "valid", "applied", "rejected", "dropped", "errors")]
+                            if counts is not None else ["–"] * 6)])
+    s.table(["terrain", "regulator", "aggregate (physical) [90 % CI]", "success", "asked", "valid", "applied",
+             "rejected", "dropped", "errors"], table)
+    imp = block["improvement_physical_pct"]
+    for name in rows_of:
+        got = imp.get(f"{name}_vs_rules")
+        s.text(f"`{name}` against the rule table: the physical aggregate is {_interval(got, ' %')} lower "
+               f"({got['n_pairs']} pairs; positive: {name} better); against the fixed NMPC "
+               f"{_interval(imp.get(f'{name}_vs_nmpc_fixed'), ' %')}.")
+        counts = pd.DataFrame([answer_counts(Path(j)) for j in runs[runs.method == name].job_dir]).sum()
+        verdicts = []
+        if counts["valid"] < counts["asked"] / 2:
+            verdicts.append(f"most of its answers are not valid ({int(counts['valid'])} of {int(counts['asked'])})")
+        if counts["applied"] < counts["asked"] / 2:
+            verdicts.append(f"most of its answers change nothing ({int(counts['applied'])} of "
+                            f"{int(counts['asked'])} applied)")
+        if got["ci90"][0] <= 0:
+            verdicts.append("its edits do not measurably help against the rule table (the interval includes 0 "
+                            "or lies below it)")
+        if verdicts:
+            s.text(f"**Said plainly**: with `{name}`, " + "; ".join(verdicts) + ".")
+    course_rows = []
+    for name, src in course.items():
+        if src is not None:
+            heights = json.loads((src.directory / "per_height.json").read_text())
+            c = answer_counts(src.directory)
+            course_rows.append([name, f"{sum(bool(h['passed']) for h in heights)} of {len(heights)}",
+                                float(np.mean([h["aggregate_physical"] for h in heights])), c["asked"], c["valid"],
+                                c["applied"], c["rejected"], c["dropped"]])
+    if course_rows:
+        s.text("The generalisation course (Sec. V-E) under each regulator: one episode each.")
+        s.table(["regulator", "heights passed", "mean aggregate over heights (physical)", "asked", "valid",
+                 "applied", "rejected", "dropped"], course_rows)
+    for name in rows_of:
+        jobs = list(runs[runs.method == name].job_dir)
+        keys = [k for j in jobs for k in _keys(Path(j))]
+        recs = [json.loads((records / f"{k}.json").read_text()) for k in dict.fromkeys(keys)
+                if (records / f"{k}.json").exists()]
+        if not recs:
+            continue
+        lat = np.array([r["meta"]["latency_s"] for r in recs])
+        tokens = [r["response"]["usage"] for r in recs]
+        runtime = recs[0]["meta"].get("runtime", {})
+        hit = json.loads(bench.read_text()).get("cache_hit_ms") if bench.exists() else None
+        s.text(f"`{name}`'s {len(recs)} recorded answers ({runtime.get('runtime', '?')}, model file "
+               f"`{runtime.get('model_file', '?')}`, SHA-256 `{runtime.get('model_sha256', '?')[:16]}…`): latency "
+               f"median {np.median(lat):.1f} s (range {lat.min():.1f}–{lat.max():.1f} s), median "
+               f"{np.median([t.get('prompt_tokens', 0) for t in tokens]):.0f} prompt and "
+               f"{np.median([t.get('completion_tokens', 0) for t in tokens]):.0f} generated tokens; a cache hit "
+               + (f"takes {hit:.3g} ms (`stage=bench bench=llm`), {1e3 * np.median(lat) / hit:,.0f}× faster."
+                  if hit else "is timed by `stage=bench bench=llm` (not run)."))
+        quoted = next(((u, rec) for j in jobs for u in _updates(Path(j)) if u["key"] and u["edits"]
+                       for rec in recs if rec["key"] == u["key"]), None) or \
+            next(((u, rec) for j in jobs for u in _updates(Path(j)) for rec in recs if rec["key"] == u["key"]), None)
+        if quoted:
+            s.text(f"One of `{name}`'s passes, quoted in full (terrain class `{quoted[0]['terrain']['class']}`, "
+                   f"t = {quoted[0]['t']:.1f} s):")
+            _quote(s, *quoted)
+    return s
+
+
+def _updates(job_dir: Path) -> list[dict]:
+    path = job_dir / "adaptation.jsonl"
+    return [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
+
+
+def _keys(job_dir: Path) -> list[str]:
+    return [u["key"] for u in _updates(job_dir) if u["key"]]

@@ -23,6 +23,7 @@ BENCHMARKS: dict[str, str] = {
     "train": "pipeline.bench.train",
     "nmpc": "pipeline.bench.nmpc",
     "cache": "pipeline.bench.cache",
+    "llm": "pipeline.bench.llm",
 }
 
 

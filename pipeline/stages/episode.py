@@ -51,7 +51,7 @@ def oracle_mpc(cfg: DictConfig) -> Controller:
     return mpc
 
 
-def make_controller(cfg: DictConfig) -> Controller:
+def make_controller(cfg: DictConfig, out_dir: Path | None = None) -> Controller:
     # the NMPC variants name the controller they build (``kind``); geometric and ppo are their own kind
     # (a key in geometric.yaml would change the dataset's hash: its driver is the geometric controller)
     kind = cfg.controller.get("kind", cfg.controller.name)
@@ -67,7 +67,7 @@ def make_controller(cfg: DictConfig) -> Controller:
         return PpoController(cfg.controller, cfg)
     if kind == "nmpc_adaptive":
         regulator = LanguageRegulator(cfg.llm, cfg.adapt, float(cfg.sim.control_dt),
-                                      float(cfg.controller.terminal_scale))
+                                      float(cfg.controller.terminal_scale), out_dir)
         return AdaptiveNmpc(neural_mpc(cfg), regulator, cfg.controller.guidance, cfg.adapt,
                             float(cfg.robot.track.wheel_base), footprint_reach(cfg.robot))
     raise ConfigError(f"controller.kind={kind!r} is not a controller; available: geometric, nmpc_fixed, "
@@ -88,7 +88,7 @@ def run_episode(cfg: DictConfig, out_dir: Path, run: MlflowRun, terrain_cfg: Dic
     episode_seed = int(cfg.seed) + int(cfg.repeat)  # a repeat varies sensor noise and start pose, not the model
     terrain = build_terrain(terrain_cfg if terrain_cfg is not None else cfg.terrain, float(cfg.sim.sensing.d_m),
                             np.random.default_rng(episode_seed))
-    controller = make_controller(cfg)
+    controller = make_controller(cfg, out_dir)
     with Episode(cfg.sim, cfg.robot, terrain, episode_seed) as episode, \
             rerun_recording(out_dir, "episode", str(cfg.tracking.rerun.app_id), run, views=recording.views(),
                             recording_id=f"episode-{config_hash(cfg)}") as rec:

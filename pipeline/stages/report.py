@@ -12,14 +12,16 @@ the command that produces it.
 import datetime as dt
 from pathlib import Path
 
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
+from pipeline import CONF_DIR
 from pipeline.adapt.cache import LlmCache, prune
 from pipeline.kinematics.dataset import terrain_ranges
 from pipeline.report import sections as report_sections
 from pipeline.report.page import Section, write
-from pipeline.results import Scalar, read_metrics, write_ledger
-from pipeline.tracking.discovery import Source, latest_comparison, latest_stage, sweeps
+from pipeline.results import Scalar, read_metrics, sweep_rows, write_ledger
+from pipeline.stages.compare import compare_config
+from pipeline.tracking.discovery import Source, latest_comparison, latest_regulator_sweep, latest_stage, sweeps
 from pipeline.tracking.ledger import episode_row
 from pipeline.tracking.mlflow import MlflowRun, ensure_experiment, git_state
 
@@ -33,16 +35,32 @@ def comparison_jobs(src: Source) -> list[Path]:
     return [root / str(job) for job in pd.read_csv(src.directory / "runs.csv")["job"]]
 
 
-def ledger_rows(sources: dict[str, Source | None], found_sweeps: list[Source]) -> list[dict]:
-    """One row per episode behind the report: the comparison's, the generalisation course's, and each
-    terrain's best sweep trial."""
+def ledger_rows(sources: dict[str, Source | None], found_sweeps: list[Source], regulators: dict[str, Source | None],
+                courses: dict[str, Source | None]) -> list[dict]:
+    """One row per episode behind the report: the comparison's, the generalisation course's, each terrain's
+    best sweep trial, then every other regulator's episodes and courses (``regulators``, ``courses``)."""
     rows = [episode_row(job, "comparison") for job in comparison_jobs(sources["compare"])] if sources["compare"] \
         else []
     if sources["generalize"] is not None:
         rows.append(episode_row(sources["generalize"].directory, "generalization"))
     best = report_sections.best_trials(found_sweeps)
     rows += [episode_row(src.directory / str(trial.job), "sweep") for src, _, trial in best]
+    for src in regulators.values():
+        if src is not None:
+            rows += [episode_row(src.directory / str(job), "regulators") for job in sweep_jobs(src.directory)]
+    rows += [episode_row(src.directory, "generalization") for src in courses.values() if src is not None]
     return rows
+
+
+def sweep_jobs(sweep_dir: Path) -> list[str]:
+    """A multirun's finished jobs, in job order."""
+    return [str(row["job"]) for row in sweep_rows(sweep_dir)]
+
+
+def llm_tag(group: str) -> str:
+    """The ``llm`` tag (provider:model) of the runs of an ``llm`` config group."""
+    llm = OmegaConf.load(CONF_DIR / "llm" / f"{group}.yaml")
+    return f"{llm.provider}:{llm.model}"
 
 
 def commit_records(cfg: DictConfig, rows: list[dict]) -> tuple[int, int]:
@@ -55,7 +73,7 @@ def commit_records(cfg: DictConfig, rows: list[dict]) -> tuple[int, int]:
     return len(written), len(prune(records, set(keys)))
 
 
-def regulators(rows: list[dict]) -> str:
+def regulator_words(rows: list[dict]) -> str:
     """Who answered the adaptive episodes' prompts, in plain words (from the ledger)."""
     named = sorted({(str(r["llm"]), str(r["llm_model"])) for r in rows if r["llm_model"]})
     if not named:
@@ -80,28 +98,38 @@ def _commit() -> str:
 def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     client, exp_id = ensure_experiment(cfg)
     sources = {"compare": latest_comparison(client, exp_id),
-               "generalize": latest_stage(client, exp_id, "generalize", "per_height.json"),
+               "generalize": latest_stage(client, exp_id, "generalize", "per_height.json", llm_tag("rules")),
                "ablation": latest_stage(client, exp_id, "ablation", "ablation.json"),
                "train_ppo": latest_stage(client, exp_id, "train_ppo", "evaluation.json"),
                "imu": latest_stage(client, exp_id, "imu", "metrics.json")}
     paper = cfg.report.paper
     found_sweeps = sweeps(client, exp_id)
-    rows = ledger_rows(sources, found_sweeps)
-    regulator = regulators(rows)
+    others = list(cfg.report.regulators)
+    found_regulators = {name: latest_regulator_sweep(client, exp_id, name) for name in others}
+    courses = {name: latest_stage(client, exp_id, "generalize", "per_height.json", llm_tag(name)) for name in others}
+    rows = ledger_rows(sources, found_sweeps, found_regulators, courses)
+    regulator = regulator_words([r for r in rows if r["section"] != "regulators" and r["llm"] not in others])
     compare_section, summary = report_sections.comparison(sources["compare"], paper, regulator)
     generalize_row = sum(r["section"] == "comparison" for r in rows) + 1  # the ledger's order: ledger_rows
+    first_regulator_row = next((i for i, r in enumerate(rows, 1) if r["section"] == "regulators"), len(rows) + 1)
     ablation_section, ablation = report_sections.ablation(sources["ablation"], paper, Path(cfg.report.loss_search))
     sections = [compare_section, report_sections.sensitivity(Path(cfg.report.sensitivity)),
                 report_sections.sweep(found_sweeps, sources["compare"], generalize_row + 1, regulator),
                 report_sections.generalization(sources["generalize"], paper, generalize_row, regulator,
                                                trained_heights(cfg.data)),
                 ablation_section,
-                report_sections.ppo(sources["train_ppo"], cfg.ppo, paper), report_sections.imu(sources["imu"])]
+                report_sections.ppo(sources["train_ppo"], cfg.ppo, paper), report_sections.imu(sources["imu"]),
+                report_sections.regulators(sources["compare"], found_regulators,
+                                           {"rules": sources["generalize"], **courses}, compare_config(cfg),
+                                           int(cfg.seed), first_regulator_row, Path(cfg.report.llm_records),
+                                           Path(cfg.report.bench_llm))]
     now = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
     intro = Section("About this report")
     intro.text(f"Generated {now} from commit `{_commit()}` by `python -m pipeline stage=report` "
                f"(`make report` reruns every experiment first). Simulation: PyBullet. Every number of the "
-               f"language-guided controller comes from {regulator}, through the replayable cache. Each episode "
+               f"language-guided controller comes from {regulator}, through the replayable cache"
+               + (f", except in “Regulators side by side”, which sets {', '.join(f'`llm={n}`' for n in others)} beside "
+                  "it" if any(found_regulators.values()) else "") + ". Each episode "
                "behind a number is a row of the ledger `runs.csv` (`make verify` re-runs them).")
     report_dir = Path(cfg.report.dir)
     report_dir.mkdir(parents=True, exist_ok=True)

@@ -31,9 +31,11 @@ class Source:
         return f"{ledger}config hash `{self.config_hash}`, output `{self.where}` (local, not committed)"
 
 
-def latest_stage(client: Any, exp_id: str, stage: str, needs: str) -> Source | None:
-    """The newest FINISHED run of ``stage`` whose output folder still holds ``needs``."""
-    runs = client.search_runs([exp_id], filter_string=f"tags.stage = '{stage}' and attributes.status = 'FINISHED'",
+def latest_stage(client: Any, exp_id: str, stage: str, needs: str, llm: str | None = None) -> Source | None:
+    """The newest FINISHED run of ``stage`` whose output folder still holds ``needs`` (with ``llm``: whose
+    ``llm`` tag, provider:model, is that)."""
+    only = f"tags.stage = '{stage}' and attributes.status = 'FINISHED'" + (f" and tags.llm = '{llm}'" if llm else "")
+    runs = client.search_runs([exp_id], filter_string=only,
                               order_by=["attributes.start_time DESC"], max_results=50)
     for r in runs:
         out = Path(r.data.tags.get("hydra.output_dir", ""))
@@ -58,6 +60,26 @@ def latest_comparison(client: Any, exp_id: str) -> Source | None:
     staged = latest_stage(client, exp_id, "compare", "comparison.json")
     candidates = [s for s in [*found[:1], staged] if s is not None]
     return max(candidates, key=lambda s: s.started) if candidates else None
+
+
+def _summary_overrides(sweep_dir: Path) -> list[str]:
+    import csv
+
+    summary = sweep_dir / "summary.csv"
+    if not summary.exists():
+        return []
+    with summary.open() as f:
+        return [row.get("overrides", "") for row in csv.DictReader(f)]
+
+
+def latest_regulator_sweep(client: Any, exp_id: str, llm: str) -> Source | None:
+    """The newest ``+experiment=regulators`` multirun whose jobs ran ``llm=<llm>`` (a config group name)."""
+    for r in control_multiruns(client, exp_id):
+        sweep_dir = Path(r.data.tags.get("hydra.sweep_dir", ""))
+        overrides = _summary_overrides(sweep_dir)
+        if overrides and all(f"llm={llm}" in o.split() for o in overrides):
+            return Source(r.info.run_id, r.data.tags.get("config_hash", "?"), sweep_dir, r.info.start_time)
+    return None
 
 
 def sweeps(client: Any, exp_id: str) -> list[Source]:

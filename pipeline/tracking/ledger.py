@@ -15,7 +15,7 @@ from pipeline import CONF_DIR
 from pipeline.errors import InputError
 from pipeline.results import read_metrics
 
-SECTION_STAGE = {"comparison": "control", "sweep": "control", "generalization": "generalize"}
+SECTION_STAGE = {"comparison": "control", "sweep": "control", "generalization": "generalize", "regulators": "control"}
 # Overrides the ledger's own columns carry, and those that only say where things are stored or logged.
 _COLUMN_KEYS = {"stage", "terrain", "controller", "llm", "repeat", "seed"}
 _NOT_RESULTS = ("llm.cache.", "tracking.", "hydra.")

@@ -34,3 +34,9 @@ loss_search: ${paths.root}/reports/loss_search.csv
 # The one-at-a-time sensitivity behind conf/llm/rules.yaml: the sensitivity.json of each
 # `+experiment=sensitivity_<class>` multirun, committed by `make sensitivity` (not part of `make run`).
 sensitivity: ${paths.root}/reports/sensitivity
+# "Regulators side by side": the adaptive NMPC's episodes under other regulators (llm config groups),
+# each from the newest `+experiment=regulators` multirun and `stage=generalize` run of that group, beside
+# the rule table's (the comparison's). The cache-hit latency beside theirs: `stage=bench bench=llm`'s
+# metrics.json, committed (`make bench-llm`).
+regulators: [smollm2]
+bench_llm: ${paths.root}/reports/bench_llm.json

@@ -3,6 +3,6 @@
 ledger: ${paths.root}/reports/runs.csv
 records: ${paths.root}/cache/llm   # the committed LLM records the rows may replay; nothing else is served
 limit: null                        # the first N selected rows; null: all
-section: null                      # comparison | generalization | sweep; null: all
+section: null                      # comparison | generalization | sweep | regulators; null: all
 controller: null                   # one controller's rows; null: all
 regenerate: make run               # named when rows differ: what rebuilds this ledger if the change is intended
