@@ -31,6 +31,15 @@ def test_the_smoke_chain_end_to_end(tmp_path) -> None:
     proc = run_cli("+experiment=[compare,smoke]", "hydra/launcher=local_parallel", "repeat=0", "llm.cache.mode=record",
                    f"llm.cache.dir={tmp_path / 'cache'}", f"hydra.sweep.dir={tmp_path / 'cmp'}", mlflow_uri=db)
     assert proc.returncode == 0, proc.stderr[-3000:]
+    # SmolLM2's answers replayed from the golden's records (recording them needs `make local-llm`)
+    golden = [f"llm.cache.records={REPO / 'tests' / 'golden' / 'llm'}", "llm.cache.mode=replay",
+              f"llm.cache.dir={tmp_path / 'cache'}"]
+    proc = run_cli("+experiment=[regulators,smoke]", "repeat=0", *golden, f"hydra.sweep.dir={tmp_path / 'reg'}",
+                   mlflow_uri=db)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    proc = run_cli("stage=generalize", "llm=smollm2", "+experiment=smoke", *golden, mlflow_uri=db,
+                   out_dir=tmp_path / "gen-smollm2")
+    assert proc.returncode == 0, proc.stderr[-3000:]
     proc = run_cli("+experiment=[sweep_optuna,smoke]", "terrain=stairs_down", "hydra.sweeper.n_trials=2",
                    f"hydra.sweep.dir={tmp_path / 'sweep'}", mlflow_uri=db)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -39,12 +48,15 @@ def test_the_smoke_chain_end_to_end(tmp_path) -> None:
     assert proc.returncode == 0, proc.stderr[-3000:]
     # the ledger: every episode behind the report, and exactly the LLM records they used beside it
     ledger = read_ledger(tmp_path / "report" / "runs.csv")
-    assert [r["section"] for r in ledger] == ["comparison"] * 21 + ["generalization", "sweep"]
+    assert [r["section"] for r in ledger] == ["comparison"] * 21 + ["generalization", "sweep"] + ["regulators"] * 3 \
+        + ["generalization"]
+    assert {r["llm"] for r in ledger[-4:]} == {"smollm2"} and ledger[-1]["llm_model"] == "SmolLM2-135M-Instruct-Q4_1"
     used = {k for r in ledger for k in r["llm_keys"].split()}
     assert used and {p.stem for p in (tmp_path / "report" / "llm").glob("*.json")} == used
     assert all(r["llm_keys"] for r in ledger if r["controller"] == "nmpc_adaptive")
     assert not any(r["llm_keys"] for r in ledger if r["controller"] == "nmpc_freeze_only")  # freezes, no questions
-    assert all(json.loads(r["overrides"]) == {"+experiment": "smoke"} for r in ledger if r["section"] != "sweep")
+    assert all(json.loads(r["overrides"]) == {"+experiment": "smoke"} for r in ledger if r["section"] != "sweep"
+               and r["llm"] == "rules")
 
     summary = json.loads((tmp_path / "report" / "comparison.json").read_text())
     assert set(summary["aggregate"]) == {"nmpc_adaptive", "nmpc_fixed", "ppo"}  # the paper's three
@@ -69,7 +81,8 @@ def test_the_smoke_chain_end_to_end(tmp_path) -> None:
     assert {f"control/{m}/{t}/s0-r0" for m in ("nmpc_adaptive", "nmpc_fixed", "ppo", "geometric")
             for t in ("block", "stairs_up", "stairs_down")} <= names
     page = (tmp_path / "report" / "report.md").read_text()
-    for title in ("Comparison across terrains", "Generalisation", "loss ablation", "PPO baseline", "IMU"):
+    for title in ("Comparison across terrains", "Generalisation", "loss ablation", "PPO baseline", "IMU",
+                  "Regulators side by side", "SmolLM2-135M-Instruct-Q4_1"):
         assert title in page
     assert "| stairs_down | optuna | 2 |" in page and "Not run yet" not in page
     # each paper claim with a verdict in words; the regulator named; no ids of a database the reader lacks
@@ -122,6 +135,27 @@ def test_the_committed_comparison_can_resolve_the_effect() -> None:
     page = (REPO / "reports" / "report.md").read_text()
     assert re.search(r"The paper's \+42 % is \*\*(inside|below|above) the interval\*\*", page)
     assert "Event-aligned view" in page and "**descend** on stairs_down" in page
+
+
+def test_the_committed_report_compares_the_regulators_with_real_smollm2_answers() -> None:
+    """≥ 20 SmolLM2 records with real token usage from the pinned model file, named by the ledger's regulators
+    rows (every terrain × 10 repeats) and its course row; the report's section names the model."""
+    sha = yaml.safe_load((REPO / "pipeline" / "conf" / "llm" / "smollm2.yaml").read_text())["server"]["sha256"]
+    records = [json.loads(p.read_text()) for p in (REPO / "cache" / "llm").glob("*.json")]
+    smol = [r for r in records if r["request"]["model"] == "SmolLM2-135M-Instruct-Q4_1"]
+    assert len(smol) >= 20
+    assert all(r["response"]["usage"]["prompt_tokens"] > 0 and r["response"]["usage"]["completion_tokens"] > 0
+               and r["meta"]["runtime"]["model_sha256"] == sha and r["meta"]["latency_s"] > 0.05 for r in smol)
+    assert all(r["request"]["sampling"]["response_format"]["schema"]["additionalProperties"] is False for r in smol)
+    ledger = read_ledger(REPO / "reports" / "runs.csv")
+    rows = [r for r in ledger if r["llm"] == "smollm2"]
+    assert sorted({(r["terrain"], r["repeat"]) for r in rows if r["section"] == "regulators"}) == sorted(
+        itertools.product(["block", "stairs_down", "stairs_up"], [str(i) for i in range(10)]))
+    assert any(r["section"] == "generalization" for r in rows)
+    assert {k for r in rows for k in r["llm_keys"].split()} == {r["key"] for r in smol}
+    page = (REPO / "reports" / "report.md").read_text()
+    section = page[page.index("## Regulators side by side"):]
+    assert "SmolLM2-135M-Instruct-Q4_1" in section and "Gate outcome:" in section and "× faster" in section
 
 
 def test_course_segments_split_at_the_gaps() -> None:

@@ -50,8 +50,12 @@ def test_the_golden_replays_offline_bit_for_bit(tmp_path, mlflow_db) -> None:
         f"commit tests/golden/:\n{proc.stdout[-3000:]}\n{proc.stderr[-2000:]}"
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert metrics["rows_checked"] == metrics["rows_identical"] == len(rows) >= 14 and metrics["cache_misses"] == 0
-    assert {r["section"] for r in rows} == {"comparison", "generalization", "sweep"}
+    assert {r["section"] for r in rows} == {"comparison", "generalization", "sweep", "regulators"}
     assert "| identical |" in proc.stdout
+    # SmolLM2's recorded answers replay with the default install: no llama-cpp, no server, no network
+    smol = [r for r in rows if r["llm"] == "smollm2"]
+    assert len(smol) == 4 and all(r["llm_keys"] for r in smol)
+    assert not list(tmp_path.rglob("llm_server.log"))
 
 
 def test_a_changed_number_or_a_missing_answer_fails_verify(tmp_path, mlflow_db) -> None:
@@ -153,12 +157,14 @@ def test_recording_many_keys_leaves_a_bounded_number_of_lock_files(tmp_path) -> 
 
 @pytest.mark.slow
 def test_the_committed_report_replays_offline(tmp_path, mlflow_db) -> None:
-    """A sample of reports/runs.csv (the adaptive comparison rows) in strict replay, the paper-scale model
-    rebuilt from config where the store lacks it (~5 min); `make verify` checks every row."""
-    proc = verify(f"verify.ledger={REPO / 'reports' / 'runs.csv'}", f"verify.records={REPO / 'cache' / 'llm'}",
-                  "verify.controller=nmpc_adaptive", "verify.limit=3", mlflow_uri=mlflow_db, out=tmp_path)
-    assert proc.returncode == 0, f"{proc.stdout[-3000:]}\n{proc.stderr[-2000:]}"
-    assert json.loads((tmp_path / "metrics.json").read_text())["rows_identical"] == 3
+    """A sample of reports/runs.csv (the adaptive comparison rows, then SmolLM2's) in strict replay, the
+    paper-scale model rebuilt from config where the store lacks it (~8 min); `make verify` checks every row."""
+    for section in ("comparison", "regulators"):
+        proc = verify(f"verify.ledger={REPO / 'reports' / 'runs.csv'}", f"verify.records={REPO / 'cache' / 'llm'}",
+                      "verify.controller=nmpc_adaptive", f"verify.section={section}", "verify.limit=2",
+                      mlflow_uri=mlflow_db, out=tmp_path / section)
+        assert proc.returncode == 0, f"{proc.stdout[-3000:]}\n{proc.stderr[-2000:]}"
+        assert json.loads((tmp_path / section / "metrics.json").read_text())["rows_identical"] == 2
 
 
 def test_a_record_edited_after_import_is_refused_and_cache_verify_names_it(tmp_path) -> None:

@@ -358,11 +358,12 @@ def imu(src: Source | None) -> Section:
 
 def answer_counts(job_dir: Path) -> dict[str, int]:
     """One episode's regulator passes (``adaptation.jsonl``): asked, valid (a JSON object of numbers, every key
-    in S, at least one), applied (λ changed), rejected by the gate, keys dropped, transport errors."""
+    in S, at least one, none outside its bounds), applied (λ changed), rejected by the gate, keys dropped,
+    transport errors."""
     updates = _updates(job_dir)
     changed = [any(u["after"][k] != v for k, v in u["before"].items()) for u in updates]
     return {"asked": len(updates), "valid": sum(u["error"] is None and bool(u["edits"]) and not u["dropped"]
-                                                for u in updates),
+                                                and not u["gate"].get("clipped") for u in updates),
             "applied": sum(changed), "rejected": sum(bool(u["gate"].get("rejected")) for u in updates),
             "dropped": sum(len(u["dropped"]) for u in updates), "errors": sum(u["error"] is not None for u in updates)}
 
@@ -416,7 +417,8 @@ def regulators(compare_src: Source | None, found: dict[str, Source | None], cour
                        for n in rows_of)
            + f". Every terrain × the comparison's {block['repeats_per_cell']} paired repeats; the fixed NMPC "
            "(paper λ) for reference. Physical aggregate, lower is better, 90 % paired-bootstrap intervals. "
-           "*valid*: an answer holding one JSON object of numbers whose keys are all in S (at least one); "
+           "*valid*: an answer holding one JSON object of numbers whose keys are all in S (at least one), each "
+           "inside its bounds; "
            "*applied*: the gate changed λ; *rejected*: the gate refused the whole update; *dropped*: keys or "
            "values the extraction removed.")
     table = []
