@@ -145,11 +145,12 @@ class LocalServer:
     def _wait_healthy(self) -> str | None:
         """None once ``GET /v1/models`` answers 200, else why not (the process exited, or the timeout)."""
         deadline = time.monotonic() + float(self.cfg.startup_timeout_s)
+        local = urllib.request.build_opener(urllib.request.ProxyHandler({}))  # never a proxy from the environment
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
                 return f"the server exited with status {self.proc.returncode} before it answered"
             try:
-                with urllib.request.urlopen(f"{self.url}/models", timeout=2) as rsp:
+                with local.open(f"{self.url}/models", timeout=2) as rsp:
                     if rsp.status == 200:
                         json.loads(rsp.read())
                         return None

@@ -56,11 +56,11 @@ def judge(text: str, context: dict, editable: EditableSet) -> tuple[bool, bool]:
 
 
 def streamed(client, model: str, messages: list[dict], sampling: dict, timeout_s: float) -> dict:
-    """One streamed call: latency, time to first token, tokens (the server's usage), text."""
+    """One streamed call: latency, time to first token, prompt and generated tokens, text."""
     t0 = time.perf_counter()
     first, parts, usage = None, [], None
-    stream = client.chat.completions.create(model=model, messages=messages, stream=True,
-                                            stream_options={"include_usage": True}, timeout=timeout_s, **sampling)
+    stream = client.chat.completions.create(model=model, messages=messages, stream=True, timeout=timeout_s,
+                                            **sampling)
     for chunk in stream:
         if chunk.choices and chunk.choices[0].delta.content:
             first = first or time.perf_counter()
@@ -69,9 +69,12 @@ def streamed(client, model: str, messages: list[dict], sampling: dict, timeout_s
             usage = chunk.usage
     end = time.perf_counter()
     first = first or end
-    generated = usage.completion_tokens if usage else len(parts)
-    return {"latency_s": end - t0, "ttft_s": first - t0, "prompt_tokens": usage.prompt_tokens if usage else None,
-            "completion_tokens": generated, "text": "".join(parts)}
+    if usage is None:  # llama-cpp-python's stream carries no usage: the prompt again, one token (its KV is cached)
+        usage = client.chat.completions.create(model=model, messages=messages, max_tokens=1, temperature=0.0,
+                                               timeout=timeout_s).usage
+        usage.completion_tokens = len(parts)  # a streamed chunk is one token
+    return {"latency_s": end - t0, "ttft_s": first - t0, "prompt_tokens": usage.prompt_tokens,
+            "completion_tokens": usage.completion_tokens, "text": "".join(parts)}
 
 
 def cache_hit_ms(out_dir: Path, repeats: int) -> float:
@@ -95,7 +98,7 @@ def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int], list[Ro
     if not cfg.llm.get("server"):
         raise ConfigError("bench=llm times a managed local model: use llm=smollm2 (or another llm with a server)")
     contexts = real_contexts(Path(b.records), int(b.contexts))
-    sampling = {k: v for k, v in OmegaConf.to_container(cfg.llm.sampling, resolve=True).items()}
+    sampling = OmegaConf.to_container(cfg.llm.sampling, resolve=True)
     managed = ManagedClient(cfg.llm, out_dir)
     metrics: dict[str, float | int] = {"contexts": len(contexts), **{f"runtime.{k}": v for k, v in
                                                                       managed.runtime.items()}}
