@@ -5,8 +5,9 @@ terrain from episodes; as many of each terrain class as there are), rendered in 
 (``full``, ``compact``), each with and without the editable set's JSON Schema. Every call streams, so
 the time to the first token is the prefill (prompt tokens / that time) and the rest the decode
 (generated tokens / the remaining time). One server serves every call, as in an episode, so its prefix
-cache (the shared system message) is part of what is measured. *valid*: one JSON object of numbers,
-every key in S, at least one, all within bounds; *changes λ*: at least one value differs from λ_{t−1}.
+cache (the shared system message) is part of what is measured. *keys in S*: one JSON object of numbers,
+every key in S, at least one; *valid*: that, and every value within its bounds; *changes λ*: at least
+one value differs from λ_{t−1}.
 A cache hit is ``LlmCache.complete`` on a stored answer (median of ``hit_repeats``); the ratio is the
 recorded configuration's median call latency over it.
 """
@@ -47,12 +48,14 @@ def real_contexts(records: Path, count: int) -> list[tuple[str, dict]]:
     return picked
 
 
-def judge(text: str, context: dict, editable: EditableSet) -> tuple[bool, bool]:
-    """(valid, changes λ) of one answer."""
+def judge(text: str, context: dict, editable: EditableSet) -> tuple[bool, bool, bool]:
+    """(keys in S: one JSON object of numbers, every key in S, at least one; valid: that and every value
+    inside its bounds; changes λ) of one answer."""
     edits, dropped = extract_edits(text, editable)
     bounds = {n: (lo, hi) for n, lo, hi in zip(editable.names, editable.lb, editable.ub, strict=True)}
-    valid = bool(edits) and not dropped and all(bounds[k][0] <= v <= bounds[k][1] for k, v in edits.items())
-    return valid, any(v != context["active_parameters"][k] for k, v in edits.items())
+    in_set = bool(edits) and not dropped
+    valid = in_set and all(bounds[k][0] <= v <= bounds[k][1] for k, v in edits.items())
+    return in_set, valid, any(v != context["active_parameters"][k] for k, v in edits.items())
 
 
 def streamed(client, model: str, messages: list[dict], sampling: dict, timeout_s: float) -> dict:
@@ -114,7 +117,7 @@ def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int], list[Ro
                     messages = full_messages(system, context) if template == "full" else compact_messages(context)
                     call = streamed(client, str(cfg.llm.model), messages, {**sampling, **extra},
                                     float(cfg.llm.timeout_s))
-                    call["valid"], call["changes"] = judge(call["text"], context, editable)
+                    call["in_set"], call["valid"], call["changes"] = judge(call["text"], context, editable)
                     calls.append({"template": template, "schema": schema, **call})
     finally:
         managed.close()
@@ -126,7 +129,8 @@ def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int], list[Ro
             prefill = [c["prompt_tokens"] / c["ttft_s"] for c in sel if c["prompt_tokens"] and c["ttft_s"] > 0]
             decode = [(c["completion_tokens"] - 1) / (c["latency_s"] - c["ttft_s"]) for c in sel
                       if c["completion_tokens"] > 1 and c["latency_s"] > c["ttft_s"]]
-            got = {"valid_rate": float(np.mean([c["valid"] for c in sel])),
+            got = {"in_set_rate": float(np.mean([c["in_set"] for c in sel])),
+                   "valid_rate": float(np.mean([c["valid"] for c in sel])),
                    "changes_rate": float(np.mean([c["changes"] for c in sel])),
                    "prompt_tokens_median": float(np.median([c["prompt_tokens"] or 0 for c in sel])),
                    "completion_tokens_median": float(np.median([c["completion_tokens"] for c in sel])),
@@ -134,7 +138,8 @@ def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int], list[Ro
                    "prefill_tok_s_median": float(np.median(prefill)) if prefill else float("nan"),
                    "decode_tok_s_median": float(np.median(decode)) if decode else float("nan")}
             metrics |= {f"{name}.{k}": v for k, v in got.items()}
-            rows += [(f"{name} valid / changes λ", f"{got['valid_rate']:.2f} / {got['changes_rate']:.2f}",
+            rows += [(f"{name} keys in S / valid / changes λ",
+                      f"{got['in_set_rate']:.2f} / {got['valid_rate']:.2f} / {got['changes_rate']:.2f}",
                       f"of {len(sel)}"),
                      (f"{name} prompt tokens", got["prompt_tokens_median"], "median"),
                      (f"{name} latency per call", got["latency_s_median"], "s, median"),

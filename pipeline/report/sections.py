@@ -482,9 +482,10 @@ def regulators(compare_src: Source | None, found: dict[str, Source | None], cour
                f"{np.median([t.get('completion_tokens', 0) for t in tokens]):.0f} generated tokens; a cache hit "
                + (f"takes {hit:.3g} ms (`stage=bench bench=llm`), {1e3 * np.median(lat) / hit:,.0f}× faster."
                   if hit else "is timed by `stage=bench bench=llm` (not run)."))
-        quoted = next(((u, rec) for j in jobs for u in _updates(Path(j)) if u["key"] and u["edits"]
-                       for rec in recs if rec["key"] == u["key"]), None) or \
-            next(((u, rec) for j in jobs for u in _updates(Path(j)) for rec in recs if rec["key"] == u["key"]), None)
+        by_key = {r["key"]: r for r in recs}
+        passes = [u for j in jobs for u in _updates(Path(j)) if u["key"] in by_key]
+        changed = [u for u in passes if any(u["after"][k] != v for k, v in u["before"].items())]
+        quoted = next(((u, by_key[u["key"]]) for u in changed or passes), None)  # one that changed λ, if any
         if quoted:
             s.text(f"One of `{name}`'s passes, quoted in full (terrain class `{quoted[0]['terrain']['class']}`, "
                    f"t = {quoted[0]['t']:.1f} s):")

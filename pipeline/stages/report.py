@@ -108,6 +108,7 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     found_regulators = {name: latest_regulator_sweep(client, exp_id, name) for name in others}
     courses = {name: latest_stage(client, exp_id, "generalize", "per_height.json", llm_tag(name)) for name in others}
     rows = ledger_rows(sources, found_sweeps, found_regulators, courses)
+    exported, pruned = commit_records(cfg, rows)  # first: the regulators section reads the records
     regulator = regulator_words([r for r in rows if r["section"] != "regulators" and r["llm"] not in others])
     compare_section, summary = report_sections.comparison(sources["compare"], paper, regulator)
     generalize_row = sum(r["section"] == "comparison" for r in rows) + 1  # the ledger's order: ledger_rows
@@ -139,7 +140,6 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     paths = write(report_dir, "Language-guided terrain-adaptive neural MPC — reproduction report", [intro, *sections],
                   extra)
     ledger = write_ledger(rows, report_dir / "runs.csv")
-    exported, pruned = commit_records(cfg, rows)
     for path in [*paths[:3], ledger]:
         run.log_artifact(path)
     metrics: dict[str, Scalar] = {"report_dir": str(report_dir), "figures": sum(p.suffix == ".png" for p in paths),
