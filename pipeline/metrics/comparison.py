@@ -216,6 +216,7 @@ def write_sensitivity(runs: pd.DataFrame, scales: dict[str, float], resamples: i
 def regulator_statistics(runs: pd.DataFrame, scales: dict[str, float], resamples: int, seed: int,
                          reference: str = "rules") -> tuple[dict, dict]:
     """The adaptive controller under each regulator (``runs.method`` = the regulator's name, beside
-    ``nmpc_fixed``): ``statistics`` on the same paired seeds, improvements over ``reference``."""
-    others = [m for m in dict.fromkeys(runs.method) if m not in (reference, "nmpc_fixed")]
+    ``nmpc_fixed`` and ``nmpc_freeze_only``): ``statistics`` on the same paired seeds, improvements over
+    ``reference`` and of the other regulator over every row."""
+    others = [m for m in dict.fromkeys(runs.method) if m not in (reference, "nmpc_fixed", "nmpc_freeze_only")]
     return statistics(runs, scales, resamples, seed, ours=others[0] if others else reference, reference=reference)

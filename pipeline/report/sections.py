@@ -399,7 +399,8 @@ def regulators(compare_src: Source | None, found: dict[str, Source | None], cour
     from pipeline.metrics.comparison import regulator_statistics, runs_of
 
     base = pd.read_csv(compare_src.directory / "runs.csv")
-    runs = [base[base.method == "nmpc_fixed"], base[base.method == "nmpc_adaptive"].assign(method="rules")]
+    runs = [base[base.method.isin(["nmpc_fixed", "nmpc_freeze_only"])],
+            base[base.method == "nmpc_adaptive"].assign(method="rules")]
     rows_of: dict[str, str] = {}
     for name, src in found.items():
         if src is not None:
@@ -415,8 +416,9 @@ def regulators(compare_src: Source | None, found: dict[str, Source | None], cour
            f"the deterministic rule table (`{model.get('rules', '?')}`, not a language model), and "
            + ", ".join(f"`{n}`, the language model `{model.get(n, '?')}` (ledger rows {rows_of[n]})"
                        for n in rows_of)
-           + f". Every terrain × the comparison's {block['repeats_per_cell']} paired repeats; the fixed NMPC "
-           "(paper λ) for reference. Physical aggregate, lower is better, 90 % paired-bootstrap intervals. "
+           + f". Every terrain × the comparison's {block['repeats_per_cell']} paired repeats; for reference the "
+           "fixed NMPC (paper λ) and the freeze-only row (the same instructions and freezes, λ never edited). "
+           "Physical aggregate, lower is better, 90 % paired-bootstrap intervals. "
            "*valid*: an answer holding one JSON object of numbers whose keys are all in S (at least one), each "
            "inside its bounds; "
            "*applied*: the gate changed λ; *rejected*: the gate refused the whole update; *dropped*: keys or "
@@ -425,8 +427,8 @@ def regulators(compare_src: Source | None, found: dict[str, Source | None], cour
     for terrain in dict.fromkeys(runs.terrain):
         for method in dict.fromkeys(runs.method):
             sel = runs[(runs.terrain == terrain) & (runs.method == method)]
-            counts = pd.DataFrame([answer_counts(Path(j)) for j in sel.job_dir]).sum() if method != "nmpc_fixed" \
-                else None
+            counts = None if method in ("nmpc_fixed", "nmpc_freeze_only") else \
+                pd.DataFrame([answer_counts(Path(j)) for j in sel.job_dir]).sum()
             lo, hi = cells.get(terrain, {}).get(method, {}).get("aggregate_physical", [float("nan")] * 2)
             agg = np.mean([physical_terms(r, scales)["aggregate_physical"] for r in sel.to_dict("records")])
             table.append([terrain, method, f"{agg:.3f} [{lo:.3f}, {hi:.3f}]", float(sel.success.mean()),
@@ -439,7 +441,8 @@ def regulators(compare_src: Source | None, found: dict[str, Source | None], cour
         got = imp.get(f"{name}_vs_rules")
         s.text(f"`{name}` against the rule table: the physical aggregate is {_interval(got, ' %')} lower "
                f"({got['n_pairs']} pairs; positive: {name} better); against the fixed NMPC "
-               f"{_interval(imp.get(f'{name}_vs_nmpc_fixed'), ' %')}.")
+               f"{_interval(imp.get(f'{name}_vs_nmpc_fixed'), ' %')}; against freeze-only "
+               f"{_interval(imp.get(f'{name}_vs_nmpc_freeze_only'), ' %')}.")
         counts = pd.DataFrame([answer_counts(Path(j)) for j in runs[runs.method == name].job_dir]).sum()
         verdicts = []
         if counts["valid"] < counts["asked"] / 2:
