@@ -467,6 +467,21 @@ def regulators(compare_src: Source | None, found: dict[str, Source | None], cour
         s.text("The generalisation course (Sec. V-E) under each regulator: one episode each.")
         s.table(["regulator", "heights passed", "mean aggregate over heights (physical)", "asked", "valid",
                  "applied", "rejected", "dropped"], course_rows)
+    if bench.exists():
+        b = json.loads(bench.read_text())
+        s.text(f"`stage=bench bench=llm` ({b['runtime.runtime']}, {b['runtime.server.n_threads']} threads, alone on "
+               f"this machine): {b['contexts']} real prompts (the committed rule-table records' contexts) in each "
+               "template, with and without the editable set's JSON Schema. *keys in S*: one JSON object of numbers, "
+               "every key in S; *valid*: that, each value inside its bounds; *changes λ*: some value differs from "
+               "λ_{t−1}. The recorded configuration is "
+               f"`{b['recorded_configuration']}`.")
+        s.table(["template", "schema", "keys in S", "valid", "changes λ", "prompt tokens", "generated tokens",
+                 "latency (s)", "prefill (tokens/s)", "decode (tokens/s)"],
+                [[t, sch, b.get(f"{t}.{sch}.in_set_rate", "–"), b[f"{t}.{sch}.valid_rate"],
+                  b[f"{t}.{sch}.changes_rate"], b[f"{t}.{sch}.prompt_tokens_median"],
+                  b[f"{t}.{sch}.completion_tokens_median"], b[f"{t}.{sch}.latency_s_median"],
+                  b[f"{t}.{sch}.prefill_tok_s_median"], b[f"{t}.{sch}.decode_tok_s_median"]]
+                 for t in ("full", "compact") for sch in ("free", "schema") if f"{t}.{sch}.valid_rate" in b])
     for name in rows_of:
         jobs = list(runs[runs.method == name].job_dir)
         keys = [k for j in jobs for k in _keys(Path(j))]
@@ -477,7 +492,7 @@ def regulators(compare_src: Source | None, found: dict[str, Source | None], cour
         lat = np.array([r["meta"]["latency_s"] for r in recs])
         tokens = [r["response"]["usage"] for r in recs]
         runtime = recs[0]["meta"].get("runtime", {})
-        hit = json.loads(bench.read_text()).get("cache_hit_ms") if bench.exists() else None
+        hit = json.loads(bench.read_text())["cache_hit_ms"] if bench.exists() else None
         s.text(f"`{name}`'s {len(recs)} recorded answers ({runtime.get('runtime', '?')}, model file "
                f"`{runtime.get('model_file', '?')}`, SHA-256 `{runtime.get('model_sha256', '?')[:16]}…`): latency "
                f"median {np.median(lat):.1f} s (range {lat.min():.1f}–{lat.max():.1f} s), median "

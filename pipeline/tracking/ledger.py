@@ -16,9 +16,9 @@ from pipeline.errors import InputError
 from pipeline.results import read_metrics
 
 SECTION_STAGE = {"comparison": "control", "sweep": "control", "generalization": "generalize", "regulators": "control"}
-# Overrides the ledger's own columns carry, and those that only say where things are stored or logged.
+# Overrides the ledger's own columns carry, and those that only say where things are stored, logged or served.
 _COLUMN_KEYS = {"stage", "terrain", "controller", "llm", "repeat", "seed"}
-_NOT_RESULTS = ("llm.cache.", "tracking.", "hydra.")
+_NOT_RESULTS = ("llm.cache.", "llm.server.", "tracking.", "hydra.")  # llm.server.: how a recording ran, not what
 
 
 def _driver(experiment: str) -> bool:

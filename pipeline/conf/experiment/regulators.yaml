@@ -12,11 +12,8 @@ hydra:
   sweeper:
     params:
       llm: smollm2        # in every job's overrides: the ledger's llm column, and how the report finds this sweep
+      llm.server.args.n_threads: 1   # local_parallel's two workers start a server each: a thread apiece on 2 cores
       terrain: block,stairs_up,stairs_down
       controller: nmpc_adaptive
       repeat: range(10)
 
-llm:
-  server:
-    args:
-      n_threads: 1        # local_parallel's two workers start a server each: one thread apiece on 2 cores
