@@ -459,10 +459,11 @@ def regulators(compare_src: Source | None, found: dict[str, Source | None], cour
     for name, src in course.items():
         if src is not None:
             heights = json.loads((src.directory / "per_height.json").read_text())
+            scored = [h["aggregate_physical"] for h in heights if h["aggregate_physical"] is not None]
             c = answer_counts(src.directory)
             course_rows.append([name, f"{sum(bool(h['passed']) for h in heights)} of {len(heights)}",
-                                float(np.mean([h["aggregate_physical"] for h in heights])), c["asked"], c["valid"],
-                                c["applied"], c["rejected"], c["dropped"]])
+                                f"{np.mean(scored):.3f} ({len(scored)} heights)" if scored else "–", c["asked"],
+                                c["valid"], c["applied"], c["rejected"], c["dropped"]])
     if course_rows:
         s.text("The generalisation course (Sec. V-E) under each regulator: one episode each.")
         s.table(["regulator", "heights passed", "mean aggregate over heights (physical)", "asked", "valid",
