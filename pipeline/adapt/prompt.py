@@ -146,7 +146,7 @@ def full_messages(system: str, context: dict) -> list[dict[str, str]]:
 
 
 def compact_messages(context: dict) -> list[dict[str, str]]:
-    """``nmpc-edit-compact-v1``: the same task for a small model in about a quarter of the tokens — the
+    """``nmpc-edit-compact-v1``: the same task for a small model in about a third of the tokens — the
     terrain class and step, pitch and speed, and one line per parameter (value, bounds, meaning); no cost
     function, no history, no profile."""
     terrain, state = context["terrain"], context["measurement"]["state"]

@@ -13,7 +13,6 @@ from pipeline.adapt.cache import LlmCache
 from pipeline.adapt.clients import Client, LlmError, LlmRequest, complete, make_client, model_id, sampling_of
 from pipeline.adapt.gate import EditableSet, extract_edits, guarded_update, has_json_object
 from pipeline.adapt.prompt import TEMPLATES, TerrainSummary, build_messages, system_message
-from pipeline.errors import ConfigError
 from pipeline.params import NmpcParams
 
 log = logging.getLogger(__name__)
@@ -56,9 +55,7 @@ class LanguageRegulator:
                  log_dir: Path | None = None):
         self.llm, self.editable, self.log_dir = llm, EditableSet.from_config(adapt), log_dir
         self.system = system_message(control_dt, terminal_scale)
-        self.template = str(llm.get("template", "full"))
-        if self.template not in TEMPLATES:
-            raise ConfigError(f"llm.template={self.template!r}: one of {', '.join(TEMPLATES)}")
+        self.template = str(llm.get("template", "full"))  # an unknown one: build_messages' ConfigError at t = 0
         self.model, self.sampling = model_id(llm), sampling_of(llm)
         if llm.get("schema"):
             self.sampling["response_format"] = {"type": "json_object", "schema": self.editable.json_schema()}
