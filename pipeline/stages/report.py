@@ -97,14 +97,15 @@ def _commit() -> str:
 
 def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     client, exp_id = ensure_experiment(cfg)
-    sources = {"compare": latest_comparison(client, exp_id),
-               "generalize": latest_stage(client, exp_id, "generalize", "per_height.json", llm_tag("rules")),
+    others = list(cfg.report.regulators)
+    sources = {"compare": latest_comparison(client, exp_id),  # the course under the comparison's regulator:
+               "generalize": latest_stage(client, exp_id, "generalize", "per_height.json",  # no other's
+                                          not_llm=tuple(llm_tag(name) for name in others)),
                "ablation": latest_stage(client, exp_id, "ablation", "ablation.json"),
                "train_ppo": latest_stage(client, exp_id, "train_ppo", "evaluation.json"),
                "imu": latest_stage(client, exp_id, "imu", "metrics.json")}
     paper = cfg.report.paper
     found_sweeps = sweeps(client, exp_id)
-    others = list(cfg.report.regulators)
     found_regulators = {name: latest_regulator_sweep(client, exp_id, name) for name in others}
     courses = {name: latest_stage(client, exp_id, "generalize", "per_height.json", llm_tag(name)) for name in others}
     rows = ledger_rows(sources, found_sweeps, found_regulators, courses)

@@ -31,13 +31,17 @@ class Source:
         return f"{ledger}config hash `{self.config_hash}`, output `{self.where}` (local, not committed)"
 
 
-def latest_stage(client: Any, exp_id: str, stage: str, needs: str, llm: str | None = None) -> Source | None:
-    """The newest FINISHED run of ``stage`` whose output folder still holds ``needs`` (with ``llm``: whose
-    ``llm`` tag, provider:model, is that)."""
-    only = f"tags.stage = '{stage}' and attributes.status = 'FINISHED'" + (f" and tags.llm = '{llm}'" if llm else "")
-    runs = client.search_runs([exp_id], filter_string=only,
-                              order_by=["attributes.start_time DESC"], max_results=50)
+def latest_stage(client: Any, exp_id: str, stage: str, needs: str, llm: str | None = None,
+                 not_llm: tuple[str, ...] = ()) -> Source | None:
+    """The newest FINISHED run of ``stage`` whose output folder still holds ``needs``; with ``llm``, whose ``llm``
+    tag (provider:model) is that; with ``not_llm``, whose tag is none of those (a run without the tag, such as
+    a ``stage=all`` child's, passes)."""
+    runs = client.search_runs([exp_id], filter_string=f"tags.stage = '{stage}' and attributes.status = 'FINISHED'",
+                              order_by=["attributes.start_time DESC"], max_results=200)
     for r in runs:
+        tag = r.data.tags.get("llm")
+        if (llm and tag != llm) or tag in not_llm:
+            continue
         out = Path(r.data.tags.get("hydra.output_dir", ""))
         if (out / needs).exists():
             return Source(r.info.run_id, r.data.tags.get("config_hash", "?"), out, r.info.start_time)
