@@ -479,8 +479,8 @@ def regulators(compare_src: Source | None, found: dict[str, Source | None], cour
         s.table(["template", "schema", "keys in S", "valid", "changes λ", "prompt tokens", "generated tokens",
                  "latency (s)", "prefill (tokens/s)", "decode (tokens/s)"],
                 [[t, sch, b.get(f"{t}.{sch}.in_set_rate", "–"), b[f"{t}.{sch}.valid_rate"],
-                  b[f"{t}.{sch}.changes_rate"], b[f"{t}.{sch}.prompt_tokens_median"],
-                  b[f"{t}.{sch}.completion_tokens_median"], b[f"{t}.{sch}.latency_s_median"],
+                  b[f"{t}.{sch}.changes_rate"], int(b[f"{t}.{sch}.prompt_tokens_median"]),
+                  int(b[f"{t}.{sch}.completion_tokens_median"]), b[f"{t}.{sch}.latency_s_median"],
                   b[f"{t}.{sch}.prefill_tok_s_median"], b[f"{t}.{sch}.decode_tok_s_median"]]
                  for t in ("full", "compact") for sch in ("free", "schema") if f"{t}.{sch}.valid_rate" in b])
     for name in rows_of:
