@@ -139,6 +139,18 @@ def test_a_crash_at_start_is_one_error_with_the_log(stand_in, model, tmp_path, m
         ManagedClient(llm(tmp_path, model), tmp_path)
 
 
+def test_a_server_that_died_between_calls_is_started_again(stand_in, model, tmp_path) -> None:
+    client = ManagedClient(llm(tmp_path, model), tmp_path)
+    try:
+        first = int(stand_in.read_text())
+        os.kill(first, signal.SIGKILL)
+        client.server.proc.wait(timeout=10)
+        out = complete(client, request(), llm(tmp_path, model))
+        assert out.text == '{"v_ref": 0.2}' and int(stand_in.read_text()) != first and client.server.alive()
+    finally:
+        client.close()
+
+
 def test_no_health_within_the_timeout_stops_the_server(stand_in, model, tmp_path, monkeypatch) -> None:
     monkeypatch.setenv("STAND_IN_MODE", "hang")
     with pytest.raises(ConfigError, match=r"no answer from http://127.0.0.1:.*within 1.0 s"):

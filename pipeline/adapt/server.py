@@ -181,8 +181,8 @@ class LocalServer:
 
 
 class ManagedClient:
-    """The OpenAI-compatible client on a ``LocalServer`` it starts and owns; every completion carries the
-    model file's SHA-256 and the runtime version."""
+    """The OpenAI-compatible client on a ``LocalServer`` it starts and owns (and starts again when it has died
+    between calls); every completion carries the model file's SHA-256 and the runtime version."""
 
     provider = "openai"
 
@@ -197,11 +197,16 @@ class ManagedClient:
         args = OmegaConf.to_container(server.args, resolve=True) if server.get("args") else {}
         self.runtime = {"model_file": model.name, "model_sha256": sha, "runtime": runtime,
                         **{f"server.{k}": str(v) for k, v in args.items()}}
-        self.server = LocalServer(server, Path(log_dir) / "llm_server.log")
-        self.server.start(model)
-        self._client = OpenAICompatibleClient(OmegaConf.merge(llm, {"base_url": self.server.url}))
+        self.server, self._llm, self._model = LocalServer(server, Path(log_dir) / "llm_server.log"), llm, model
+        self._connect()
+
+    def _connect(self) -> None:
+        self.server.start(self._model)
+        self._client = OpenAICompatibleClient(OmegaConf.merge(self._llm, {"base_url": self.server.url}))
 
     def __call__(self, request: LlmRequest, timeout_s: float) -> Completion:
+        if not self.server.alive():  # it died since the last call (its log says why): a new one, then the call
+            self._connect()
         completion = self._client(request, timeout_s)
         return Completion(completion.text, completion.returned_model, completion.finish_reason, completion.usage,
                           completion.latency_s, completion.sdk, self.runtime)
