@@ -129,10 +129,11 @@ class LocalServer:
         for attempt in (1, 2):
             self.port = fixed or free_port()
             self.log_path.parent.mkdir(parents=True, exist_ok=True)
+            command = self.command(model, self.port)
             with self.log_path.open("ab") as log:
-                log.write(f"$ {' '.join(self.command(model, self.port))}\n".encode())
+                log.write(f"$ {' '.join(command)}\n".encode())
                 log.flush()
-                self.proc = subprocess.Popen(self.command(model, self.port), stdout=log, stderr=subprocess.STDOUT,
+                self.proc = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT,
                                              stdin=subprocess.DEVNULL, preexec_fn=_die_with_parent)
             atexit.register(self.stop)
             problem = self._wait_healthy()

@@ -361,7 +361,7 @@ def answer_counts(job_dir: Path) -> dict[str, int]:
     in S, at least one, none outside its bounds), applied (λ changed), rejected by the gate, keys dropped,
     transport errors."""
     updates = _updates(job_dir)
-    changed = [any(u["after"][k] != v for k, v in u["before"].items()) for u in updates]
+    changed = [bool(_changed(u)) for u in updates]
     return {"asked": len(updates), "valid": sum(u["error"] is None and bool(u["edits"]) and not u["dropped"]
                                                 and not u["gate"].get("clipped") for u in updates),
             "applied": sum(changed), "rejected": sum(bool(u["gate"].get("rejected")) for u in updates),
@@ -370,9 +370,8 @@ def answer_counts(job_dir: Path) -> dict[str, int]:
 
 def _quote(s: Section, update: dict, record: dict) -> None:
     """One prompt → answer → gate outcome, in full."""
-    changed = {k: [v, update["after"][k]] for k, v in update["before"].items() if update["after"][k] != v}
     gate = {"edits": update["edits"], "dropped": update["dropped"], **update["gate"],
-            "changed (before, after)": changed}
+            "changed (before, after)": _changed(update)}
     usage = record["response"]["usage"]
     s.text(f"Prompt (key `{record['key'][:16]}…`, template `{record['request']['template_version']}`, "
            f"{usage.get('prompt_tokens', '?')} prompt tokens):")
@@ -423,12 +422,13 @@ def regulators(compare_src: Source | None, found: dict[str, Source | None], cour
            "inside its bounds; "
            "*applied*: the gate changed λ; *rejected*: the gate refused the whole update; *dropped*: keys or "
            "values the extraction removed.")
+    asked = runs[~runs.method.isin(["nmpc_fixed", "nmpc_freeze_only"])]  # the rows with a regulator
+    counts_of = {j: answer_counts(Path(j)) for j in asked.job_dir}
     table = []
     for terrain in dict.fromkeys(runs.terrain):
         for method in dict.fromkeys(runs.method):
             sel = runs[(runs.terrain == terrain) & (runs.method == method)]
-            counts = None if method in ("nmpc_fixed", "nmpc_freeze_only") else \
-                pd.DataFrame([answer_counts(Path(j)) for j in sel.job_dir]).sum()
+            counts = pd.DataFrame([counts_of[j] for j in sel.job_dir]).sum() if method in set(asked.method) else None
             lo, hi = cells.get(terrain, {}).get(method, {}).get("aggregate_physical", [float("nan")] * 2)
             agg = np.mean([physical_terms(r, scales)["aggregate_physical"] for r in sel.to_dict("records")])
             table.append([terrain, method, f"{agg:.3f} [{lo:.3f}, {hi:.3f}]", float(sel.success.mean()),
@@ -443,7 +443,7 @@ def regulators(compare_src: Source | None, found: dict[str, Source | None], cour
                f"({got['n_pairs']} pairs; positive: {name} better); against the fixed NMPC "
                f"{_interval(imp.get(f'{name}_vs_nmpc_fixed'), ' %')}; against freeze-only "
                f"{_interval(imp.get(f'{name}_vs_nmpc_freeze_only'), ' %')}.")
-        counts = pd.DataFrame([answer_counts(Path(j)) for j in runs[runs.method == name].job_dir]).sum()
+        counts = pd.DataFrame([counts_of[j] for j in runs[runs.method == name].job_dir]).sum()
         verdicts = []
         if counts["valid"] < counts["asked"] / 2:
             verdicts.append(f"most of its answers are not valid ({int(counts['valid'])} of {int(counts['asked'])})")
@@ -503,13 +503,18 @@ def regulators(compare_src: Source | None, found: dict[str, Source | None], cour
                   if hit else "is timed by `stage=bench bench=llm` (not run)."))
         by_key = {r["key"]: r for r in recs}
         passes = [u for j in jobs for u in _updates(Path(j)) if u["key"] in by_key]
-        changed = [u for u in passes if any(u["after"][k] != v for k, v in u["before"].items())]
+        changed = [u for u in passes if _changed(u)]
         quoted = next(((u, by_key[u["key"]]) for u in changed or passes), None)  # one that changed λ, if any
         if quoted:
             s.text(f"One of `{name}`'s passes, quoted in full (terrain class `{quoted[0]['terrain']['class']}`, "
                    f"t = {quoted[0]['t']:.1f} s):")
             _quote(s, *quoted)
     return s
+
+
+def _changed(update: dict) -> dict[str, list[float]]:
+    """The parameters a logged pass changed: name → [before, after] (``Update.changed``, read from its JSON)."""
+    return {k: [v, update["after"][k]] for k, v in update["before"].items() if update["after"][k] != v}
 
 
 def _updates(job_dir: Path) -> list[dict]:

@@ -110,7 +110,7 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     courses = {name: latest_stage(client, exp_id, "generalize", "per_height.json", llm_tag(name)) for name in others}
     rows = ledger_rows(sources, found_sweeps, found_regulators, courses)
     exported, pruned = commit_records(cfg, rows)  # first: the regulators section reads the records
-    regulator = regulator_words([r for r in rows if r["section"] != "regulators" and r["llm"] not in others])
+    regulator = regulator_words([r for r in rows if r["llm"] not in others])
     compare_section, summary = report_sections.comparison(sources["compare"], paper, regulator)
     generalize_row = sum(r["section"] == "comparison" for r in rows) + 1  # the ledger's order: ledger_rows
     first_regulator_row = next((i for i, r in enumerate(rows, 1) if r["section"] == "regulators"), len(rows) + 1)
