@@ -64,7 +64,7 @@ report: run
 test: $(STAMP)
 	$(PY) -m ruff check pipeline tests
 	$(VENV)/bin/lint-imports
-	$(PY) -m pytest -m "not slow" -q
+	$(PY) -m pytest -m "not slow" -q --durations=25
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -m slow -q

@@ -120,9 +120,10 @@ def main() -> None:
     show_traceback = os.environ.get("HYDRA_FULL_ERROR") == "1"
     os.environ["HYDRA_FULL_ERROR"] = "1"  # let exceptions reach us instead of Hydra's multi-line report
     signal.signal(signal.SIGTERM, _terminate)  # end runs KILLED, not FAILED or RUNNING
-    if any(SECRET.search(arg) for arg in sys.argv[1:]):
-        print("error: an override holds something shaped like an API key (not echoed); keys are read only from "
-              "the environment variable that llm.api_key_env names", file=sys.stderr)
+    if found := next((arg for arg in sys.argv[1:] if SECRET.search(arg)), None):
+        print(f"error: the override of {found.partition('=')[0]} holds something shaped like an API key or a URL's "
+              "user:password (not echoed, nothing written); credentials are read only from the environment "
+              "variable that llm.api_key_env names", file=sys.stderr)
         sys.exit(2)
     stderr = sys.stderr = _FailedJobLine(sys.stderr)
     try:

@@ -10,6 +10,7 @@ from omegaconf import DictConfig, OmegaConf
 from pipeline.errors import SECRET, ConfigError
 
 Rule = tuple[str, type, Callable[[float], bool], str]
+MAX_HORIZON = 200  # stages: the condensed QP's memory grows with H² (H = 10,000 asked for 596 GiB)
 POSITIVE, NON_NEGATIVE = (lambda v: v > 0, "> 0"), (lambda v: v >= 0, "≥ 0")
 RULES: list[Rule] = [
     ("seed", int, *NON_NEGATIVE), ("repeat", int, *NON_NEGATIVE),
@@ -17,7 +18,10 @@ RULES: list[Rule] = [
     ("sim.heightmap.resolution", float, *POSITIVE),
     ("terrain.riser", float, *POSITIVE), ("terrain.tread", float, *POSITIVE), ("terrain.steps", int, *POSITIVE),
     ("terrain.height", float, *POSITIVE), ("terrain.length", float, *POSITIVE),
-    ("controller.horizon", int, lambda v: v >= 1, "≥ 1"),
+    ("sim.physics_hz", float, *POSITIVE), ("sim.lidar.rays_per_fan", int, lambda v: v >= 1, "≥ 1"),
+    ("terrain.goal_x", float, lambda v: True, "finite"),
+    ("controller.horizon", int, lambda v: 1 <= v <= MAX_HORIZON, f"in [1, {MAX_HORIZON}]"),
+    ("verify.limit", int, lambda v: v >= 1, "≥ 1 (null: every row)"), ("verify.row_timeout_s", float, *POSITIVE),
     ("llm.timeout_s", float, *POSITIVE), ("llm.deadline_s", float, *POSITIVE), ("llm.max_retries", int, *NON_NEGATIVE),
     ("data.samples", int, *POSITIVE), ("data.workers", int, lambda v: v >= 1, "≥ 1"),
 ]
@@ -48,8 +52,8 @@ def check(cfg: DictConfig) -> None:
                           "cannot be sampled at d_m)")
     for key, value in _leaves(OmegaConf.to_container(cfg, resolve=True)):
         if isinstance(value, str) and SECRET.search(value):
-            raise ConfigError(f"{key} holds something shaped like an API key (not echoed): keys are read only from "
-                              "the environment variable that llm.api_key_env names")
+            raise ConfigError(f"{key} holds something shaped like an API key or a URL's user:password (not echoed): "
+                              "credentials are read only from the environment variable that llm.api_key_env names")
 
 
 def _leaves(node: object, prefix: str = "") -> list[tuple[str, object]]:

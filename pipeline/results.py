@@ -134,11 +134,12 @@ def write_table(rows: list[dict[str, Scalar]], stem: Path, headline: Sequence[st
     first = [k for k in ("job", "overrides") if k in keys] + headline_keys(keys, list(headline))
     columns = list(dict.fromkeys(first + keys))
     csv_path, md_path = stem.with_suffix(".csv"), stem.with_suffix(".md")
-    with csv_path.open("w", newline="") as f:
+    with atomic_path(csv_path) as tmp, tmp.open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=columns)
         writer.writeheader()
         writer.writerows(rows)
-    md_path.write_text(markdown_table(rows, columns))
+    with atomic_path(md_path) as tmp:
+        tmp.write_text(markdown_table(rows, columns))
     return [csv_path, md_path]
 
 
@@ -167,20 +168,31 @@ def write_ledger(rows: list[dict[str, object]], path: Path) -> Path:
     return path
 
 
-def read_ledger(path: Path) -> list[dict[str, str]]:
-    """The ledger's rows as text cells; a file without the ledger's columns is an error naming it."""
+def iter_ledger(path: Path) -> Iterator[dict[str, str]]:
+    """The ledger's rows as text cells, read one at a time (a long ledger costs what is taken of it); a
+    file without the ledger's columns, a binary file or an oversized field is one error naming the file
+    and line."""
     import csv
 
     try:
-        with Path(path).open(newline="") as f:
-            rows = list(csv.DictReader(f))
-            header = rows[0].keys() if rows else []
+        with Path(path).open(newline="", encoding="utf-8") as f:
+            reader = csv.DictReader(f)
+            try:
+                header = reader.fieldnames or []
+                missing = [c for c in LEDGER_COLUMNS if c not in header]
+                if header and missing:
+                    raise PipelineError(f"ledger {path}: not a ledger (no column {', '.join(missing)})")
+                yield from reader
+            except (csv.Error, UnicodeDecodeError) as exc:
+                what = "not text (a binary file?)" if isinstance(exc, UnicodeDecodeError) else exc
+                raise PipelineError(f"ledger {path}, line {reader.line_num + 1}: {what}") from None
     except OSError as exc:
-        raise PipelineError(f"ledger {path}: cannot be read ({exc})") from exc
-    missing = [c for c in LEDGER_COLUMNS if c not in header]
-    if rows and missing:
-        raise PipelineError(f"ledger {path}: not a ledger (no column {', '.join(missing)})")
-    return rows
+        raise PipelineError(f"ledger {path}: cannot be read ({exc.strerror or exc})") from exc
+
+
+def read_ledger(path: Path) -> list[dict[str, str]]:
+    """Every row of the ledger (``iter_ledger``)."""
+    return list(iter_ledger(path))
 
 
 def ledger_keys(paths: list[Path]) -> list[str]:

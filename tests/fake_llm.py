@@ -1,8 +1,10 @@
 """A fake LLM server on 127.0.0.1 speaking DashScope's and the OpenAI chat-completions protocols.
 
 Each request takes the next scripted behaviour (``script``), else ``default``:
-``("ok", content)``, ``("status", http, code, message)``, ``("sleep", seconds, content)``,
-``("raw", body)`` (a malformed body). ``content`` may be a callable of the request's messages.
+``("ok", content)``, ``("status", http, code, message)`` (``("status", 429, code, message, retry_after)``
+adds a Retry-After header), ``("sleep", seconds, content)``, ``("raw", body)`` (a malformed body),
+``("trickle", bytes_per_second, content)`` (the answer a byte at a time) and ``("echo",)`` (an answer
+quoting the request's Authorization header). ``content`` may be a callable of the request's messages.
 Every request is kept in ``requests`` (path, headers, body) for assertions.
 """
 
@@ -33,6 +35,8 @@ class FakeLlm:
                     headers = {k.lower(): v for k, v in self.headers.items()}
                     fake.requests.append({"path": self.path, "headers": headers, "body": body})
                     behaviour = fake.script.pop(0) if fake.script else fake.default
+                if behaviour[0] == "echo":
+                    behaviour = ("ok", f'{{"v_ref": 0.2}} seen: {headers.get("authorization", "")}')
                 fake._answer(self, behaviour, body)
 
         self.server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
@@ -65,29 +69,56 @@ class FakeLlm:
         if kind == "raw":
             return self._send(handler, 200, behaviour[1].encode())
         if kind == "status":
-            _, status, code, message = behaviour
+            _, status, code, message, *retry_after = behaviour
             err = ({"error": {"message": message, "type": code, "code": code}} if openai
                    else {"request_id": "fake-req", "code": code, "message": message})
-            return self._send(handler, status, json.dumps(err).encode())
-        content = behaviour[1](messages) if callable(behaviour[1]) else behaviour[1]
-        usage = {"input_tokens": 100, "output_tokens": 10, "total_tokens": 110}
-        if openai:
-            doc = {"id": "fake-1", "object": "chat.completion", "created": 0, "model": body["model"],
-                   "choices": [{"index": 0, "finish_reason": "stop",
-                                "message": {"role": "assistant", "content": content}}],
-                   "usage": {"prompt_tokens": 100, "completion_tokens": 10, "total_tokens": 110}}
-        else:
-            doc = {"request_id": "fake-req", "output": {"choices": [{"finish_reason": "stop", "message": {
-                "role": "assistant", "content": content}}]}, "usage": usage}
-        self._send(handler, 200, json.dumps(doc).encode())
+            return self._send(handler, status, json.dumps(err).encode(),
+                              {"Retry-After": str(retry_after[0])} if retry_after else {})
+        if kind == "trickle":
+            return self._trickle(handler, behaviour[1], json.dumps(self._document(openai, body, messages,
+                                                                                  behaviour[2])).encode())
+        self._send(handler, 200, json.dumps(self._document(openai, body, messages, behaviour[1])).encode())
 
     @staticmethod
-    def _send(handler: BaseHTTPRequestHandler, status: int, payload: bytes) -> None:
+    def _document(openai: bool, body: dict, messages: list, content) -> dict:
+        content = content(messages) if callable(content) else content
+        if openai:
+            return {"id": "fake-1", "object": "chat.completion", "created": 0, "model": body["model"],
+                    "choices": [{"index": 0, "finish_reason": "stop",
+                                 "message": {"role": "assistant", "content": content}}],
+                    "usage": {"prompt_tokens": 100, "completion_tokens": 10, "total_tokens": 110}}
+        return {"request_id": "fake-req", "output": {"choices": [{"finish_reason": "stop", "message": {
+            "role": "assistant", "content": content}}]},
+            "usage": {"input_tokens": 100, "output_tokens": 10, "total_tokens": 110}}
+
+    @staticmethod
+    def _send(handler: BaseHTTPRequestHandler, status: int, payload: bytes, headers: dict | None = None) -> None:
         try:
             handler.send_response(status)
             handler.send_header("Content-Type", "application/json")
             handler.send_header("Content-Length", str(len(payload)))
+            for name, value in (headers or {}).items():
+                handler.send_header(name, value)
             handler.end_headers()
             handler.wfile.write(payload)
         except (BrokenPipeError, ConnectionResetError):  # the client timed out and left
+            pass
+
+    @staticmethod
+    def _trickle(handler: BaseHTTPRequestHandler, per_second: float, payload: bytes) -> None:
+        """The whole answer, one byte every 1/``per_second`` s, for at most 60 s (the test's client left)."""
+        try:
+            handler.send_response(200)
+            handler.send_header("Content-Type", "application/json")
+            handler.send_header("Content-Length", str(len(payload)))
+            handler.end_headers()
+            handler.wfile.flush()
+            stop = time.monotonic() + 60
+            for byte in payload:
+                if time.monotonic() > stop:
+                    return
+                handler.wfile.write(bytes([byte]))
+                handler.wfile.flush()
+                time.sleep(1 / per_second)
+        except (BrokenPipeError, ConnectionResetError):
             pass

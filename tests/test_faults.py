@@ -64,7 +64,7 @@ def test_a_signal_ends_the_run_killed_in_one_line(tmp_path, sig, code, words) ->
     ("terrain.riser=abc", "terrain.riser='abc': expected a number"),
     ("seed=-1", "seed=-1: must be ≥ 0"),
     ("sim.control_dt=0", "sim.control_dt=0: must be > 0"),
-    ("controller.horizon=0", "controller.horizon=0: must be ≥ 1"),
+    ("controller.horizon=0", "controller.horizon=0: must be in [1, 200]"),
     ("controller.solver.qp=foo", "controller.solver.qp='foo': one of daqp"),
     ("llm.timeout_s=-1", "llm.timeout_s=-1: must be > 0"),
     ("repeat=-3", "repeat=-3: must be ≥ 0"),
@@ -204,6 +204,8 @@ def _corrupt_weights(good: Path, how: str, out: Path) -> Path:
             arrays["W0"] = arrays["W0"][:, :10]
         elif how == "nan":
             arrays["W1"][3, 4] = np.nan
+        elif how == "zero_std":
+            arrays["in_std"][2] = 0.0
         np.savez(out, **arrays)
     return out
 
@@ -213,7 +215,8 @@ def _corrupt_weights(good: Path, how: str, out: Path) -> Path:
                                            ("empty", "not a readable weights file"),
                                            ("random", "not a readable weights file"),
                                            ("missing_key", "no array 'W_head'"),
-                                           ("wrong_shape", "'W0' has shape"), ("nan", "'W1' holds NaN or inf")])
+                                           ("wrong_shape", "'W0' has shape"), ("nan", "'W1' holds NaN or inf"),
+                                           ("zero_std", "'in_std' holds 1 value(s) ≤ 0")])
 def test_a_corrupt_model_file_is_one_line_naming_it(tmp_path, trained_weights, mlflow_db, backend, how, says) -> None:
     bad = _corrupt_weights(trained_weights, how, tmp_path / "weights.npz")
     proc = run_cli("stage=control", "controller=nmpc_fixed", "terrain=flat", f"model.weights={bad}",
@@ -227,7 +230,7 @@ def test_a_corrupt_policy_or_imu_log_is_one_line_naming_it(tmp_path, mlflow_db) 
     policy = tmp_path / "ppo.zip"
     policy.write_bytes(b"PK\x03\x04 not really a zip")
     proc = run_cli("stage=control", "controller=ppo", "terrain=flat", f"controller.checkpoint={policy}",
-                   mlflow_uri=mlflow_db, out_dir=tmp_path / "a")
+                   "controller.trust_checkpoint=true", mlflow_uri=mlflow_db, out_dir=tmp_path / "a")
     assert proc.returncode == 2 and error_lines(proc)[0].startswith(f"error: {policy}: not a readable PPO policy")
     log = tmp_path / "imu.npz"
     import numpy as np

@@ -11,6 +11,7 @@ regulator (an empty rule table: λ stays λ_0), the attribution row that prices 
 """
 
 import json
+import logging
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -28,6 +29,7 @@ from pipeline.sim.loop import Controller
 from pipeline.tracking.mlflow import MlflowRun
 
 CLASSES = ("flat", "ascend", "descend")
+log = logging.getLogger(__name__)
 
 
 class AdaptiveNmpc(Controller):
@@ -107,8 +109,13 @@ class AdaptiveNmpc(Controller):
         # how many answers came from the cache is bookkeeping, not a result: a first run records, a second replays
         run.set_tags({"llm.cache_hits": sum(u.cached for u in updates), "llm.model": self.regulator.model})
         final = self.regulator.editable.values(self.mpc.params)
+        errors = sum(u.error is not None for u in updates)
+        if errors:  # a 401 or a server down: the episode ran, but not as the method it is labelled
+            log.warning("%d of %d regulator passes failed (λ_{t−1} kept): this episode is marked adapt_degraded "
+                        "and the comparison leaves it out", errors, len(updates))
+            run.set_tags({"adapt_degraded": "true"})
         return {"adapt_instructions": len(updates), "adapt_applied": sum(bool(u.changed) for u in updates),
                 "adapt_rejected": sum(bool(u.gate.get("rejected")) for u in updates),
-                "adapt_errors": sum(u.error is not None for u in updates),
+                "adapt_errors": errors, **({"adapt_degraded": True} if errors else {}),
                 "adapt_dropped_keys": sum(len(u.dropped) for u in updates), "llm_model": self.regulator.model,
                 **{f"lambda_final.{n}": v for n, v in final.items()}, **self.mpc.metrics(out_dir, run)}

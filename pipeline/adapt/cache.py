@@ -38,12 +38,17 @@ from typing import Any
 
 from pipeline import WORK_ROOT
 from pipeline.adapt.clients import SAMPLING_KEYS, Completion, LlmRequest
-from pipeline.errors import SECRET, ConfigError, InputError, PipelineError
+from pipeline.errors import SECRET, ConfigError, InputError, PipelineError, environment_secrets
 
 KEY_SCHEMA = 2  # 2: records carry response_sha256
 MODES = ("replay", "record", "refresh", "off")
 # what must never be stored: credentials, headers, endpoints
 _FORBIDDEN_FIELDS = {"api_key", "authorization", "headers", "base_url", "base_http_api_url"}
+
+
+# Committed records already checked in this process, by (path, size, mtime): a cache opened again (verify
+# opens one per row) re-reads only what changed, so opening costs a lookup per record, not a hash.
+_CHECKED: dict[tuple[str, int, int], str] = {}
 
 
 class CacheMiss(PipelineError):
@@ -66,7 +71,10 @@ def canonical(value: Any, where: str = "request") -> Any:
     if isinstance(value, bool) or value is None or isinstance(value, str):
         return value
     if isinstance(value, int | float):
-        number = float(value)
+        try:
+            number = float(value)
+        except OverflowError:  # an integer of hundreds of digits
+            raise ValueError(f"{where}: an integer of {len(str(value))} digits is out of range") from None
         if not math.isfinite(number):
             raise ValueError(f"{where}: {value!r} is not a finite number")
         return int(number) if number.is_integer() and abs(number) < 2**53 else number
@@ -129,11 +137,13 @@ def completion_of(entry: dict) -> Completion:
                       float(entry["meta"]["latency_s"]), entry["meta"]["sdk"], entry["meta"].get("runtime", {}))
 
 
-def problems(entry: Any, parseable: Callable[[str], bool]) -> list[str]:
-    """Why an entry must not be served or committed (empty: fine)."""
+def problems(entry: Any, parseable: Callable[[str], bool], environment: bool = False) -> list[str]:
+    """Why an entry must not be served or committed (empty: fine). With ``environment`` (before an entry is
+    stored or exported, and in ``cache verify``), the environment's credential values are looked for too,
+    whatever their shape."""
     if (problem := integrity_problem(entry)) is not None:
         return [problem]
-    found = []
+    found, secrets = [], list(environment_secrets().items()) if environment else []
     if not parseable(entry["response"]["text"]):
         found.append("the response holds no JSON object")
 
@@ -148,31 +158,51 @@ def problems(entry: Any, parseable: Callable[[str], bool]) -> list[str]:
                 walk(v, f"{where}[{i}]")
         elif isinstance(node, str) and SECRET.search(node):
             found.append(f"something like a credential in {where}")
+        elif isinstance(node, str) and (name := next((k for k, v in secrets if v in node), None)):
+            found.append(f"the value of ${name} in {where}")
     walk(entry, "entry")
     return found
 
 
-def read_record(path: Path) -> tuple[dict | None, list[str]]:
-    """(the committed record, its problems)."""
+def read_record(path: Path, environment: bool = False) -> tuple[dict | None, list[str]]:
+    """(the committed record, its problems; ``environment``: as ``problems``)."""
     from pipeline.adapt.gate import has_json_object
 
     try:
         entry = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
         return None, [f"not a JSON cache record ({type(exc).__name__}: {exc})"[:200]]
-    bad = problems(entry, has_json_object)
+    bad = problems(entry, has_json_object, environment)
     if not bad and entry["key"] != path.stem:
         bad = ["the file name is not the entry's key"]
     return entry, bad
 
 
 def committed_problems(directory: Path) -> list[tuple[Path, str]]:
-    """Every problem of the committed records, file by file."""
-    return [(path, p) for path in record_paths(directory) for p in read_record(path)[1]]
+    """Every problem of the committed records, file by file, the environment's credentials looked for too."""
+    return [(path, p) for path in record_paths(directory) for p in read_record(path, environment=True)[1]]
 
 
 def record_paths(directory: Path) -> list[Path]:
     return sorted(directory.glob("*.json")) if directory.is_dir() else []
+
+
+def store_error(exc: BaseException, store: Path, committed: Path) -> InputError:
+    """One line for a cache store that fails, with the remedy that fits: a read-only folder and a full disk
+    are not a corrupt database, and deleting the folder would help neither."""
+    text, existing = str(exc).lower(), store
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if isinstance(exc, PermissionError) or "readonly" in text or not os.access(existing, os.W_OK):
+        return InputError(f"{store}: the LLM cache store is read-only ({exc}); make it writable, or point "
+                          "llm.cache.dir at a folder you can write")
+    if getattr(exc, "errno", None) == 28 or "disk is full" in text or "no space" in text:
+        return InputError(f"{store}: the disk holding the LLM cache store is full ({exc}); free space there, or "
+                          "point llm.cache.dir elsewhere")
+    if isinstance(exc, sqlite3.DatabaseError):
+        return InputError(f"{store}: not a readable cache database ({exc}); delete the folder to rebuild it from "
+                          f"{committed}")
+    return InputError(f"{store}: the LLM cache store cannot be used ({exc})")
 
 
 class LlmCache:
@@ -187,16 +217,21 @@ class LlmCache:
         self.mode, self.dir = mode, Path(directory)
         self.committed = Path(records) if records is not None else self.dir / "llm"
         self._locks = self.dir / ".diskcache" / "locks"
-        self._locks.mkdir(parents=True, exist_ok=True)
         store = self.dir / ".diskcache" / "entries"
         try:
+            self._locks.mkdir(parents=True, exist_ok=True)
             self.db = diskcache.Cache(str(store))
             self.db.get("")  # a corrupt SQLite file fails here, not at the first lookup
-        except sqlite3.DatabaseError as exc:
-            raise InputError(f"{store}: not a readable cache database ({exc}); delete the folder to rebuild it from "
-                             f"{self.committed}") from exc
-        if mode != "off":
-            self.import_committed()
+            if mode != "off":
+                self.import_committed()
+        except (OSError, sqlite3.DatabaseError) as exc:
+            raise store_error(exc, store, self.committed) from None
+
+    def _set(self, key: str, text: str) -> None:
+        try:
+            self.db.set(key, text)
+        except (OSError, sqlite3.DatabaseError) as exc:
+            raise store_error(exc, self.dir / ".diskcache" / "entries", self.committed) from None
 
     def close(self) -> None:
         self.db.close()
@@ -208,16 +243,20 @@ class LlmCache:
         self.close()
 
     def import_committed(self, overwrite: bool = False) -> int:
-        """Check every committed record; load those diskcache lacks or holds otherwise (all with
-        ``overwrite``). The first record with a problem is an error naming its file."""
+        """Check every committed record (once per process while its size and mtime hold); load those
+        diskcache lacks or holds otherwise (all with ``overwrite``). The first record with a problem is an
+        error naming its file."""
         loaded = 0
         for path in record_paths(self.committed):
-            entry, bad = read_record(path)
-            if bad:
-                raise InputError(f"{path}: {bad[0]} (python -m pipeline.adapt.cache verify lists every problem)")
-            text = dumps(entry)
+            stat = path.stat()
+            seen = (str(path.resolve()), stat.st_size, stat.st_mtime_ns)
+            if (text := _CHECKED.get(seen)) is None:
+                entry, bad = read_record(path)
+                if bad:
+                    raise InputError(f"{path}: {bad[0]} (python -m pipeline.adapt.cache verify lists every problem)")
+                text = _CHECKED[seen] = dumps(entry)
             if overwrite or self.db.get(path.stem) != text:
-                self.db.set(path.stem, text)
+                self._set(path.stem, text)
                 loaded += 1
         return loaded
 
@@ -229,7 +268,7 @@ class LlmCache:
         where = f"{self.dir / '.diskcache'}: entry {key}"
         try:
             entry = json.loads(raw)
-        except (TypeError, json.JSONDecodeError) as exc:
+        except (TypeError, json.JSONDecodeError, RecursionError) as exc:
             raise InputError(f"{where} is corrupt ({exc}); delete the folder to rebuild it from "
                              f"{self.committed}") from exc
         problem = integrity_problem(entry) or (None if entry["key"] == key else "it is stored under another key")
@@ -257,8 +296,9 @@ class LlmCache:
             if self.mode == "record" and (entry := self.get(key)) is not None:  # another worker was faster
                 return completion_of(entry), key, True
             completion = call()
-            if parseable(completion.text):
-                self.db.set(key, dumps(make_entry(request, completion)))
+            entry = make_entry(request, completion)
+            if not problems(entry, parseable, environment=True):  # parseable, no credential: the only kind stored
+                self._set(key, dumps(entry))
         return completion, key, False
 
     def _miss_message(self, key: str, request: LlmRequest) -> str:
@@ -272,7 +312,10 @@ class LlmCache:
     def export(self, provider: str | None = None, keys: list[str] | None = None,
                into: Path | None = None) -> list[Path]:
         """diskcache → ``<records>/<key>.json`` (the form to commit): every entry, those of ``provider``,
-        or exactly ``keys`` (a key diskcache lacks is an error), into ``into`` (default: the records)."""
+        or exactly ``keys`` (a key diskcache lacks is an error), into ``into`` (default: the records). Each
+        entry is checked first (``problems``: the secret scan included); one with a problem is an error."""
+        from pipeline.adapt.gate import has_json_object
+
         into = Path(into) if into is not None else self.committed
         into.mkdir(parents=True, exist_ok=True)
         written = []
@@ -283,6 +326,8 @@ class LlmCache:
                                  "that used it run with this llm.cache.dir?)")
             if provider and entry["request"]["provider"] != provider:
                 continue
+            if bad := problems(entry, has_json_object, environment=True):  # the secret scan again, before committing
+                raise InputError(f"cache export: entry {key} is not exported: {bad[0]}")
             path = into / f"{key}.json"
             fd, tmp = tempfile.mkstemp(dir=into, suffix=".tmp")
             with os.fdopen(fd, "w") as fh:
@@ -293,8 +338,16 @@ class LlmCache:
         return written
 
 
-def prune(records: Path, keep: set[str]) -> list[Path]:
-    """Delete the committed records whose key is not in ``keep``; return what was deleted."""
+def prune(records: Path, keep: set[str], force: bool = False) -> list[Path]:
+    """Delete the committed records whose key is not in ``keep``; return what was deleted. Unless ``force``,
+    only a ``keep`` that describes these records may prune them: one naming no key, or keys the folder
+    lacks (another ledger, another store), would delete what it cannot account for, and is refused."""
+    present = {p.stem for p in record_paths(records)}
+    if not force and present and (not keep or not keep <= present):
+        absent = sorted(keep - present)
+        named = f"name {len(absent)} key(s) that {records} lacks (first {absent[0][:16]})" if keep else "name no key"
+        raise InputError(f"cache prune: the ledger(s) {named}, so they do not describe these {len(present)} "
+                         "record(s); nothing pruned (--force to prune anyway)")
     gone = [p for p in record_paths(records) if p.stem not in keep]
     for path in gone:
         path.unlink()
@@ -318,12 +371,14 @@ def main(argv: list[str] | None = None) -> int:
     prune_cmd = sub.add_parser("prune", help="delete the committed records that no ledger names")
     prune_cmd.add_argument("--keep", type=Path, action="append", required=True, metavar="LEDGER",
                            help="a ledger (reports/runs.csv) whose llm_keys stay; repeatable")
+    prune_cmd.add_argument("--force", action="store_true",
+                           help="prune even when the ledgers name no key, or keys these records lack")
     args = parser.parse_args(argv)
     try:
         if args.command == "prune":
             from pipeline.results import ledger_keys
 
-            gone = prune(args.dir / "llm", set(ledger_keys(args.keep)))
+            gone = prune(args.dir / "llm", set(ledger_keys(args.keep)), args.force)
             print(f"pruned {len(gone)} record(s) from {args.dir / 'llm'}; "
                   f"{len(record_paths(args.dir / 'llm'))} kept")
             return 0
@@ -343,7 +398,7 @@ def main(argv: list[str] | None = None) -> int:
             elif args.command == "verify":
                 found = [(str(path), p) for path, p in committed_problems(cache.committed)]
                 found += [(f"diskcache {key}", p) for key in cache.stored_keys()
-                          for p in problems(cache.get(key), has_json_object)]
+                          for p in problems(cache.get(key), has_json_object, environment=True)]
                 for where, problem in found:
                     print(f"{where}: {problem}")
                 print(f"{len(list(cache.committed.glob('*.json')))} committed record(s), {len(cache.stored_keys())} "

@@ -7,6 +7,7 @@ the overall deadline. API keys come from the environment only and never leave th
 import hashlib
 import json
 import os
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,11 +16,13 @@ from typing import Any, Protocol
 from omegaconf import DictConfig, OmegaConf
 
 from pipeline.adapt.prompt import context_of
-from pipeline.errors import ConfigError
+from pipeline.errors import ConfigError, environment_secrets
 
 # Sampling parameters that reach the provider and the cache key; anything else in llm.sampling is an error,
 # so no setting can change the answer without changing the key.
 SAMPLING_KEYS = ("temperature", "seed", "top_p", "max_tokens", "response_format")
+# Past this an answer is not one (the task's answer is a few hundred characters): unusable, never parsed.
+MAX_ANSWER_CHARS = 65_536
 
 
 @dataclass(frozen=True)
@@ -43,9 +46,26 @@ class Completion:
 
 
 class LlmError(RuntimeError):
-    def __init__(self, message: str, retryable: bool = False):
+    """``retry_after``: the seconds a 429 or 503 asked for (its Retry-After header), if any."""
+
+    def __init__(self, message: str, retryable: bool = False, retry_after: float | None = None):
         super().__init__(message)
-        self.retryable = retryable
+        self.retryable, self.retry_after = retryable, retry_after
+
+
+def token_counts(usage: object) -> dict[str, int]:
+    """The usage block's token counts that are counts (non-negative integers); NaN, text and the rest dropped."""
+    items = usage.items() if isinstance(usage, dict) else ()
+    return {str(k): v for k, v in items if isinstance(v, int) and not isinstance(v, bool) and 0 <= v < 2**53}
+
+
+def retry_after(headers: object) -> float | None:
+    """Retry-After in seconds (the delta form; an HTTP date is not waited for)."""
+    try:
+        value = float(headers.get("retry-after")) if headers is not None and headers.get("retry-after") else None
+    except (TypeError, ValueError):
+        return None
+    return value if value is not None and 0 <= value < 3600 else None
 
 
 class Client(Protocol):
@@ -113,9 +133,11 @@ class DashScopeClient:
             text = choice["message"]["content"]
         except (AttributeError, IndexError, KeyError, TypeError) as exc:
             raise LlmError("DashScope: HTTP 200 without output.choices[0].message.content") from exc
-        usage = {k: int(v) for k, v in (rsp.usage or {}).items() if isinstance(v, int)}
-        return Completion(str(text), str(getattr(rsp.output, "model", None) or request.model),
-                          str(choice.get("finish_reason", "")), usage, time.perf_counter() - t0, self._sdk)
+        if not isinstance(text, str):
+            raise LlmError(f"DashScope: the answer's content is {type(text).__name__}, not text")
+        return Completion(text, str(getattr(rsp.output, "model", None) or request.model),
+                          str(choice.get("finish_reason", "")), token_counts(dict(rsp.usage or {})),
+                          time.perf_counter() - t0, self._sdk)
 
 
 class OpenAICompatibleClient:
@@ -146,15 +168,19 @@ class OpenAICompatibleClient:
             raise LlmError("OpenAI-compatible server: connection failed", retryable=True) from exc
         except openai.APIStatusError as exc:
             raise LlmError(f"OpenAI-compatible server HTTP {exc.status_code}: {exc.message}"[:300],
-                           retryable=_retryable_status(exc.status_code)) from exc
+                           retryable=_retryable_status(exc.status_code),
+                           retry_after=retry_after(exc.response.headers)) from exc
         except (openai.APIResponseValidationError, ValueError) as exc:
             raise LlmError(f"OpenAI-compatible server: unreadable answer ({type(exc).__name__}: {exc})"[:200]) from exc
         if not rsp.choices or rsp.choices[0].message.content is None:
             raise LlmError("OpenAI-compatible server: an answer without choices[0].message.content")
+        content = rsp.choices[0].message.content
+        if not isinstance(content, str):  # a server that sends a JSON object, not a string
+            raise LlmError(f"OpenAI-compatible server: the answer's content is {type(content).__name__}, not text")
         counts = {"prompt_tokens", "completion_tokens", "total_tokens"}
-        usage = rsp.usage.model_dump(include=counts) if rsp.usage else {}
-        return Completion(rsp.choices[0].message.content, str(rsp.model or request.model),
-                          str(rsp.choices[0].finish_reason or ""), usage, time.perf_counter() - t0, self._sdk)
+        usage = token_counts(rsp.usage.model_dump(include=counts)) if rsp.usage else {}
+        return Completion(content, str(rsp.model or request.model), str(rsp.choices[0].finish_reason or ""), usage,
+                          time.perf_counter() - t0, self._sdk)
 
 
 class RulesClient:
@@ -218,8 +244,44 @@ def make_client(llm: DictConfig, log_dir: Path | None = None) -> Client:
     return CLIENTS[str(llm.provider)](llm)
 
 
+def _attempt(client: Client, request: LlmRequest, timeout_s: float) -> Completion:
+    """One call that returns within ``timeout_s``, however the server sends its bytes: an SDK's timeout
+    bounds each read, not the whole answer, so a server trickling a byte a second would hold it for ever.
+    The call runs in a daemon thread; one past its time is abandoned (retryable)."""
+    box: dict[str, Any] = {}
+
+    def call() -> None:
+        try:
+            box["completion"] = client(request, timeout_s)
+        except BaseException as exc:  # handed to the caller's thread
+            box["error"] = exc
+
+    worker = threading.Thread(target=call, name="llm-attempt", daemon=True)
+    worker.start()
+    worker.join(timeout_s + 0.5)  # the SDK's own timeout first, where it fires
+    if worker.is_alive():
+        raise LlmError(f"{client.provider}: no whole answer within {timeout_s:.1f} s", retryable=True)
+    if "error" in box:
+        raise box["error"]
+    return box["completion"]
+
+
+def usable(completion: Completion, provider: str) -> Completion:
+    """The completion, or an ``LlmError`` for one that must go nowhere: an answer past ``MAX_ANSWER_CHARS``,
+    or one that holds a credential of the environment (a server that echoes the Authorization header)."""
+    if len(completion.text) > MAX_ANSWER_CHARS:
+        raise LlmError(f"{provider}: an answer of {len(completion.text)} characters (at most {MAX_ANSWER_CHARS})")
+    seen = json.dumps([completion.text, completion.returned_model, completion.finish_reason, completion.runtime])
+    leaked = [name for name, value in environment_secrets().items() if value in seen]
+    if leaked:
+        raise LlmError(f"{provider}: the answer holds the value of ${leaked[0]} (a server echoing the request's "
+                       "headers?); it is not used, stored or logged")
+    return completion
+
+
 def complete(client: Client, request: LlmRequest, llm: DictConfig) -> Completion:
-    """One answer within ``llm.deadline_s``: per-attempt timeout, retries with exponential backoff."""
+    """One answer within ``llm.deadline_s``: per-attempt timeout (the whole answer, not each read), retries
+    with exponential backoff, or the server's Retry-After where it sends one; a usable answer or ``LlmError``."""
     deadline = time.monotonic() + float(llm.deadline_s)
     attempts, attempt = int(llm.max_retries) + 1, 0
     while True:
@@ -227,9 +289,11 @@ def complete(client: Client, request: LlmRequest, llm: DictConfig) -> Completion
         if left <= 0:
             raise LlmError(f"{client.provider}: overall deadline of {llm.deadline_s} s passed")
         try:
-            return client(request, min(float(llm.timeout_s), left))
+            if hasattr(client, "ready"):  # a managed local server: started again here if it died
+                client.ready()
+            return usable(_attempt(client, request, min(float(llm.timeout_s), left)), client.provider)
         except LlmError as exc:
-            wait = float(llm.backoff_s) * 2**attempt
+            wait = float(llm.backoff_s) * 2**attempt if exc.retry_after is None else exc.retry_after
             attempt += 1
             if not exc.retryable or attempt == attempts or time.monotonic() + wait >= deadline:
                 raise LlmError(f"{exc} (attempt {attempt}/{attempts})", exc.retryable) from exc

@@ -88,7 +88,7 @@ def _first_object(text: str) -> dict | None:
     for candidate in _json_objects(text if isinstance(text, str) else ""):
         try:
             parsed = json.loads(candidate)
-        except (json.JSONDecodeError, ValueError):
+        except (ValueError, RecursionError):  # malformed, too many digits, or nested past the parser's depth
             continue
         if isinstance(parsed, dict):
             return parsed
@@ -115,8 +115,8 @@ def extract_edits(text: str, editable: EditableSet) -> tuple[dict[str, float], l
             continue
         try:
             number = float(value)
-        except ValueError:
-            dropped.append((key, f"not a number: {value!r}"[:120]))
+        except (ValueError, OverflowError):  # text, or an integer of hundreds of digits
+            dropped.append((key, f"not a number: {str(value)[:80]!r}"))
             continue
         if not math.isfinite(number):
             dropped.append((key, f"not finite: {value!r}"))

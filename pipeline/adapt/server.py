@@ -205,9 +205,14 @@ class ManagedClient:
         self.server.start(self._model)
         self._client = OpenAICompatibleClient(OmegaConf.merge(self._llm, {"base_url": self.server.url}))
 
-    def __call__(self, request: LlmRequest, timeout_s: float) -> Completion:
-        if not self.server.alive():  # it died since the last call (its log says why): a new one, then the call
+    def ready(self) -> None:
+        """Before each attempt, in the caller's thread (``complete``): a server that died since the last call
+        (its log says why) is started again. Never inside the attempt's own thread, which ends with the call:
+        PR_SET_PDEATHSIG would stop a server started there with it."""
+        if not self.server.alive():
             self._connect()
+
+    def __call__(self, request: LlmRequest, timeout_s: float) -> Completion:
         completion = self._client(request, timeout_s)
         return Completion(completion.text, completion.returned_model, completion.finish_reason, completion.usage,
                           completion.latency_s, completion.sdk, self.runtime)

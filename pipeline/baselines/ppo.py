@@ -13,7 +13,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from pipeline.errors import InputError
 from pipeline.progress import Progress
@@ -122,6 +122,20 @@ def evaluate(job: tuple[DictConfig, str, DictConfig, int, EnvPolicy]) -> dict[st
             "tipped": bool(info["tipped"]), "steps": steps}
 
 
+def untrusted_checkpoint(cfg: DictConfig) -> str | None:
+    """Why ``controller.checkpoint`` may not be loaded (None: it may): loading a ppo.zip unpickles the code
+    inside it, so only the project's own store, or a file the user vouches for with
+    ``controller.trust_checkpoint=true``, is loaded."""
+    checkpoint = OmegaConf.select(cfg, "controller.checkpoint", default=None)
+    if not checkpoint or OmegaConf.select(cfg, "controller.trust_checkpoint", default=False):
+        return None
+    store = Path(cfg.ppo.store).resolve()
+    if Path(checkpoint).resolve().is_relative_to(store):
+        return None
+    return (f"controller.checkpoint={checkpoint}: not in the policy store {store}, and loading a ppo.zip runs the "
+            "code pickled inside it; set controller.trust_checkpoint=true only for a file you trust")
+
+
 class RandomPolicy:
     """Uniform actions over the env's action box, from the episode's RNG: chance, for reading PPO against."""
 
@@ -158,6 +172,8 @@ class PpoController(Controller):
         path = Path(ctrl.checkpoint) if ctrl.checkpoint else store_dir(cfg) / "ppo.zip"
         if not path.exists():
             raise InputError(f"controller.checkpoint: {path} does not exist (run stage=train_ppo first)")
+        if why := untrusted_checkpoint(cfg):
+            raise InputError(why)
         self.policy = PolicyInterface(cfg)
         try:
             self.model = PPO.load(path, device="cpu")

@@ -22,6 +22,12 @@ NumPy arrays: no Python between the model, the condensing, the QP and the line s
 iterations is the smallest whose closed-loop cost is level with the converged SQP's (target: within
 1 %, ``bench=nmpc``) inside the 1 ms cycle; the README has the measurements.
 
+A cycle's budget is that iteration count, never the wall clock: a reproducible trajectory must not
+depend on how busy the machine is. A solve slower than ``controller.solver.deadline_ms`` is only
+counted (``wall_deadline_overruns``); with ``controller.solver.realtime=true`` (off by default, and
+then a column of the ledger's overrides) it counts as failed, as on a real robot: shifted plan, then
+a safe stop.
+
 References (GenerateReference(M)): x from the ramped speed (eq. 14), starting at the measured
 speed v_0 = v_t — floored at the paper's initial command ``controller.v0`` (from a standstill the
 learned model's ramp asks for so little progress that the robot never starts) and clipped to
@@ -83,6 +89,7 @@ class SolveStats:
     status: list[str] = field(default_factory=list)
     failures: int = 0
     safe_stops: int = 0
+    overruns: int = 0  # cycles slower than deadline_ms (wall clock: acted on only in real-time mode)
 
 
 class NeuralMpc(Controller):
@@ -127,7 +134,7 @@ class NeuralMpc(Controller):
             raise ConfigError(f"controller.flipper_du_max={self.flipper_du_max} must be > 0")
         self.flipper_reference = FlipperRules.from_config(ctrl.flipper_reference, robot, self.d_m)
         self.track_length = float(robot.track.wheel_base)
-        self.deadline_ms = float(ctrl.solver.deadline_ms)
+        self.deadline_ms, self.realtime = float(ctrl.solver.deadline_ms), bool(ctrl.solver.realtime)
         self.v0 = float(ctrl.v0)
         self._ramp = np.arange(1, self.H + 1) / self.H  # eq. 14's ramp, reaching v_ref at stage H
         self.u_prev = np.array([self.v0, 0.0, 0.0])
@@ -231,8 +238,10 @@ class NeuralMpc(Controller):
             failed_qp = isinstance(exc, QpFailure) or "conic process failed" in str(exc)
             status = "qp_failed" if failed_qp else f"error: {exc}"[:200]
         elapsed = (time.perf_counter() - t0) * 1e3
-        if status == "success" and elapsed > self.deadline_ms:
-            status = "deadline"
+        if elapsed > self.deadline_ms:
+            self.stats.overruns += 1
+            if self.realtime and status == "success":
+                status = "deadline"
         if status == "success" and np.all(np.isfinite(w)):
             self.plan, self.predicted = w[5 * self.H:].reshape(self.H, 3), w[: 5 * self.H].reshape(self.H, 5)
         else:
@@ -278,6 +287,7 @@ class NeuralMpc(Controller):
         """The solver's numbers for the episode's metrics.json (solve times are wall-clock)."""
         st = self.stats
         return {"solver_failures": st.failures, "safe_stops": st.safe_stops, "cycles": len(st.solve_ms),
+                **({"realtime": True} if self.realtime else {}), "wall_deadline_overruns": st.overruns,
                 "wall_solve_ms_median": float(np.median(st.solve_ms)),
                 "wall_solve_ms_p99": float(np.percentile(st.solve_ms, 99))}
 

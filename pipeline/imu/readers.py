@@ -54,7 +54,24 @@ def read_log(path: Path, fmt: str, opts: Mapping) -> ImuLog:
     readers = {"csv": read_csv, "rosbag": read_rosbag, "ouster_pcap": read_ouster_pcap, "sim": read_sim}
     if fmt not in readers:
         raise InputError(f"imu.format={fmt!r} is unknown; use auto or one of {', '.join(FORMATS)}")
+    if path.is_file():
+        check_size(path, float(opts.get("max_log_mb", 2048)))
     return readers[fmt](path, opts)
+
+
+def check_size(path: Path, max_mb: float) -> None:
+    """Refuse, before reading, a log larger than ``imu.max_log_mb`` (a reader holds it in memory several
+    times over: a 1 GB file took 10 GB) and one that is empty or NUL bytes where it starts (a sparse or
+    truncated copy; every format here starts with a header)."""
+    size = path.stat().st_size
+    if size > max_mb * 2**20:
+        raise InputError(f"imu.log: {path} is {size / 2**20:.0f} MB, more than imu.max_log_mb={max_mb:g}; cut it "
+                         "to the stretch to analyse, or raise the limit if the memory is there")
+    with path.open("rb") as f:
+        head = f.read(4096)
+    if not head.strip(b"\0"):
+        raise InputError(f"imu.log: {path} holds no data where it starts ({'empty' if not head else 'NUL bytes'}: "
+                         "a sparse or truncated copy?)")
 
 
 def load(path: Path, fmt: str, opts: Mapping) -> ImuLog:
@@ -63,6 +80,17 @@ def load(path: Path, fmt: str, opts: Mapping) -> ImuLog:
 
 
 # --------------------------------------------------------------------------------------------- CSV
+SEPARATORS = (",", ";", "\t")
+
+
+def separator(path: Path) -> str:
+    """The header line's field separator: a comma, or a semicolon (with decimal commas, as spreadsheets in
+    many locales write it) or a tab where the header has more of those than commas."""
+    with path.open(encoding="utf-8", errors="replace") as f:
+        header = f.readline()
+    return max(SEPARATORS, key=lambda c: (header.count(c), c == ","))
+
+
 def _normalise(name: str) -> str:
     return re.sub(r"[^a-z0-9%]", "", re.sub(r"[\(\[].*?[\)\]]", "", name.lower()))
 
@@ -133,9 +161,13 @@ def _parse_time(values: pd.Series, unit_cfg: str, header: str | None, source: st
 
 def read_csv(path: Path, opts: Mapping) -> ImuLog:
     source = str(path)
+    with path.open("rb") as f:
+        if b"\0" in f.read(65536):
+            raise InputError(f"{source}: NUL bytes in its first 64 KB: a binary file, not a CSV (set imu.format)")
+    sep = separator(path)
     try:
-        df = pd.read_csv(path, skipinitialspace=True, na_values=["None", "none", "nan", "NaN", ""],
-                         keep_default_na=True, low_memory=False)
+        df = pd.read_csv(path, sep=sep, decimal="," if sep == ";" else ".", skipinitialspace=True,
+                         na_values=["None", "none", "nan", "NaN", ""], keep_default_na=True, low_memory=False)
     except (pd.errors.ParserError, UnicodeDecodeError, pd.errors.EmptyDataError) as exc:
         raise InputError(f"{source}: not a readable CSV ({exc})") from exc
     df.columns = [str(c).strip() for c in df.columns]

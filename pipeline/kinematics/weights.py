@@ -11,7 +11,7 @@ from pipeline.errors import InputError
 
 def read_weights(path: Path) -> tuple[dict[str, np.ndarray], dict]:
     """(arrays, meta) of a ``weights.npz``, checked: readable, every array of the format with its shape,
-    all finite. Any problem is one ``InputError`` naming the file and what is wrong."""
+    all finite, the input scales positive. Any problem is one ``InputError`` naming the file and what is wrong."""
     path = Path(path)
     if not path.exists():
         raise InputError(f"model.weights: {path} does not exist (run stage=train first)")
@@ -35,4 +35,7 @@ def read_weights(path: Path) -> tuple[dict[str, np.ndarray], dict]:
                              f"hidden={hidden}, blocks={blocks})")
         if not np.isfinite(arrays[name]).all():
             raise InputError(f"{path}: '{name}' holds NaN or inf")
+    if not (arrays["in_std"] > 0).all():  # the divisor of z = (x − μ)/σ: a zero makes the generated C all inf
+        raise InputError(f"{path}: 'in_std' holds {int((arrays['in_std'] <= 0).sum())} value(s) ≤ 0 (an input scale "
+                         "must be positive)")
     return arrays, meta

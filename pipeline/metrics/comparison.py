@@ -47,6 +47,13 @@ def runs_of(sweep_dir: Path) -> pd.DataFrame:
     return runs
 
 
+def degraded(runs: pd.DataFrame) -> pd.Series:
+    """The episodes whose regulator failed at least once (a 401, a server down: λ_{t−1} kept): not the
+    method they are labelled with, so the comparison leaves them out and names them."""
+    errors = runs["adapt_errors"] if "adapt_errors" in runs else pd.Series(0, index=runs.index)
+    return pd.to_numeric(errors, errors="coerce").fillna(0) > 0
+
+
 PHYSICAL = [f"{t}_physical" for t in TERMS]
 
 
@@ -150,6 +157,8 @@ def write_comparison(runs: pd.DataFrame, compare: dict, seed: int, out_dir: Path
     the bootstrap's); returns (summary, paths)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     scales = {k: float(v) for k, v in compare["scales"].items()}
+    left_out = runs[degraded(runs)]
+    runs = runs[~degraded(runs)]
     table = penalties(runs, scales, list(compare["paper_methods"]))
     cells, block = statistics(runs, scales, int(compare["bootstrap"]["resamples"]), seed)
     events = event_rows(runs, scales, float(compare["event_window_s"]))
@@ -173,6 +182,10 @@ def write_comparison(runs: pd.DataFrame, compare: dict, seed: int, out_dir: Path
         "event_window_s": float(compare["event_window_s"]),
         "scales": scales, "pairs": {k: list(v) for k, v in PAIRS.items()},
     }
+    if len(left_out):  # with their repeat's pairs: statistics pair only the repeats every method finished
+        summary["excluded_degraded"] = [{"terrain": r.terrain, "method": r.method, "repeat": int(r.repeat),
+                                         "job": str(r.job), "adapt_errors": int(r.adapt_errors)}
+                                        for r in left_out.itertuples()]
     (out_dir / "comparison.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
     paths = [out_dir / f for f in ("comparison.csv", "comparison.md", "comparison.json", "runs.csv")]
     return summary, paths + figures(table, out_dir, cells)

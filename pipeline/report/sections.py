@@ -52,6 +52,11 @@ def comparison(src: Source | None, paper: DictConfig, regulator: str) -> tuple[S
     stats = summary["statistics"]
     n = stats["repeats_per_cell"]
     s.text(f"The language-guided NMPC (nmpc_adaptive) here is guided by {regulator}.")
+    if excluded := summary.get("excluded_degraded"):
+        s.text(f"**Left out: {len(excluded)} degraded episode(s)**, whose regulator failed (a transport error or "
+               "a refused key: λ_{t−1} kept, so not the method named), with their repeats' pairs: "
+               + ", ".join(f"{e['terrain']}/{e['method']} repeat {e['repeat']} ({e['adapt_errors']} error(s))"
+                           for e in excluded) + ".")
     s.text(f"Source: {src.line(f'1–{len(runs)}')}. {n} repeats per terrain and method; repeat r of every method "
            "runs on the same episode seed (sensor noise, start pose), so methods are compared on paired seeds. "
            "Penalties are means over repeats; lower is better. *physical*: each indicator divided by a fixed "

@@ -12,6 +12,8 @@ dataset their config describes.
 
 import json
 import time
+from collections import deque
+from itertools import islice
 from pathlib import Path
 
 import numpy as np
@@ -84,16 +86,24 @@ def generate(cfg: DictConfig, progress=None) -> Dataset:
     jobs = [(cfg, i, names[i % len(names)], int(rng.integers(2**31 - 1))) for i in range(n_jobs)]
     parts: list[dict[str, np.ndarray]] = []
     total = 0
+    # Jobs go out a few at a time and every one sent is waited for: a pool terminated with tasks still in its
+    # pipe can hang for ever (its task thread blocked writing to workers that are gone).
+    queued, pending = iter(jobs), deque()
     with spawn_pool(int(d.workers)) as pool:
-        for part in pool.imap(perturbed_episode, jobs):  # ordered: the result does not depend on timing
+        pending.extend(pool.apply_async(perturbed_episode, (job,)) for job in islice(queued, 2 * int(d.workers)))
+        while pending and total < int(d.samples):
+            part = pending.popleft().get()  # in job order: the result does not depend on timing
             if len(part["u"]):
                 parts.append(part)
                 total += len(part["u"])
             if progress is not None:
                 progress(len(part["u"]))
-            if total >= int(d.samples):
-                pool.terminate()
-                break
+            if total < int(d.samples) and (job := next(queued, None)) is not None:
+                pending.append(pool.apply_async(perturbed_episode, (job,)))
+        for extra in pending:
+            extra.wait()
+        pool.close()
+        pool.join()
     if total < int(d.samples):
         raise InputError(f"data.samples={d.samples}: only {total} steps from {n_jobs} episodes; "
                          "raise data.max_episode_s")

@@ -6,20 +6,23 @@ the ledger ``reports/runs.csv`` (one row per episode behind a number, what ``sta
 and, in ``report.llm_records`` (``cache/llm/``), exactly the LLM cache records those episodes used.
 Sections: the comparison (Table II, Sec. V-D), generalisation (Fig. 7), the loss ablation (Figs. 4–5),
 the PPO baseline's training, the real-log IMU analysis (Fig. 8); a missing experiment is named with
-the command that produces it.
+the command that produces it. A store that gives fewer ledger rows in a section than the ledger already
+in ``report.dir`` holds is refused before anything is written or pruned (``report.force=true`` overrides).
 """
 
 import datetime as dt
+from collections import Counter
 from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
 from pipeline import CONF_DIR
 from pipeline.adapt.cache import LlmCache, prune
+from pipeline.errors import InputError
 from pipeline.kinematics.dataset import terrain_ranges
 from pipeline.report import sections as report_sections
 from pipeline.report.page import Section, write
-from pipeline.results import Scalar, read_metrics, sweep_rows, write_ledger
+from pipeline.results import Scalar, iter_ledger, read_metrics, sweep_rows, write_ledger
 from pipeline.stages.compare import compare_config
 from pipeline.tracking.discovery import Source, latest_comparison, latest_regulator_sweep, latest_stage, sweeps
 from pipeline.tracking.ledger import episode_row
@@ -70,7 +73,7 @@ def commit_records(cfg: DictConfig, rows: list[dict]) -> tuple[int, int]:
     records = Path(cfg.report.llm_records)
     with LlmCache(Path(cfg.llm.cache.dir), "record", Path(cfg.llm.cache.records)) as cache:
         written = cache.export(keys=keys, into=records)
-    return len(written), len(prune(records, set(keys)))
+    return len(written), len(prune(records, set(keys), force=bool(cfg.report.force)))
 
 
 def regulator_words(rows: list[dict]) -> str:
@@ -95,6 +98,24 @@ def _commit() -> str:
     return commit[:7] + (" with uncommitted changes" if state["git_dirty"] == "true" else "")
 
 
+def shrinkage(rows: list[dict], ledger: Path, sources: dict[str, Source | None]) -> str | None:
+    """Why this report would hold less than the one at ``ledger`` (None: it would not): per section,
+    the committed rows against the rows found, and the experiments the store lacks. A report written
+    from a store without the experiments' runs would otherwise replace the committed one, and the
+    records, figures and JSON files it names, with nothing."""
+    if not ledger.exists():
+        return None
+    before = Counter(r["section"] for r in iter_ledger(ledger))
+    after = Counter(str(r["section"]) for r in rows)
+    fewer = [f"{section} {n} → {after[section]}" for section, n in before.items() if after[section] < n]
+    if not fewer:
+        return None
+    missing = [name for name, src in sources.items() if src is None]
+    return (f"report: this tracking store gives fewer ledger rows than {ledger} holds ({', '.join(fewer)}; "
+            f"experiments not found: {', '.join(missing) or 'none'}); nothing was written or pruned. Point "
+            "tracking.mlflow.uri at the store that ran them, or pass report.force=true to replace it anyway")
+
+
 def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     client, exp_id = ensure_experiment(cfg)
     others = list(cfg.report.regulators)
@@ -109,6 +130,9 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     found_regulators = {name: latest_regulator_sweep(client, exp_id, name) for name in others}
     courses = {name: latest_stage(client, exp_id, "generalize", "per_height.json", llm_tag(name)) for name in others}
     rows = ledger_rows(sources, found_sweeps, found_regulators, courses)
+    report_dir = Path(cfg.report.dir)
+    if not cfg.report.force and (why := shrinkage(rows, report_dir / "runs.csv", sources)):
+        raise InputError(why)
     exported, pruned = commit_records(cfg, rows)  # first: the regulators section reads the records
     regulator = regulator_words([r for r in rows if r["llm"] not in others])
     compare_section, summary = report_sections.comparison(sources["compare"], paper, regulator)
@@ -133,7 +157,6 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
                + (f", except in “Regulators side by side”, which sets {', '.join(f'`llm={n}`' for n in others)} beside "
                   "it" if any(found_regulators.values()) else "") + ". Each episode "
                "behind a number is a row of the ledger `runs.csv` (`make verify` re-runs them).")
-    report_dir = Path(cfg.report.dir)
     report_dir.mkdir(parents=True, exist_ok=True)
     extra = {name: body for name, body in (("comparison.json", summary), ("ablation.json", ablation)) if body}
     for name in {"comparison.json", "ablation.json"} - set(extra):

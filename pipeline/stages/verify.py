@@ -11,16 +11,23 @@ identical, differing (with the first differing metric) or missing a cache answer
 identical fails the job (exit 2), naming the command that regenerates the ledger.
 """
 
+import itertools
 import logging
+import signal
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 from hydra import compose
 from hydra.core.hydra_config import HydraConfig
+from hydra.errors import HydraException
 from omegaconf import DictConfig
 
 from pipeline.adapt.cache import CacheMiss
 from pipeline.baselines.ppo import store_dir as policy_dir
-from pipeline.errors import PipelineError
+from pipeline.baselines.ppo import untrusted_checkpoint
+from pipeline.checks import check as check_config
+from pipeline.errors import ConfigError, PipelineError
 from pipeline.kinematics import dataset as ds
 from pipeline.kinematics.model import weights_path
 from pipeline.progress import Progress
@@ -29,8 +36,8 @@ from pipeline.results import (
     Scalar,
     deterministic_part,
     is_wall_clock,
+    iter_ledger,
     ledger_cell,
-    read_ledger,
     write_metrics,
     write_table,
 )
@@ -41,18 +48,56 @@ from pipeline.tracking.mlflow import MlflowRun
 log = logging.getLogger(__name__)
 # The verify job's own overrides that also hold for its rows: where things are stored and logged.
 _PASSED_ON = ("tracking.", "paths.")
+# What a ledger row may not set: trust is the user's to give, by hand, never a file's.
+_NOT_FROM_A_LEDGER = ("controller.trust_checkpoint",)
 
 
 class VerificationFailed(PipelineError):
     """Rows of the ledger did not reproduce."""
 
 
-def selected(rows: list[dict[str, str]], v: DictConfig) -> list[tuple[int, dict[str, str]]]:
+class RowTimeout(BaseException):
+    """A row ran past ``verify.row_timeout_s`` (a BaseException, as Ctrl-C is: no ``except Exception`` in
+    the episode's code may swallow it)."""
+
+
+def selected(rows: Iterable[dict[str, str]], v: DictConfig) -> list[tuple[int, dict[str, str]]]:
     """(ledger row number, counted from 1 as the report cites them, row) of the rows ``verify.section``/
-    ``controller``/``limit`` select."""
-    picked = [(i, r) for i, r in enumerate(rows, start=1) if (not v.section or r["section"] == v.section)
-              and (not v.controller or r["controller"] == v.controller)]
-    return picked[: int(v.limit)] if v.limit is not None else picked
+    ``controller``/``limit`` select, reading no further than the last one taken."""
+    picked = ((i, r) for i, r in enumerate(rows, start=1) if (not v.section or r["section"] == v.section)
+              and (not v.controller or r["controller"] == v.controller))
+    return list(itertools.islice(picked, int(v.limit)) if v.limit is not None else picked)
+
+
+def row_config(number: int, overrides: list[str]) -> DictConfig:
+    """The row's composed config, vetted as a job's own would be: one ``ConfigError`` naming the row."""
+    for override in overrides:
+        if override.partition("=")[0].lstrip("+~") in _NOT_FROM_A_LEDGER:
+            raise ConfigError(f"ledger row {number}: its overrides set {override.partition('=')[0]}, which only a "
+                              "user may set (re-run that row by hand to trust its file)")
+    try:
+        cfg = compose(config_name="config", overrides=overrides)
+        check_config(cfg)
+        if why := untrusted_checkpoint(cfg):  # refused before any file of the row is opened
+            raise ConfigError(why)
+    except (HydraException, PipelineError) as exc:
+        raise ConfigError(f"ledger row {number}: {str(exc).splitlines()[0] if str(exc) else exc!r}") from None
+    return cfg
+
+
+@contextmanager
+def wall_limit(seconds: float, what: str) -> Iterator[None]:
+    """``RowTimeout`` once ``seconds`` of wall time have passed (SIGALRM: verify runs in the main thread)."""
+    def expire(_signum, _frame) -> None:
+        raise RowTimeout(f"{what} ran past verify.row_timeout_s={seconds:g} s")
+
+    previous = signal.signal(signal.SIGALRM, expire)
+    signal.setitimer(signal.ITIMER_REAL, seconds)
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
 
 
 def ensure_inputs(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> list[str]:
@@ -83,47 +128,51 @@ def differences(row: dict[str, str], metrics: dict[str, Scalar], keys: list[str]
 
 def check(number: int, row: dict[str, str], cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     passed_on = [o for o in HydraConfig.get().overrides.task if o.lstrip("+").startswith(_PASSED_ON)]
-    overrides = [*rerun_overrides(row), *passed_on, "llm.cache.mode=replay", f"llm.cache.dir={out_dir / 'cache'}",
-                 f"llm.cache.records={cfg.verify.records}"]
-    row_cfg = compose(config_name="config", overrides=overrides)
+    overrides = [*rerun_overrides(row, number), *passed_on, "llm.cache.mode=replay",
+                 f"llm.cache.dir={out_dir / 'cache'}", f"llm.cache.records={cfg.verify.records}"]
+    row_cfg = row_config(number, overrides)
     stage = SECTION_STAGE[row["section"]]
     result: dict[str, Scalar] = {"row": number, "section": row["section"], "terrain": row["terrain"],
                                  "controller": row["controller"], "repeat": row["repeat"]}
     try:
         with run.child(f"verify/{number}") as child:  # a miss ends the row's run FAILED, with the key
-            ensure_inputs(row_cfg, out_dir, child)
-            metrics = run_stage(stage, row_cfg, out_dir, child)
+            ensure_inputs(row_cfg, out_dir, child)  # a rebuild is not the row's time
+            with wall_limit(float(cfg.verify.row_timeout_s), f"row {number}"):
+                metrics = run_stage(stage, row_cfg, out_dir, child)
     except CacheMiss as miss:
         return result | {"status": "cache miss", "detail": str(miss)[:300]}
+    except RowTimeout as late:
+        return result | {"status": "timed out", "detail": str(late)}
     found = differences(row, metrics, llm_keys(out_dir))
     return result | {"status": "differs" if found else "identical", "detail": found[0][:300] if found else ""}
 
 
 def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     v = cfg.verify
-    rows = selected(read_ledger(Path(v.ledger)), v)
+    rows = selected(iter_ledger(Path(v.ledger)), v)
     if not rows:
         raise PipelineError(f"verify: no ledger rows in {v.ledger} match section={v.section} controller={v.controller}")
-    results = []
+    results: list[dict[str, Scalar]] = []
     with Progress(len(rows), "verify", "row") as bar:
         for number, row in rows:
             results.append(check(number, row, cfg, out_dir / "rows" / f"{number:03d}", run))
+            tables = write_table(results, out_dir / "verify")  # each row as it ends: an interrupt keeps them
             bar.set(len(results), identical=sum(r["status"] == "identical" for r in results))
         bar.close(f"{sum(r['status'] == 'identical' for r in results)} of {len(results)} identical")
-    tables = write_table(results, out_dir / "verify")
     for path in tables:
         run.log_artifact(path)
     print(tables[1].read_text(), end="")
-    counts = {s: sum(r["status"] == s for r in results) for s in ("identical", "differs", "cache miss")}
+    counts = {s: sum(r["status"] == s for r in results) for s in ("identical", "differs", "cache miss", "timed out")}
     metrics: dict[str, Scalar] = {"ledger": str(v.ledger), "rows_checked": len(results),
                                   "rows_identical": counts["identical"], "rows_differing": counts["differs"],
-                                  "cache_misses": counts["cache miss"]}
+                                  "cache_misses": counts["cache miss"], "rows_timed_out": counts["timed out"]}
     if counts["identical"] < len(results):
         write_metrics(out_dir, metrics)
         first = next(r for r in results if r["status"] != "identical")
         raise VerificationFailed(
-            f"verify: {counts['differs']} of {len(results)} row(s) of {v.ledger} differ and {counts['cache miss']} "
-            f"miss the cache (first: row {first['row']} {first['section']}/{first['terrain']}/{first['controller']} "
-            f"repeat {first['repeat']}: {first['detail']}); table in {tables[1]}. If the change is intended, "
+            f"verify: {counts['differs']} of {len(results)} row(s) of {v.ledger} differ, {counts['cache miss']} "
+            f"miss the cache and {counts['timed out']} ran out of time (first: row {first['row']} "
+            f"{first['section']}/{first['terrain']}/{first['controller']} repeat {first['repeat']}: "
+            f"{first['detail']}); table in {tables[1]}. If the change is intended, "
             f"regenerate the ledger with `{v.regenerate}`")
     return metrics

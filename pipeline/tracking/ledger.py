@@ -71,13 +71,20 @@ def episode_row(job_dir: Path, section: str) -> dict[str, object]:
             "llm_keys": " ".join(llm_keys(job_dir)), **metrics}
 
 
-def rerun_overrides(row: dict[str, str]) -> list[str]:
-    """The overrides of one job that re-runs ``row``."""
-    stage = SECTION_STAGE.get(row["section"])
+def rerun_overrides(row: dict[str, str], number: int | None = None) -> list[str]:
+    """The overrides of one job that re-runs ``row`` (ledger row ``number``, named in an error)."""
+    where = f"ledger row {number}" if number is not None else "a ledger row"
+    stage = SECTION_STAGE.get(row.get("section", ""))
     if stage is None:
-        raise InputError(f"ledger row {row}: section {row['section']!r} is not one of {', '.join(SECTION_STAGE)}")
+        raise InputError(f"{where}: section {str(row.get('section'))[:40]!r} is not one of {', '.join(SECTION_STAGE)}")
+    try:
+        further = json.loads(row["overrides"])
+        if not isinstance(further, dict):
+            raise ValueError("not a JSON object")
+    except ValueError as exc:
+        raise InputError(f"{where}: its overrides cell is not a JSON object ({exc})"[:300]) from None
     out = [f"stage={stage}", f"controller={row['controller']}", f"llm={row['llm']}", f"seed={row['seed']}",
            f"repeat={row['repeat']}"]
     if stage == "control":
         out.append(f"terrain={row['terrain']}")
-    return out + [k if v is None else f"{k}={v}" for k, v in json.loads(row["overrides"]).items()]
+    return out + [k if v is None else f"{k}={v}" for k, v in further.items()]

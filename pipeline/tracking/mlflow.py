@@ -49,21 +49,34 @@ HTTP_LIMITS = {"MLFLOW_HTTP_REQUEST_TIMEOUT": "10", "MLFLOW_HTTP_REQUEST_MAX_RET
 
 
 def _client(cfg: DictConfig):
+    return _client_for(tracking_uri(cfg))
+
+
+@functools.cache
+def _client_for(uri: str):
+    """One client per process and store. A new SQLite database gets its schema under a file lock beside it:
+    two processes migrating one database at once leave it half-made for good ("table _alembic_tmp_… already
+    exists")."""
     for name, value in HTTP_LIMITS.items():
         os.environ.setdefault(name, value)
     # Imported here: `import mlflow` costs seconds and only jobs that log need it.
+    from filelock import FileLock
     from mlflow.tracking import MlflowClient
 
     logging.getLogger("mlflow").setLevel(logging.WARNING)  # its INFO lines (schema creation) on stderr are noise
-    return MlflowClient(tracking_uri=tracking_uri(cfg))
+    db = _sqlite_path(uri)
+    if db is None:
+        return MlflowClient(tracking_uri=uri)
+    with FileLock(db.with_name(db.name + ".lock")):
+        return MlflowClient(tracking_uri=uri)  # opens the store: creates or upgrades the schema
 
 
 def ensure_experiment(cfg: DictConfig) -> tuple[Any, str]:
     """Create the database (schema) and the experiment once; return (client, experiment id). A store that
     cannot be reached is one ``InputError`` naming the URI."""
-    client = _client(cfg)
     name = cfg.tracking.mlflow.experiment
     try:
+        client = _client(cfg)
         exp = client.get_experiment_by_name(name)
     except Exception as exc:
         first = next((line for line in str(exc).splitlines() if line.strip()), type(exc).__name__)

@@ -40,4 +40,6 @@ solver:
   model: compiled           # f_θ's linearisation: compiled (generated C, gcc) | casadi (CasADi's VM) | l4casadi (optional)
   march: native             # the compiled model's target (gcc -march): native, x86-64-v3, … — the same bits on every one
   build_dir: ${paths.root}/.build/nmpc  # compiled models, one shared library per weights/horizon/flags/CPU
-  deadline_ms: 50.0         # a slower solve counts as failed: shifted plan, then safe stop
+  deadline_ms: 50.0         # a slower solve is counted (wall_deadline_overruns); only in real-time mode is it failed
+  realtime: false           # true: a solve past deadline_ms counts as failed (shifted plan, then safe stop) — the
+                            # trajectory then depends on the machine's speed; off for every reproducible run

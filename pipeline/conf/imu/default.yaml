@@ -1,6 +1,7 @@
 # Real-log IMU residual analysis (stage=imu). Default log: BorealTC Husky on snow (hard impacts).
 log: ${paths.shared}/data/imu/borealtc/SNOW/imu_20.csv
 format: auto            # auto | csv | rosbag | ouster_pcap | sim
+max_log_mb: 2048        # a larger log file is refused before reading (readers hold it in memory several times)
 reference: auto         # auto (pro_<id>.csv beside imu_<id>.csv, bag odometry, sim speed) | none | CSV path
 metadata: null          # Ouster sensor metadata JSON; null: the .json beside the pcap
 topic: null             # sensor_msgs/Imu topic of a bag; null: the only one

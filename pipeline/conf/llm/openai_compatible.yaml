@@ -13,6 +13,6 @@ max_retries: 3
 backoff_s: 0.5
 deadline_s: 45.0
 cache:
-  mode: record
+  mode: replay           # every provider replays by default; record with llm.cache.mode=record
   dir: ${paths.root}/cache
   records: ${.dir}/llm   # the committed records

@@ -1,6 +1,7 @@
 # stage=report: collects the latest finished ablation, compare, generalize, train_ppo and imu outputs
 # (found through MLflow) into `dir`. The paper's own numbers, shown beside ours where it gives them:
 dir: ${paths.root}/reports
+force: false              # true: write even when the store gives fewer ledger rows than dir/runs.csv holds
 paper:
   table_ii:                 # Table II (paper normalisation): [Stability, Swing, Shock]
     block:
