@@ -290,7 +290,6 @@ def test_a_closed_loop_is_the_same_bits_for_every_target(trained_weights) -> Non
         cfg = config("controller=nmpc_fixed", "terrain=block", f"controller.solver.march={march}")
         f, _, _ = learned_model(trained_weights)
         mpc = NeuralMpc(cfg.controller, cfg.robot, cfg.sim, f, model_functions(cfg.controller, trained_weights, 32, 4))
-        mpc.deadline_ms = np.inf  # the arithmetic is compared, not the clock: the SSE2 build is slow under load
         _, commands, log = run_closed_loop(cfg, mpc, steps=60)
         logs.append((commands, log["state"]))
     for commands, states in logs[1:]:

@@ -140,7 +140,6 @@ def plan_cost(mpc: NeuralMpc, obs: Observation, s_ref: np.ndarray, u_ff: np.ndar
 
 def replay(mpc: NeuralMpc, problems: list[Problem], desc: str) -> tuple[np.ndarray, np.ndarray]:
     """Cycle times (ms) and plan costs of ``mpc`` on the recorded problems, each from its own state."""
-    mpc.deadline_ms = np.inf
     times, costs = [], []
     for obs, state in progress_iter(problems, desc, "problem"):
         restore(mpc, state)
@@ -217,7 +216,7 @@ def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int | bool], 
     mpc = fast_path(cfg, weights)
     problems, _, _ = closed_loop(cfg, mpc, cfg.terrain, int(cfg.seed), int(b.cycles), "record problems")
     converged_solver = {"rti_iterations": int(b.converged_iterations), "step_tol": float(b.converged_tol),
-                        "halvings": int(b.converged_halvings), "deadline_ms": float("inf")}  # never cut short
+                        "halvings": int(b.converged_halvings)}
     converged = fast_path(cfg, weights, **converged_solver)
 
     metrics: dict[str, float | int | bool] = {"problems": len(problems), "hidden": int(meta["hidden"])}
