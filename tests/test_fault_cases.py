@@ -174,7 +174,7 @@ def test_an_unusable_answer_keeps_lambda_and_replays_without_a_crash(tmp_path, p
     """A 400-digit number (a JSON object, so stored like any answer with a bad value: dropped by the gate),
     nesting past the parser's depth, an answer past 64 KB (neither stored): λ kept, the cache opens
     again, and a replay gives the same pass (a crash, cached first, broke every replay)."""
-    from tests.test_llm import PAPER, _update, llm_config, url_of
+    from tests.test_llm import PAPER, _update, llm_config, regulate, url_of
 
     with FakeLlm() as fake:
         new, record = _update(fake, provider, tmp_path, content)
@@ -183,7 +183,7 @@ def test_an_unusable_answer_keeps_lambda_and_replays_without_a_crash(tmp_path, p
     with LlmCache(tmp_path, "record") as cache:
         assert bool(cache.stored_keys()) == stored
     if stored:
-        again, replayed = _regulate(replay_cfg)
+        again, replayed = regulate(replay_cfg)
         assert again == PAPER and replayed.cached and replayed.dropped == record.dropped
 
 
@@ -193,38 +193,18 @@ def test_an_unusable_answer_keeps_lambda_and_replays_without_a_crash(tmp_path, p
      "usage": {"prompt_tokens": float("nan"), "completion_tokens": 3, "total_tokens": 3}}])
 def test_odd_bodies_are_an_unusable_answer_or_clean_counts(tmp_path, body, monkeypatch) -> None:
     """Content that is a JSON object: unusable, λ kept. NaN token counts: dropped, the answer stored."""
-    from tests.test_llm import PAPER
+    from tests.test_llm import PAPER, llm_config, regulate
 
     monkeypatch.setenv("TEST_LLM_KEY", "sk-fake-test-0123456789abcdef")
     doc = {"id": "x", "object": "chat.completion", "created": 0, "model": "m", **body}
     with FakeLlm(default=("raw", json.dumps(doc))) as fake:
-        fake.default = ("raw", json.dumps(doc))
-        from tests.test_llm import llm_config
-
-        reg_new, record = _regulate(llm_config("openai", fake.openai_url, tmp_path))
+        reg_new, record = regulate(llm_config("openai", fake.openai_url, tmp_path))
     with LlmCache(tmp_path, "record") as cache:
         stored = [cache.get(k) for k in cache.stored_keys()]
     if isinstance(body["choices"][0]["message"]["content"], dict):
         assert reg_new == PAPER and "not text" in record.error and not stored
     else:
         assert record.error is None and stored[0]["response"]["usage"] == {"completion_tokens": 3, "total_tokens": 3}
-
-
-def _regulate(llm):
-    """One pass of a regulator of config ``llm`` on test_llm's descent context."""
-    import numpy as np
-
-    from pipeline.adapt.prompt import terrain_summary
-    from pipeline.adapt.regulator import LanguageRegulator
-    from tests.test_llm import CFG, HISTORY, PAPER, STAIRS_DOWN
-
-    reg = LanguageRegulator(llm, CFG.adapt, 0.1, 1.0)
-    terrain = terrain_summary(STAIRS_DOWN, 0.0625, 0.5, 0.6, CFG.adapt.prompt)
-    try:
-        return reg.update("Descend gently.", 0.0, 0, np.array([0.0, 0.2, 0.0, 0.1, 0.1]), np.array([0.12, 0, 0]),
-                          HISTORY, terrain, PAPER)
-    finally:
-        reg.close()
 
 
 def test_a_trickling_server_is_cut_off_at_the_deadline(tmp_path, provider) -> None:
@@ -264,8 +244,8 @@ def test_an_echoed_key_goes_nowhere(tmp_path, provider, monkeypatch) -> None:
 
     secret = "plain-key-without-a-prefix-5f2e9a"
     monkeypatch.setenv("TEST_LLM_KEY", secret)
-    with FakeLlm(default=("echo",)) as fake:
-        fake.script = [("echo",)]
+    with FakeLlm() as fake:
+        fake.script = [("echo",)]  # before _update's default
         new, record = _update(fake, provider, tmp_path, "unused")
     assert new == PAPER and "TEST_LLM_KEY" in record.error and secret not in json.dumps(record.as_dict())
     with LlmCache(tmp_path, "record") as cache:

@@ -126,12 +126,18 @@ def test_only_allow_listed_sampling_parameters() -> None:
 # ------------------------------------------------------------------- answers → extraction → guarded update
 def _update(fake: FakeLlm, provider: str, tmp_path: Path, content: str, instruction: str = "Descend gently."):
     fake.default = ("ok", content)
-    reg = LanguageRegulator(llm_config(provider, url_of(fake, provider), tmp_path), CFG.adapt, 0.1, 1.0)
+    return regulate(llm_config(provider, url_of(fake, provider), tmp_path), instruction)
+
+
+def regulate(llm, instruction: str = "Descend gently."):
+    """One pass of a regulator of config ``llm`` on the descent context above: (λ, the logged pass)."""
+    reg = LanguageRegulator(llm, CFG.adapt, 0.1, 1.0)
     terrain = terrain_summary(STAIRS_DOWN, 0.0625, 0.5, 0.6, CFG.adapt.prompt)
-    new, record = reg.update(instruction, 0.0, 0, np.array([0.0, 0.2, 0.0, 0.1, 0.1]), np.array([0.12, 0, 0]),
-                             HISTORY, terrain, PAPER)
-    reg.close()
-    return new, record
+    try:
+        return reg.update(instruction, 0.0, 0, np.array([0.0, 0.2, 0.0, 0.1, 0.1]), np.array([0.12, 0, 0]),
+                          HISTORY, terrain, PAPER)
+    finally:
+        reg.close()
 
 
 def _assert_inside(prev: NmpcParams, new: NmpcParams) -> None:

@@ -157,8 +157,8 @@ def write_comparison(runs: pd.DataFrame, compare: dict, seed: int, out_dir: Path
     the bootstrap's); returns (summary, paths)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     scales = {k: float(v) for k, v in compare["scales"].items()}
-    left_out = runs[degraded(runs)]
-    runs = runs[~degraded(runs)]
+    flagged = degraded(runs)
+    left_out, runs = runs[flagged], runs[~flagged]
     table = penalties(runs, scales, list(compare["paper_methods"]))
     cells, block = statistics(runs, scales, int(compare["bootstrap"]["resamples"]), seed)
     events = event_rows(runs, scales, float(compare["event_window_s"]))
