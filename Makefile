@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: run smoke report verify golden sensitivity test test-slow lint bench bench-llm local-llm
+.PHONY: run smoke report verify golden sensitivity test test-slow lint bench bench-episode bench-llm local-llm
 
 # `make run EXP=smoke`: the same chain at CI scale (a few minutes).
 EXP ?=
@@ -61,16 +61,27 @@ sensitivity: $(STAMP)
 # Regenerates the committed reports/ (= make run).
 report: run
 
+# Two pytest-xdist workers, long tests first and one at a time (a clean clone on this 2-core machine: 12.4–14.3 min
+# of pytest with them, 21.4 without), then the few tests with a wall-clock bound alone (-m serial); the 25 slowest
+# are printed at every landing.
 test: $(STAMP)
 	$(PY) -m ruff check pipeline tests
 	$(VENV)/bin/lint-imports
-	$(PY) -m pytest -m "not slow" -q --durations=25
+	$(PY) -m pytest -m "not slow and not serial" -q --durations=25 -n 2 --maxschedchunk 1
+	$(PY) -m pytest -m "serial and not slow" -q
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -m slow -q
 
 bench: $(STAMP)
 	$(PY) -m pipeline stage=bench bench=startup
+
+# Where one control job's wall time goes, alone and inside a 2-worker multirun, into reports/bench_episode.{json,txt}
+# (~1 min; needs the model stage=train stores).
+bench-episode: $(STAMP)
+	$(PY) -m pipeline stage=bench bench=episode hydra.run.dir=outputs/bench_episode
+	cp outputs/bench_episode/metrics.json reports/bench_episode.json
+	cp outputs/bench_episode/table.txt reports/bench_episode.txt
 
 # The local model on real prompts beside a cache hit, into reports/bench_llm.json (the report quotes it; ~5 min).
 bench-llm: $(STAMP) $(LLM_STAMP)

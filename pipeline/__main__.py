@@ -22,7 +22,7 @@ from hydra.types import RunMode
 from omegaconf import DictConfig
 from omegaconf.errors import OmegaConfBaseException
 
-from pipeline import CONF_DIR
+from pipeline import CONF_DIR, timing
 from pipeline.errors import SECRET, PipelineError, Terminated, redact
 
 _FAILED: list[Exception] = []  # a single run's failure, raised again once Hydra has returned
@@ -34,12 +34,15 @@ def _hydra_main(cfg: DictConfig) -> float | None:
 
     A single run's exception is kept for ``main`` instead of raised through Hydra, which would first
     print its own "Error executing job" line; a multirun job's goes through Hydra to the sweeper."""
-    from pipeline.app import run_job  # after composition: a bad override fails before heavy imports
+    single = HydraConfig.get().mode == RunMode.RUN
+    timing.start_job(single)
+    with timing.phase("imports"):
+        from pipeline.app import run_job  # after composition: a bad override fails before heavy imports
 
     try:
         metrics = run_job(cfg)
     except Exception as exc:
-        if HydraConfig.get().mode != RunMode.RUN:
+        if not single:
             raise
         _FAILED.append(exc)
         return None
@@ -113,10 +116,28 @@ def install_hint(message: str) -> str:
     return f" (this launcher's plugin is an extra: pip install -e '.[{extra}]')" if extra else ""
 
 
+# Overrides through which a config could set ``hydra.mode`` (the experiments do: a multirun without -m).
+MODE_SETTERS = ("experiment", "hydra.mode")
+
+
+def compose_once(args: list[str]) -> None:
+    """Hydra composes the whole config twice per launch, once only to read ``hydra.mode``. When no override
+    can set it (no experiment, no ``hydra.mode``, no flag but -m), the mode is the command's own: RUN, or
+    MULTIRUN with -m."""
+    if any(a.lstrip("+~").startswith(MODE_SETTERS) or (a.startswith("-") and a not in ("-m", "--multirun"))
+           for a in args):
+        return
+    from hydra._internal.hydra import Hydra
+
+    Hydra.get_mode = lambda self, config_name, overrides: None
+
+
 def main() -> None:
+    timing.main_started()
     if len(sys.argv) == 1:
         print(short_help(), end="")
         return
+    compose_once(sys.argv[1:])
     show_traceback = os.environ.get("HYDRA_FULL_ERROR") == "1"
     os.environ["HYDRA_FULL_ERROR"] = "1"  # let exceptions reach us instead of Hydra's multi-line report
     signal.signal(signal.SIGTERM, _terminate)  # end runs KILLED, not FAILED or RUNNING

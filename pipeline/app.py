@@ -1,7 +1,8 @@
 """The job runner: one Hydra job = one stage (or ``stage=all``: every stage, in order).
 
 For each stage: seed every RNG from ``cfg.seed``, open its MLflow run, call the stage, write
-``metrics.json`` and log the same numbers to MLflow.
+``metrics.json`` and log the same numbers to MLflow; at the end, where the job's time went
+(``timing.json``).
 """
 
 import logging
@@ -12,8 +13,9 @@ from pathlib import Path
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
+from pipeline import timing
 from pipeline.checks import check
-from pipeline.results import METRICS_FILE, Scalar, headline_keys, is_wall_clock
+from pipeline.results import METRICS_FILE, Scalar, headline_keys, is_wall_clock, write_timing
 from pipeline.stages import record, run_stage
 from pipeline.tracking.callbacks import sweep_dir_if_multirun
 from pipeline.tracking.mlflow import MlflowRun, config_hash, git_state, job_run, tracking_uri
@@ -38,17 +40,20 @@ def run_job(cfg: DictConfig) -> dict[str, Scalar]:
     check(cfg)  # before any run is opened: a bad value ends here, in one line naming its key
     out_dir = Path(HydraConfig.get().runtime.output_dir)
     name, sweep_dir, t0 = cfg.stage.name, sweep_dir_if_multirun(), time.monotonic()
-    with job_run(cfg, out_dir, sweep_dir) as run:
-        try:
-            if name == "all":
-                metrics = record(run_all(cfg, out_dir, run), out_dir, run)
-            else:
-                metrics = run_stage(name, cfg, out_dir, run)
-        except Exception:
-            log_traceback(f"stage {name} failed")
-            raise
-    if sweep_dir is None:  # a multirun prints its table at the end instead
-        print(summary(cfg, out_dir, metrics, time.monotonic() - t0), flush=True)
+    try:
+        with job_run(cfg, out_dir, sweep_dir) as run:
+            try:
+                if name == "all":
+                    metrics = record(run_all(cfg, out_dir, run), out_dir, run)
+                else:
+                    metrics = run_stage(name, cfg, out_dir, run)
+            except Exception:
+                log_traceback(f"stage {name} failed")
+                raise
+        if sweep_dir is None:  # a multirun prints its table at the end instead
+            print(summary(cfg, out_dir, metrics, time.monotonic() - t0), flush=True)
+    finally:
+        write_timing(out_dir, timing.end_job())
     return metrics
 
 

@@ -20,6 +20,7 @@ from pipeline.errors import PipelineError
 
 Scalar = bool | int | float | str
 METRICS_FILE = "metrics.json"
+TIMING_FILE = "timing.json"  # where the job's wall time went (``pipeline.timing``): never compared
 
 
 def is_wall_clock(key: str) -> bool:
@@ -91,6 +92,17 @@ def write_metrics(out_dir: Path, metrics: Mapping[str, object]) -> Path:
 
 def read_metrics(out_dir: Path) -> dict[str, Scalar]:
     return json.loads((Path(out_dir) / METRICS_FILE).read_text())
+
+
+def write_timing(out_dir: Path, phases: Mapping[str, float]) -> Path:
+    path = Path(out_dir) / TIMING_FILE
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps({k: round(v, 4) for k, v in phases.items()}, indent=2) + "\n")
+    return path
+
+
+def read_timing(out_dir: Path) -> dict[str, float]:
+    return json.loads((Path(out_dir) / TIMING_FILE).read_text())
 
 
 def deterministic_part(metrics: Mapping[str, Scalar]) -> dict[str, Scalar]:

@@ -13,6 +13,16 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("PIPELINE_SHARED", REPO.parent / "shared"))
 
 
+def pytest_collection_modifyitems(items: list) -> None:
+    """The long tests first, longest first (their ``seconds``, as measured in CI): handed out one at a time
+    (``--maxschedchunk 1``), they spread over both workers instead of leaving one to finish the last alone."""
+    def expected(item) -> float:
+        mark = item.get_closest_marker("long")
+        return -mark.kwargs["seconds"] if mark else 0.0
+
+    items.sort(key=expected)
+
+
 @pytest.fixture(scope="session")
 def mlflow_db(tmp_path_factory) -> str:
     """One SQLite tracking database for the session (schema creation costs seconds)."""
@@ -88,11 +98,29 @@ def no_network(monkeypatch):
     assert not attempts, f"network attempts: {attempts}"
 
 
+def shared_dir(tmp_path_factory, worker_id: str) -> Path:
+    """A folder every pytest-xdist worker of this session sees (the workers' base temp's parent)."""
+    base = tmp_path_factory.getbasetemp()
+    return base.parent if worker_id != "master" else base
+
+
 @pytest.fixture(scope="session")
-def trained_weights(tmp_path_factory) -> Path:
-    """A small f_θ trained on block episodes (600 samples, seconds): weights.npz for closed loops."""
+def trained_weights(tmp_path_factory, worker_id) -> Path:
+    """A small f_θ trained on block episodes (600 samples, seconds): weights.npz for closed loops. Built once
+    per session: the first worker to ask builds it under a file lock, the others wait and read it."""
+    from filelock import FileLock
+
+    out = shared_dir(tmp_path_factory, worker_id) / "trained_model"
+    with FileLock(str(out) + ".lock"):
+        if not (out / "weights.npz").exists():
+            _train_small_model(out)
+    return out / "weights.npz"
+
+
+def _train_small_model(out: Path) -> None:
     from pipeline.kinematics.model import export
     from pipeline.kinematics.training import train
+    from pipeline.results import replace_dir
     from pipeline.stages.datagen import generate
     from tests.test_sim import config
 
@@ -100,6 +128,6 @@ def trained_weights(tmp_path_factory) -> Path:
     tr, te = generate(cfg).train_validation()
     model, result = train(config("model.train.max_epochs=300", "model.train.lr=1e-3").model, tr, te, seed=0,
                           loss_type=3)
-    out = tmp_path_factory.mktemp("trained_model")
-    export(model, result["meta"], out)
-    return out / "weights.npz"
+    staging = out.with_name(out.name + ".staging")
+    export(model, result["meta"], staging)
+    replace_dir(staging, out)  # whole or not at all: a worker never reads a half-exported model

@@ -168,7 +168,10 @@ def test_course_segments_split_at_the_gaps() -> None:
         assert hi == lo and end < hi
 
 
-def test_optuna_sweep_finds_the_best_trial_and_the_report_shows_it(tmp_path, trained_weights, mlflow_db) -> None:
+def test_optuna_sweep_finds_the_best_trial_and_the_report_shows_it(tmp_path, trained_weights) -> None:
+    # a database of its own: the report reads every run of its experiment, and other tests' episodes used
+    # LLM caches this one does not have
+    mlflow_db = f"sqlite:///{tmp_path / 'mlflow.db'}"
     proc = run_cli("+experiment=sweep_optuna", "terrain=block", "hydra.sweeper.n_trials=2",
                    f"model.weights={trained_weights}", f"hydra.sweep.dir={tmp_path}", mlflow_uri=mlflow_db)
     assert proc.returncode == 0, proc.stderr[-3000:]

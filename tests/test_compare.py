@@ -88,6 +88,7 @@ def test_paired_intervals_resolve_a_shared_noise_effect_and_cover_zero_without_o
     assert lo < 0 < hi and hi - lo < 10
 
 
+@pytest.mark.long(seconds=50)
 def test_a_tiny_comparison_multirun_writes_the_table_and_json(tmp_path, mlflow_db, trained_weights) -> None:
     proc = run_cli("+experiment=compare", "terrain=block", "controller=geometric,nmpc_fixed,nmpc_adaptive",
                    "repeat=0,1", f"model.weights={trained_weights}", f"hydra.sweep.dir={tmp_path}",
@@ -121,10 +122,12 @@ def test_a_tiny_comparison_multirun_writes_the_table_and_json(tmp_path, mlflow_d
     assert metrics["aggregate.nmpc_fixed"] == pytest.approx(summary["aggregate"]["nmpc_fixed"])
 
 
+@pytest.mark.long(seconds=40)
 def test_ppo_trains_stores_and_drives(tmp_path, mlflow_db) -> None:
     store = tmp_path / "ppo"
     common = [f"ppo.store={store}", "ppo.total_steps=600", "ppo.n_steps=128", "ppo.batch_size=64",
-              "ppo.checkpoint_every=300", "~ppo.terrains.stairs_up", "~ppo.terrains.stairs_down"]
+              "ppo.checkpoint_every=300", "~ppo.terrains.stairs_up", "~ppo.terrains.stairs_down",
+              "sim.timeout_s=10"]  # episodes of 10 s: the structure is what is checked here
     evaluation = ["ppo.evaluation.episodes=2", "~ppo.held_out.stairs_up", "~ppo.held_out.stairs_down"]
     proc = run_cli("stage=train_ppo", *common, *evaluation, mlflow_uri=mlflow_db, out_dir=tmp_path / "train")
     assert proc.returncode == 0, proc.stderr[-3000:]

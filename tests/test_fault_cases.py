@@ -207,6 +207,7 @@ def test_odd_bodies_are_an_unusable_answer_or_clean_counts(tmp_path, body, monke
         assert record.error is None and stored[0]["response"]["usage"] == {"completion_tokens": 3, "total_tokens": 3}
 
 
+@pytest.mark.serial  # a wall-clock bound: no other test's load beside it
 def test_a_trickling_server_is_cut_off_at_the_deadline(tmp_path, provider) -> None:
     """1 byte/s against timeout_s 1 and deadline_s 3: the call gives up within the deadline (it stalled
     for 170 s against 20 s and 45 s)."""
@@ -368,6 +369,7 @@ def imu_opts():
         return compose("config").imu
 
 
+@pytest.mark.serial  # a wall-clock and a memory bound: no other test's load beside it
 def test_a_sparse_gigabyte_log_is_refused_before_reading(tmp_path, imu_opts) -> None:
     """1 GB of holes (it took 109 s and 10.5 GB before a MemoryError): one line, at once."""
     import time

@@ -60,7 +60,7 @@ def test_a_signal_ends_the_run_killed_in_one_line(tmp_path, sig, code, words) ->
     assert _statuses(db) == ["KILLED"]
 
 
-@pytest.mark.parametrize(("override", "message"), [
+BAD_VALUES = [
     ("terrain.riser=abc", "terrain.riser='abc': expected a number"),
     ("seed=-1", "seed=-1: must be ≥ 0"),
     ("sim.control_dt=0", "sim.control_dt=0: must be > 0"),
@@ -70,12 +70,29 @@ def test_a_signal_ends_the_run_killed_in_one_line(tmp_path, sig, code, words) ->
     ("repeat=-3", "repeat=-3: must be ≥ 0"),
     ("data.samples=-5", "data.samples=-5: must be > 0"),
     ("sim.heightmap.resolution=0.1", "sim.heightmap.resolution=0.1: must be ≤ sim.sensing.d_m=0.0625"),
-])
-def test_a_bad_value_is_one_line_naming_its_key_before_any_run(tmp_path, mlflow_db, override, message) -> None:
+]
+
+
+@pytest.mark.parametrize(("override", "message"), BAD_VALUES)
+def test_a_bad_value_is_one_message_naming_its_key(override, message) -> None:
+    """The family in-process (``checks.check`` on the composed config, as the job runner calls it first)."""
+    from pipeline.__main__ import one_line
+    from pipeline.checks import check
+    from pipeline.errors import ConfigError
+    from tests.test_sim import config
+
+    with pytest.raises(ConfigError) as err:
+        check(config("stage=control", "controller=nmpc_fixed", override))
+    assert one_line(err.value).startswith(message)
+
+
+def test_a_bad_value_ends_the_cli_in_one_line_before_any_run(tmp_path, mlflow_db) -> None:
+    """One case of the family through the CLI: exit 2, one line, no Hydra banner, no MLflow run."""
+    override, message = BAD_VALUES[0]
     proc = run_cli("stage=control", "controller=nmpc_fixed", override, mlflow_uri=mlflow_db, out_dir=tmp_path / "o")
     assert proc.returncode == 2, proc.stderr[-2000:]
     [line] = [line for line in proc.stderr.splitlines() if line.strip()]
-    assert line == f"error: {message}" or line.startswith(f"error: {message}")
+    assert line.startswith(f"error: {message}")
     assert "Error executing job" not in proc.stderr and "Traceback" not in proc.stdout + proc.stderr
     assert not [r for r in mlflow_runs(mlflow_db) if r.data.tags.get("hydra.output_dir") == str(tmp_path / "o")]
 
@@ -108,11 +125,23 @@ def test_a_tracking_server_that_does_not_answer_fails_in_seconds_naming_it(tmp_p
         uri = f"http://127.0.0.1:{silent.getsockname()[1]}"
         t0 = time.monotonic()
         proc = run_cli("stage=control", "controller=geometric", "terrain=flat", mlflow_uri=uri, out_dir=tmp_path / "o",
-                       timeout=110)
+                       timeout=110, env={"MLFLOW_HTTP_REQUEST_TIMEOUT": "2"})  # the environment's value wins
         elapsed = time.monotonic() - t0
-    assert proc.returncode == 2 and elapsed < 60, (elapsed, proc.stderr[-1000:])
+    assert proc.returncode == 2 and elapsed < 30, (elapsed, proc.stderr[-1000:])
     [line] = error_lines(proc)
     assert line.startswith(f"error: tracking.mlflow.uri={uri}: the tracking store does not answer")
+
+
+def test_an_http_tracking_store_gets_short_request_limits_by_default(monkeypatch) -> None:
+    """MLflow's own defaults wait 120 s a request with 7 retries; ours fail a silent server in about 20 s."""
+    from pipeline.tracking import mlflow as tracking
+
+    for name in tracking.HTTP_LIMITS:
+        monkeypatch.delenv(name, raising=False)
+    tracking._client_for("http://127.0.0.1:9")  # a client only: nothing is sent until it is used
+    assert {name: os.environ[name] for name in tracking.HTTP_LIMITS} == {
+        "MLFLOW_HTTP_REQUEST_TIMEOUT": "10", "MLFLOW_HTTP_REQUEST_MAX_RETRIES": "1",
+        "MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR": "1"}
 
 
 @pytest.mark.parametrize("launcher", ["local_parallel", "basic"])
@@ -217,13 +246,27 @@ def _corrupt_weights(good: Path, how: str, out: Path) -> Path:
                                            ("missing_key", "no array 'W_head'"),
                                            ("wrong_shape", "'W0' has shape"), ("nan", "'W1' holds NaN or inf"),
                                            ("zero_std", "'in_std' holds 1 value(s) ≤ 0")])
-def test_a_corrupt_model_file_is_one_line_naming_it(tmp_path, trained_weights, mlflow_db, backend, how, says) -> None:
+def test_a_corrupt_model_file_is_one_message_naming_it(tmp_path, trained_weights, backend, how, says) -> None:
+    """The family in-process: the NMPC as a job builds it, from a damaged weights.npz."""
+    from pipeline.control.nmpc import neural_mpc
+    from pipeline.errors import InputError
+    from tests.test_sim import config
+
     bad = _corrupt_weights(trained_weights, how, tmp_path / "weights.npz")
+    cfg = config("controller=nmpc_fixed", "terrain=flat", f"model.weights={bad}", f"controller.solver.model={backend}",
+                 f"controller.solver.build_dir={tmp_path / 'build'}")
+    with pytest.raises(InputError) as err:
+        neural_mpc(cfg)
+    assert str(err.value).startswith(f"{bad}: ") and says in str(err.value)
+
+
+def test_a_corrupt_model_file_ends_the_cli_in_one_line(tmp_path, trained_weights, mlflow_db) -> None:
+    bad = _corrupt_weights(trained_weights, "nan", tmp_path / "weights.npz")
     proc = run_cli("stage=control", "controller=nmpc_fixed", "terrain=flat", f"model.weights={bad}",
-                   f"controller.solver.model={backend}", mlflow_uri=mlflow_db, out_dir=tmp_path / "o")
+                   mlflow_uri=mlflow_db, out_dir=tmp_path / "o")
     assert proc.returncode == 2, proc.stderr[-1500:]
     [line] = [line for line in proc.stderr.splitlines() if line.strip()]
-    assert line.startswith(f"error: {bad}: ") and says in line
+    assert line.startswith(f"error: {bad}: ") and "'W1' holds NaN or inf" in line
 
 
 def test_a_corrupt_policy_or_imu_log_is_one_line_naming_it(tmp_path, mlflow_db) -> None:

@@ -122,6 +122,11 @@ def test_a_multirun_names_tags_and_summarises_its_runs_and_records_comparably(tm
         assert {"sim", "terrain", "controller"} <= groups
     assert same_recording(sweep / "0" / "episode.rrd", sweep / "1" / "episode.rrd")
     assert not same_recording(sweep / "0" / "episode.rrd", sweep / "2" / "episode.rrd")
+    # where each job's time went: the later jobs of the one process import nothing again
+    timings = [json.loads((sweep / str(i) / "timing.json").read_text()) for i in range(3)]
+    assert [t["earlier_jobs"] for t in timings] == [0, 1, 2]
+    assert all(t["loop"] > 0 and t["loop.controller"] + t["loop.recording"] <= t["loop"] for t in timings)
+    assert timings[2]["imports"] < 0.1 * timings[0]["imports"] and "compose" not in timings[2]
 
 
 def test_the_gym_env_renders_rgb_frames() -> None:
@@ -142,17 +147,16 @@ def test_the_gym_env_renders_rgb_frames() -> None:
         TrackedRobotEnv(render_mode="ansi")
 
 
-def test_a_bad_job_of_a_multirun_is_one_line_naming_the_job(tmp_path) -> None:
-    proc = run_cli("-m", *EPISODE, "seed=0,-1", f"hydra.sweep.dir={tmp_path / 'sweep'}",
-                   mlflow_uri=f"sqlite:///{tmp_path / 'db'}")
+def test_a_bad_job_of_a_multirun_is_one_line_naming_the_job(tmp_path, mlflow_db) -> None:
+    proc = run_cli("-m", *EPISODE, "seed=0,-1", f"hydra.sweep.dir={tmp_path / 'sweep'}", mlflow_uri=mlflow_db)
     assert proc.returncode == 2
     [line] = [line for line in proc.stderr.splitlines() if line.strip()]
     assert line.startswith("error: job [stage=control controller=geometric sim.timeout_s=3 seed=-1") and \
         line.endswith("seed=-1: must be ≥ 0")
 
 
-def test_a_missing_launcher_plugin_names_its_extra(tmp_path) -> None:
-    proc = run_cli("-m", "stage=control", "hydra/launcher=ray_cluster", mlflow_uri=f"sqlite:///{tmp_path / 'db'}")
+def test_a_missing_launcher_plugin_names_its_extra(mlflow_db) -> None:
+    proc = run_cli("-m", "stage=control", "hydra/launcher=ray_cluster", mlflow_uri=mlflow_db)
     assert proc.returncode == 2 and "pip install -e '.[ray]'" in error_lines(proc)[0]
 
 
@@ -217,6 +221,7 @@ def mlflow_server(tmp_path):
     server.wait(30)
 
 
+@pytest.mark.long(seconds=50)
 def test_two_parallel_workers_log_to_an_mlflow_server(tmp_path, mlflow_server) -> None:
     url, artifacts = mlflow_server
     proc = run_cli("-m", *EPISODE, "terrain=block,flat", "hydra/launcher=local_parallel",
@@ -252,3 +257,27 @@ def test_the_ray_launcher_against_a_local_head(tmp_path) -> None:
         assert {r.info.status for r in mlflow_runs(db)} == {"FINISHED"} and len(mlflow_runs(db)) == 3
     finally:
         subprocess.run([*ray, "stop", "--force"], capture_output=True, env={**os.environ, **env}, timeout=120)
+
+
+@pytest.mark.slow
+def test_bench_episode_splits_a_single_run_and_a_parallel_multirun(tmp_path, mlflow_db) -> None:
+    """~45 s of five jobs (`make test-slow`): each job's timing.json accounts for the process's wall time, the
+    loop's parts lie within the loop; the bench reads a single run and a 2-worker multirun (3 jobs: one
+    worker runs two, the second of which starts warm) and writes its table."""
+    proc = run_cli("stage=bench", "bench=episode", "bench.controller=geometric", "bench.terrain=flat",
+                   "bench.multirun_jobs=3", "bench.overrides=['sim.timeout_s=2']", mlflow_uri=mlflow_db,
+                   out_dir=tmp_path / "bench")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    m = json.loads((tmp_path / "bench" / "metrics.json").read_text())
+    assert m["multirun_jobs"] == 3 and m["multirun_later_jobs"] >= 1
+    top = ("before_job", "compose", "imports", "tracking", "build", "loop", "artifacts", "finish")
+    single = sum(m[f"wall_single_{k}"] for k in top)
+    assert 0.6 * m["wall_single_process_s"] <= single <= m["wall_single_process_s"]
+    for run in ("single", "multirun"):
+        loop = m[f"wall_{run}_loop"]
+        assert loop > 0 and m[f"wall_{run}_loop_controller"] + m[f"wall_{run}_loop_recording"] <= loop
+        assert m[f"wall_{run}_overhead"] == pytest.approx(m[f"wall_{run}_total"] - loop)
+    assert m["wall_multirun_imports"] < m["wall_single_imports"]  # a warm worker imports nothing again
+    jobs = [json.loads(p.read_text()) for p in (tmp_path / "bench" / "multirun").glob("*/timing.json")]
+    assert sorted(j["earlier_jobs"] for j in jobs)[:2] == [0, 0] and len(jobs) == 3
+    assert "overhead / loop" in (tmp_path / "bench" / "table.txt").read_text()

@@ -13,8 +13,9 @@ from pipeline.kinematics import dataset as ds
 from pipeline.kinematics.evaluation import per_step_rmse, windows
 from pipeline.kinematics.features import n_inputs
 from pipeline.kinematics.losses import LossWeights, clip, loss_terms, total_loss
-from pipeline.kinematics.model import check_compatible, export, load_checkpoint
+from pipeline.kinematics.model import export, load_checkpoint
 from pipeline.kinematics.training import train
+from pipeline.kinematics.weights import check_compatible
 from pipeline.stages.datagen import generate
 from tests.conftest import mlflow_runs, run_cli
 
@@ -192,6 +193,7 @@ def test_bad_dataset_names_the_field(small_dataset, tmp_path, edit, names) -> No
         ds.load(bad)
 
 
+@pytest.mark.long(seconds=85)
 def test_ablation_smoke_end_to_end(tmp_path, mlflow_db) -> None:
     store = f"data.store={tmp_path / 'store'}"
     gen = run_cli("stage=datagen", "+experiment=smoke", store, mlflow_uri=mlflow_db, out_dir=tmp_path / "datagen")

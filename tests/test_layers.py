@@ -11,7 +11,7 @@ import pytest
 
 from pipeline.baselines.ppo import policy_hash
 from pipeline.kinematics.dataset import dataset_hash
-from pipeline.kinematics.model import model_hash
+from pipeline.kinematics.weights import model_hash
 from pipeline.tracking.mlflow import config_hash
 from tests.conftest import REPO
 from tests.test_sim import config
@@ -46,3 +46,50 @@ def test_moving_the_checkout_or_changing_workers_keeps_the_hash(digest) -> None:
     assert digest(config("paths.root=/somewhere/else/lgnmpc")) == here
     assert digest(config("data.workers=1", "model.train.threads=1")) == here
     assert digest(config("seed=1")) != here  # it does hash what determines the result
+
+
+_COUNT_COMPOSES = """
+import sys
+from hydra._internal.hydra import Hydra
+calls = []
+compose = Hydra.compose_config
+def counted(self, *args, **kwargs):
+    calls.append(1)
+    return compose(self, *args, **kwargs)
+Hydra.compose_config = counted
+sys.argv = ["lgnmpc", *sys.argv[1:]]
+from pipeline.__main__ import main
+try:
+    main()
+finally:
+    print("composed", len(calls))
+"""
+
+
+@pytest.mark.parametrize(("extra", "composes"), [((), 1), (("+experiment=smoke",), 2)], ids=["plain", "experiment"])
+def test_a_single_run_composes_its_config_once_unless_an_experiment_may_set_the_mode(tmp_path, mlflow_db, extra,
+                                                                                     composes) -> None:
+    """Hydra composes once more only to read hydra.mode; an experiment may set it (compare is a multirun
+    without -m), so only then is that second composition kept."""
+    args = ["stage=control", "controller=geometric", "terrain=flat", "sim.timeout_s=0.3", *extra,
+            f"hydra.run.dir={tmp_path / 'run'}", f"tracking.mlflow.uri={mlflow_db}"]
+    proc = subprocess.run([sys.executable, "-c", _COUNT_COMPOSES, *args], capture_output=True, text=True, cwd=REPO)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.splitlines()[-1] == f"composed {composes}"
+
+
+def test_an_episode_imports_only_what_its_controller_needs(trained_weights) -> None:
+    """A geometric episode loads neither torch, CasADi nor pandas; the NMPC adds CasADi but not torch (its f_θ is
+    generated C from weights.npz); MLflow waits for the tracking set-up."""
+    code = ("import json, sys\nfrom hydra import compose, initialize_config_dir\nfrom pipeline import CONF_DIR\n"
+            "from pipeline.stages.episode import make_controller\n"
+            "heavy = lambda: sorted(m for m in ('torch', 'casadi', 'pandas', 'mlflow') if m in sys.modules)\n"
+            "with initialize_config_dir(version_base='1.3', config_dir=str(CONF_DIR)):\n"
+            "    make_controller(compose('config', overrides=['controller=geometric']))\n"
+            "    geometric = heavy()\n"
+            "    nmpc = ['controller=nmpc_fixed', 'model.weights=' + sys.argv[1]]\n"
+            "    make_controller(compose('config', overrides=nmpc))\n"
+            "print(json.dumps([geometric, heavy()]))")
+    proc = subprocess.run([sys.executable, "-c", code, str(trained_weights)], capture_output=True, text=True, cwd=REPO)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert json.loads(proc.stdout.splitlines()[-1]) == [[], ["casadi"]]

@@ -40,12 +40,14 @@ def verify(*overrides: str, mlflow_uri: str, out: Path) -> subprocess.CompletedP
                    env=offline_env(), timeout=1500, prefix=_unshared())
 
 
+@pytest.mark.long(seconds=230)
 def test_the_golden_replays_offline_bit_for_bit(tmp_path, mlflow_db) -> None:
     """Every golden row (comparison, generalisation course, best sweep trial) re-run in strict replay: the
-    models, data and policy rebuilt from config where absent, no network namespace, every metric identical."""
+    models, data and policy rebuilt from config (into a root of its own, as in a fresh clone: the checkout's
+    stores are neither read nor written), no network namespace, every metric identical."""
     rows = read_ledger(GOLDEN / "runs.csv")
-    proc = verify(f"verify.ledger={GOLDEN / 'runs.csv'}", f"verify.records={GOLDEN / 'llm'}", mlflow_uri=mlflow_db,
-                  out=tmp_path)
+    proc = verify(f"verify.ledger={GOLDEN / 'runs.csv'}", f"verify.records={GOLDEN / 'llm'}",
+                  f"paths.root={tmp_path / 'root'}", mlflow_uri=mlflow_db, out=tmp_path)
     assert proc.returncode == 0, "the golden no longer replays; if the change is intended, run `make golden` and " \
         f"commit tests/golden/:\n{proc.stdout[-3000:]}\n{proc.stderr[-2000:]}"
     metrics = json.loads((tmp_path / "metrics.json").read_text())
@@ -56,9 +58,10 @@ def test_the_golden_replays_offline_bit_for_bit(tmp_path, mlflow_db) -> None:
     smol = [r for r in rows if r["llm"] == "smollm2"]
     assert len(smol) == 4 and all(r["llm_keys"] for r in smol)
     assert not list(tmp_path.rglob("llm_server.log"))
+    assert (tmp_path / "rows" / "001" / "datagen" / "metrics.json").exists()  # rebuilt, not found in the checkout
 
 
-def test_a_changed_number_or_a_missing_answer_fails_verify(tmp_path, mlflow_db) -> None:
+def test_a_changed_number_or_a_missing_answer_fails_verify(tmp_path, mlflow_db, trained_weights) -> None:
     rows = read_ledger(GOLDEN / "runs.csv")
     geometric = next(r for r in rows if r["controller"] == "geometric")
     write_ledger([geometric | {"max_abs_pitch": str(float(geometric["max_abs_pitch"]) + 1e-12)}], tmp_path / "l.csv")
@@ -68,7 +71,9 @@ def test_a_changed_number_or_a_missing_answer_fails_verify(tmp_path, mlflow_db) 
     assert proc.returncode == 2 and len(err) == 1, proc.stderr[-2000:]
     assert "1 of 1 row(s)" in err[0] and "max_abs_pitch" in err[0] and "make golden" in err[0]
     adaptive = next(r for r in rows if r["controller"] == "nmpc_adaptive" and r["section"] == "comparison")
-    write_ledger([adaptive], tmp_path / "m.csv")
+    # with the session's small model: its first question misses all the same, and no model is built for it
+    overrides = json.dumps({**json.loads(adaptive["overrides"]), "model.weights": str(trained_weights)})
+    write_ledger([adaptive | {"overrides": overrides}], tmp_path / "m.csv")
     (tmp_path / "none").mkdir()
     proc = verify(f"verify.ledger={tmp_path / 'm.csv'}", f"verify.records={tmp_path / 'none'}", mlflow_uri=mlflow_db,
                   out=tmp_path / "b")
@@ -127,7 +132,8 @@ def test_prune_keeps_what_the_ledgers_name(tmp_path) -> None:
 
 
 def test_an_offline_run_makes_no_network_attempt(tmp_path) -> None:
-    """A whole stage (MLflow on SQLite, the simulator, Rerun) with every connect and name lookup logged."""
+    """A whole stage (MLflow on SQLite, from a new database, the simulator, Rerun) with every connect and name
+    lookup logged."""
     log = tmp_path / "attempts.txt"
     proc = run_cli("stage=control", "controller=geometric", "terrain=flat", "sim.timeout_s=1",
                    mlflow_uri=f"sqlite:///{tmp_path / 'mlflow.db'}", out_dir=tmp_path / "run", env=offline_env(log))

@@ -95,6 +95,7 @@ def test_429_then_success(fake, provider, tmp_path) -> None:
     assert len(fake.requests) == 2
 
 
+@pytest.mark.serial  # a wall-clock bound: no other test's load beside it
 def test_timeouts_are_retried_within_the_overall_deadline(fake, provider, tmp_path) -> None:
     llm = llm_config(provider, url_of(fake, provider), tmp_path, deadline_s=1.2)
     fake.default = ("sleep", 2.0, "{}")

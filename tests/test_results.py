@@ -27,3 +27,13 @@ def test_wall_clock_keys_are_left_out_of_determinism_checks() -> None:
     assert is_wall_clock("wall_cycle_ms") and is_wall_clock("imu.wall_analysis_s")
     assert not is_wall_clock("imu.residual_rms_g") and not is_wall_clock("wallet")
     assert deterministic_part({"wall_a": 1.0, "b": 2}) == {"b": 2}
+
+
+def test_the_episode_split_divides_the_loop_and_counts_the_rest_as_overhead() -> None:
+    from pipeline.bench.episode import split
+
+    s = split({"before_job": 0.5, "tracking": 0.25, "build": 0.25, "loop": 4.0, "loop.controller": 1.0,
+               "loop.recording": 0.5, "finish": 0.5, "earlier_jobs": 3})
+    assert (s["loop_physics"], s["loop_controller"], s["loop_recording"]) == (2.5, 1.0, 0.5)
+    assert (s["total"], s["overhead"], s["overhead_per_loop"], s["recording_share"]) == (5.5, 1.5, 0.375, 0.125)
+    assert s["compose"] == s["imports"] == 0.0  # a phase a job did not have counts 0

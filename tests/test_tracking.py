@@ -10,7 +10,7 @@ import rerun as rr
 from pipeline.tracking.rerun import entity_paths, recording
 from tests.conftest import REPO, error_lines, mlflow_runs, run_cli
 
-SMALL_BENCH = ["stage=bench", "+experiment=smoke", "bench.modules=[pipeline.results]"]
+SMALL_BENCH = ["stage=bench", "+experiment=smoke", "bench.modules=[pipeline.results]", "bench.repeats=1"]
 
 
 def test_joblib_multirun_makes_parent_and_children(tmp_path, mlflow_db) -> None:
@@ -59,3 +59,37 @@ def test_rerun_recording_verifies_and_holds_entities(tmp_path) -> None:
                             capture_output=True, text=True, cwd=REPO)
     assert verify.returncode == 0, verify.stderr
     assert {"/imu/pitch", "/world/terrain"} <= entity_paths(path)
+
+
+def test_columns_send_each_entity_with_its_own_times_in_batches(tmp_path) -> None:
+    """Per-cycle entities held and sent as columns: every row at its time, an entity logged on some cycles
+    only at those cycles, a cycle's point cloud whole, sent every ``flush_rows`` cycles and at the end."""
+    from collections import Counter
+
+    from rerun.chunk import RrdReader
+
+    from pipeline.tracking.rerun import Columns
+
+    with recording(tmp_path, "c", "lgnmpc") as rec:
+        cols = Columns(rec, flush_rows=3)
+        for i in range(7):
+            cols.set_time(0.1 * i)
+            cols.scalar("state/x", float(i))
+            cols.transform("world/robot/chassis", (float(i), 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+            cols.points("world/lidar", np.full((i + 1, 3), float(i)), 0.01, (30, 144, 255))
+            if i % 3 == 0:
+                cols.text("nmpc/status", f"solved {i}")
+        cols.send()
+    chunks = [c for c in RrdReader(str(tmp_path / "c.rrd")).store().stream().to_chunks() if not c.is_static]
+    rows, batches = Counter(), Counter()
+    times: dict[str, list[int]] = {}
+    for chunk in chunks:
+        path = str(chunk.entity_path)
+        rows[path] += chunk.num_rows
+        batches[path] += 1
+        times.setdefault(path, []).extend(chunk.to_record_batch().column("sim_time").cast("int64").to_pylist())
+    assert rows["/state/x"] == rows["/world/robot/chassis"] == rows["/world/lidar"] == 7
+    assert rows["/nmpc/status"] == 3 and sorted(times["/nmpc/status"]) == [0, 300_000_000, 600_000_000]
+    assert sorted(times["/state/x"]) == [round(0.1 * i * 1e9) for i in range(7)]
+    assert batches["/state/x"] == 3  # cycles 0–2, 3–5 and the last one
+    assert {"/world/lidar", "/state/x"} <= entity_paths(tmp_path / "c.rrd")

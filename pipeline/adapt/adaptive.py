@@ -86,14 +86,14 @@ class AdaptiveNmpc(Controller):
         self.updates.append(update)
         return self.mpc.hold()
 
-    def log(self, rec: Any) -> None:
+    def log(self, cols: Any) -> None:
         """A frozen cycle's update (instruction, answer, gate outcome) and the λ now in force, else the NMPC's
         cycle (λ included: every cycle has its λ in the recording)."""
         if self.frozen:
-            recording.log_update(rec, self.updates[-1])
-            recording.log_lambda(rec, asdict(self.mpc.params))
+            recording.log_update(cols, self.updates[-1])
+            recording.log_lambda(cols, asdict(self.mpc.params))
         else:
-            self.mpc.log(rec)
+            self.mpc.log(cols)
 
     def metrics(self, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
         """Every pass to ``adaptation.jsonl``, every λ change to MLflow (step = control cycle); the counts,

@@ -38,7 +38,8 @@ from pipeline.control.model import learned_model
 from pipeline.control.nmpc import NeuralMpc, neural_mpc
 from pipeline.control.ocp import stacked_references
 from pipeline.kinematics.features import absolute_history, n_inputs
-from pipeline.kinematics.model import ResidualMLP, export, weights_path
+from pipeline.kinematics.model import ResidualMLP, export
+from pipeline.kinematics.weights import weights_path
 from pipeline.progress import Progress, progress_iter
 from pipeline.sim.episode import Episode, Observation
 from pipeline.sim.loop import drive

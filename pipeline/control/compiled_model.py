@@ -58,6 +58,7 @@ def cflags(march: str) -> list[str]:
 
 
 _C = Path(__file__).with_name("c")
+_BUILT: dict[tuple, Path] = {}  # this process's libraries by (weights digest, horizon, columns, build dir, -march)
 
 
 def _c(name: str) -> str:
@@ -151,9 +152,14 @@ def build(weights_path: Path, horizon: int, varying: np.ndarray, build_dir: Path
           march: str = "native") -> tuple[ca.Function, ca.Function]:
     """Generate, compile (once) and load ``f_theta_lin`` and ``f_theta_fwd`` (X → F alone) for the model
     in ``weights_path``."""
-    w, meta = read_weights(weights_path)
-    lib = str(_library(source(w, meta, horizon, np.asarray(varying, int)), "f_theta_lin", build_dir, march))
-    return ca.external("f_theta_lin", lib), ca.external("f_theta_fwd", lib)
+    varying = np.asarray(varying, int)
+    key = (hashlib.sha256(Path(weights_path).read_bytes()).hexdigest(), horizon, varying.tobytes(),
+           str(Path(build_dir).resolve()), march)
+    lib = _BUILT.get(key)
+    if lib is None or not lib.exists():  # generating the source costs more than the whole rest of a build
+        w, meta = read_weights(weights_path)
+        lib = _BUILT[key] = _library(source(w, meta, horizon, varying), "f_theta_lin", build_dir, march)
+    return ca.external("f_theta_lin", str(lib)), ca.external("f_theta_fwd", str(lib))
 
 
 

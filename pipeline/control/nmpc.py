@@ -59,7 +59,7 @@ from pipeline.control.ocp import Problem
 from pipeline.control.sqp import BOUND_TOLERANCE, InPlaceCall, QpFailure, sqp_iteration
 from pipeline.errors import ConfigError
 from pipeline.kinematics.features import absolute_history
-from pipeline.kinematics.model import check_compatible, weights_path
+from pipeline.kinematics.weights import check_compatible, weights_path
 from pipeline.params import COST_TERMS, NmpcParams
 from pipeline.results import Scalar
 from pipeline.sim import recording
@@ -279,9 +279,9 @@ class NeuralMpc(Controller):
             self.plan = None
             self.stats.safe_stops += 1
 
-    def log(self, rec) -> None:
+    def log(self, cols) -> None:
         """The cycle just solved into the episode's recording (``recording.log_plan``)."""
-        recording.log_plan(rec, self)
+        recording.log_plan(cols, self)
 
     def metrics(self, out_dir: Path | None = None, run: object = None) -> dict[str, Scalar]:
         """The solver's numbers for the episode's metrics.json (solve times are wall-clock)."""

@@ -11,12 +11,15 @@ import re
 import struct
 from collections.abc import Mapping
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 
 from pipeline.errors import InputError
 from pipeline.imu.log import ImuLog, SpeedReference, TimebasePolicy, clean_timebase
+
+if TYPE_CHECKING:  # pandas is imported by the CSV readers only: an episode writing its sim log needs none of it
+    import pandas as pd
 
 log = logging.getLogger(__name__)
 
@@ -145,7 +148,9 @@ def _unit(kind: str, configured: str, header: str | None, table: Mapping[str, fl
     return default, "default"
 
 
-def _parse_time(values: pd.Series, unit_cfg: str, header: str | None, source: str) -> tuple[np.ndarray, str]:
+def _parse_time(values: "pd.Series", unit_cfg: str, header: str | None, source: str) -> tuple[np.ndarray, str]:
+    import pandas as pd
+
     text = values.astype(str)
     ros = text.str.extract(r"Time\[(\d+)\]", expand=False)
     if ros.notna().any():  # rospy.Time[ns] as written by rqt_bag / bag_to_csv exports
@@ -160,6 +165,8 @@ def _parse_time(values: pd.Series, unit_cfg: str, header: str | None, source: st
 
 
 def read_csv(path: Path, opts: Mapping) -> ImuLog:
+    import pandas as pd
+
     source = str(path)
     with path.open("rb") as f:
         if b"\0" in f.read(65536):
@@ -223,6 +230,8 @@ def read_reference_csv(path: Path) -> SpeedReference:
     """Time plus ``speed``/``v`` (m/s), or left/right wheel speeds (``velL``/``velR``): |mean|."""
     if not path.exists():
         raise InputError(f"imu.reference: {path} does not exist")
+    import pandas as pd
+
     df = pd.read_csv(path, skipinitialspace=True)
     cols = {_normalise(c): c for c in df.columns}
     tcol = next((cols[n] for n in _TIME_NAMES if n in cols), None)

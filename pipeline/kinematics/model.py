@@ -15,11 +15,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from omegaconf import DictConfig
 from torch import nn
 
 from pipeline.errors import InputError
-from pipeline.tracking.content import content_hash
 
 
 class ResidualMLP(nn.Module):
@@ -78,25 +76,3 @@ def load_checkpoint(path: Path) -> tuple[ResidualMLP, dict]:
     model = ResidualMLP(meta["n_in"], meta["hidden"], meta["blocks"])
     model.load_state_dict(ckpt["state_dict"])
     return model.eval(), meta
-
-
-def model_hash(cfg: DictConfig) -> str:
-    """What determines a trained model: the model config, the dataset it was trained on, the seed."""
-    return content_hash(cfg, ("model", "data", "sim", "robot", "seed"), exclude=("model.weights",))
-
-
-def store_dir(cfg: DictConfig) -> Path:
-    """Where ``stage=train`` puts the model this config describes (``model.store/<hash>``)."""
-    return Path(cfg.model.store) / model_hash(cfg)
-
-
-def weights_path(cfg: DictConfig) -> Path:
-    """The f_θ the controllers use: ``model.weights`` when set, else this config's store entry."""
-    return Path(cfg.model.weights) if cfg.model.get("weights") else store_dir(cfg) / "weights.npz"
-
-
-def check_compatible(meta: dict, card: dict, where: str) -> None:
-    """A model trained for another n_m or k cannot read this data: say which field differs."""
-    for field in ("n_m", "k"):
-        if meta[field] != card[field]:
-            raise InputError(f"{where}: model {field}={meta[field]} but the dataset has {field}={card[field]}")

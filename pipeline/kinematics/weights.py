@@ -1,12 +1,14 @@
-"""Reading ``weights.npz`` (the format ``pipeline.kinematics.model.export`` writes) without torch: what
-the NMPC's model backends load."""
+"""``weights.npz`` (the format ``pipeline.kinematics.model.export`` writes) without torch: where the model
+store keeps this config's f_θ, and reading it, which is what the NMPC's model backends need."""
 
 import json
 from pathlib import Path
 
 import numpy as np
+from omegaconf import DictConfig
 
 from pipeline.errors import InputError
+from pipeline.tracking.content import content_hash
 
 
 def read_weights(path: Path) -> tuple[dict[str, np.ndarray], dict]:
@@ -39,3 +41,25 @@ def read_weights(path: Path) -> tuple[dict[str, np.ndarray], dict]:
         raise InputError(f"{path}: 'in_std' holds {int((arrays['in_std'] <= 0).sum())} value(s) ≤ 0 (an input scale "
                          "must be positive)")
     return arrays, meta
+
+
+def model_hash(cfg: DictConfig) -> str:
+    """What determines a trained model: the model config, the dataset it was trained on, the seed."""
+    return content_hash(cfg, ("model", "data", "sim", "robot", "seed"), exclude=("model.weights",))
+
+
+def store_dir(cfg: DictConfig) -> Path:
+    """Where ``stage=train`` puts the model this config describes (``model.store/<hash>``)."""
+    return Path(cfg.model.store) / model_hash(cfg)
+
+
+def weights_path(cfg: DictConfig) -> Path:
+    """The f_θ the controllers use: ``model.weights`` when set, else this config's store entry."""
+    return Path(cfg.model.weights) if cfg.model.get("weights") else store_dir(cfg) / "weights.npz"
+
+
+def check_compatible(meta: dict, card: dict, where: str) -> None:
+    """A model trained for another n_m or k cannot read this data: say which field differs."""
+    for field in ("n_m", "k"):
+        if meta[field] != card[field]:
+            raise InputError(f"{where}: model {field}={meta[field]} but the dataset has {field}={card[field]}")

@@ -14,8 +14,12 @@ when a method is added or removed, which is why only the paper's three enter the
 independent of which methods are compared.
 """
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import pandas as pd
+
+if TYPE_CHECKING:  # the tables need pandas; one episode's penalty (``run_penalty``) does not
+    import pandas as pd
 
 PAIRS: dict[str, tuple[str, str]] = {
     "stability": ("max_abs_roll", "max_abs_pitch"),
@@ -26,15 +30,18 @@ INDICATORS = [name for pair in PAIRS.values() for name in pair]
 TERMS = [*PAIRS, "aggregate"]
 
 
-def _minmax(values: pd.Series) -> pd.Series:
+def _minmax(values: "pd.Series") -> "pd.Series":
     span = values.max() - values.min()
     return (values - values.min()) / span if span > 0 else values * 0.0
 
 
-def penalties(runs: pd.DataFrame, scales: dict[str, float], paper_methods: list[str] | None = None) -> pd.DataFrame:
+def penalties(runs: "pd.DataFrame", scales: dict[str, float],
+              paper_methods: list[str] | None = None) -> "pd.DataFrame":
     """One row per (terrain, method): mean raw indicators, success rate, and every penalty term under
     both normalisations (columns ``<term>_paper``, ``<term>_physical``). ``paper_methods``: the methods
     the paper normalisation ranges over (None: every method); the others' paper columns are NaN."""
+    import pandas as pd
+
     missing = {"terrain", "method", *INDICATORS} - set(runs.columns)
     if missing:
         raise ValueError(f"runs lack {sorted(missing)}")
@@ -67,7 +74,7 @@ def run_penalty(indicators: dict, scales: dict[str, float]) -> float:
     return physical_terms(indicators, scales)["aggregate_physical"]
 
 
-def aggregate(table: pd.DataFrame, reading: str) -> dict[str, float]:
+def aggregate(table: "pd.DataFrame", reading: str) -> dict[str, float]:
     """Mean aggregate penalty per method over terrains (the methods that have this reading)."""
     means = table.groupby("method", sort=False)[f"aggregate_{reading}"].mean(numeric_only=True)
     return {m: float(v) for m, v in means.items() if np.isfinite(v)}

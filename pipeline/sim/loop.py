@@ -22,8 +22,8 @@ class Controller:
     def __call__(self, obs: Observation) -> np.ndarray:
         raise NotImplementedError
 
-    def log(self, rec: Any) -> None:
-        """This cycle's own entities in the recording (``rerun.RecordingStream``); none by default."""
+    def log(self, cols: Any) -> None:
+        """This cycle's own entities in the recording (``tracking.rerun.Columns``); none by default."""
 
     def metrics(self, out_dir: Path, run: Any) -> dict[str, Any]:
         """Its numbers at the end of the episode (and its artifacts under ``out_dir``/``run``); none by default."""

@@ -1,6 +1,6 @@
 """An episode in Rerun, on the ``sim_time`` timeline: terrain, robot links, lidar cloud, height
-sequence, task state, commands and IMU. Logged next to the episode loop (``log_step``) and once
-at the end at IMU rate (``log_imu``)."""
+sequence, task state, commands and IMU. Logged next to the episode loop (``log_step``, held as columns
+and sent in batches: ``tracking.rerun.Columns``) and once at the end at IMU rate (``log_imu``)."""
 
 import json
 from dataclasses import asdict
@@ -12,7 +12,7 @@ import rerun.blueprint as rrb
 from pipeline.params import INPUT_NAMES, LAMBDA_GROUPS, STATE_NAMES
 from pipeline.sim.bullet import p
 from pipeline.sim.episode import Episode, EpisodeLog, Observation
-from pipeline.tracking.rerun import SIM_TIME
+from pipeline.tracking.rerun import SIM_TIME, Columns
 
 _WHEEL_AXIS = [np.sin(np.pi / 4), 0.0, 0.0, np.cos(np.pi / 4)]  # cylinder z-axis onto the y axle
 
@@ -77,65 +77,65 @@ def log_scene(rec: rr.RecordingStream, episode: Episode) -> None:
                                                          colors=[(200, 60, 60)]), static=True)
 
 
-def log_step(rec: rr.RecordingStream, episode: Episode, obs: Observation, u: np.ndarray) -> None:
-    rec.set_time(SIM_TIME, duration=obs.t)
+def log_step(cols: Columns, episode: Episode, obs: Observation, u: np.ndarray) -> None:
+    """The cycle's pose of every link, lidar cloud, height sequence, state, command and contact impulse."""
+    cols.set_time(obs.t)
     c, body = episode.client, episode.robot.body
     pos, quat = p.getBasePositionAndOrientation(body, physicsClientId=c)
     # the chassis box is logged in the base's inertial frame offset; links in their URDF frames
-    rec.log("world/robot/chassis", rr.Transform3D(translation=pos, quaternion=quat))
+    cols.transform("world/robot/chassis", pos, quat)
     for name, index in episode.robot.link_index.items():
         if index >= 0:
             ls = p.getLinkState(body, index, computeForwardKinematics=True, physicsClientId=c)
-            rec.log(f"world/robot/{name}", rr.Transform3D(translation=ls[4], quaternion=ls[5]))
-    rec.log("world/lidar", rr.Points3D(obs.points, radii=0.01, colors=[(30, 144, 255)]))
+            cols.transform(f"world/robot/{name}", ls[4], ls[5])
+    cols.points("world/lidar", obs.points, 0.01, (30, 144, 255))
     n_m = (len(obs.height_sequence) - 1) // 2
     xs = obs.state[0] + np.arange(-n_m, n_m + 1) * float(episode.sim.sensing.d_m)
-    rec.log("world/height_sequence", rr.LineStrips3D([np.stack([xs, np.full_like(xs, obs.y),
-                                                                obs.height_sequence], -1)],
-                                                     colors=[(255, 215, 0)], radii=0.01))
+    cols.strip("world/height_sequence", np.stack([xs, np.full_like(xs, obs.y), obs.height_sequence], -1),
+               0.01, (255, 215, 0))
     for name, value in zip(STATE_NAMES, obs.state, strict=True):
-        rec.log(f"state/{name}", rr.Scalars(float(value)))
+        cols.scalar(f"state/{name}", value)
     for name, value in zip(INPUT_NAMES, u, strict=True):
-        rec.log(f"command/{name}", rr.Scalars(float(value)))
-    rec.log("contact/chassis_impulse", rr.Scalars(obs.chassis_impulse))
+        cols.scalar(f"command/{name}", value)
+    cols.scalar("contact/chassis_impulse", obs.chassis_impulse)
 
 
-def log_lambda(rec: rr.RecordingStream, values: dict[str, float]) -> None:
+def log_lambda(cols: Columns, values: dict[str, float]) -> None:
     """λ in force this cycle (every cycle, so it plots as steps), one plot per unit group."""
     for group, names in LAMBDA_GROUPS.items():
         for name in names:
-            rec.log(f"lambda/{group}/{name}", rr.Scalars(float(values[name])))
+            cols.scalar(f"lambda/{group}/{name}", values[name])
 
 
-def log_plan(rec: rr.RecordingStream, mpc) -> None:
+def log_plan(cols: Columns, mpc) -> None:
     """The NMPC cycle just solved: predicted horizon and references (x–z paths), the next stage's
     reference per state, cost and its terms, solve time, status, λ."""
     if mpc.predicted is not None:
         path = np.column_stack([mpc.predicted[:, 0], np.zeros(len(mpc.predicted)), mpc.predicted[:, 1]])
-        rec.log("world/nmpc/predicted", rr.LineStrips3D([path], colors=[(0, 200, 255)], radii=0.008))
+        cols.strip("world/nmpc/predicted", path, 0.008, (0, 200, 255))
     if mpc.s_ref is not None:
         ref = mpc.s_ref
-        rec.log("world/nmpc/reference", rr.LineStrips3D([np.column_stack([ref[:, 0], np.zeros(len(ref)), ref[:, 1]])],
-                                                        colors=[(255, 0, 200)], radii=0.006))
+        cols.strip("world/nmpc/reference", np.column_stack([ref[:, 0], np.zeros(len(ref)), ref[:, 1]]),
+                   0.006, (255, 0, 200))
         for name, value in zip(STATE_NAMES, ref[1], strict=True):
-            rec.log(f"reference/{name}", rr.Scalars(float(value)))
-    log_lambda(rec, asdict(mpc.params))
-    rec.log("nmpc/cost", rr.Scalars(float(mpc.stats.cost[-1])))
+            cols.scalar(f"reference/{name}", value)
+    log_lambda(cols, asdict(mpc.params))
+    cols.scalar("nmpc/cost", mpc.stats.cost[-1])
     for name, value in mpc.stats.cost_terms[-1].items():
-        rec.log(f"nmpc/cost_terms/{name}", rr.Scalars(value))
-    rec.log("wall/nmpc_solve_ms", rr.Scalars(mpc.stats.solve_ms[-1]))  # /wall/*: the only non-reproducible entities
-    rec.log("nmpc/status", rr.TextLog(mpc.stats.status[-1]))
+        cols.scalar(f"nmpc/cost_terms/{name}", value)
+    cols.scalar("wall/nmpc_solve_ms", mpc.stats.solve_ms[-1])  # /wall/*: the only non-reproducible entities
+    cols.text("nmpc/status", mpc.stats.status[-1])
 
 
-def log_update(rec: rr.RecordingStream, update) -> None:
+def log_update(cols: Columns, update) -> None:
     """A language-guided update (a frozen cycle): the prompt's instruction and terrain context, the answer
     and the gate's outcome."""
-    rec.log("adapt/1_prompt", rr.TextLog(f"{update.instruction} | terrain {json.dumps(update.terrain)}"))
+    cols.text("adapt/1_prompt", f"{update.instruction} | terrain {json.dumps(update.terrain)}")
     # not whether the answer came from the cache: a recording run and its replay give the same recording
-    rec.log("adapt/2_answer", rr.TextLog(f"{update.key[:12]}: {update.response[:2000]}"))
+    cols.text("adapt/2_answer", f"{update.key[:12]}: {update.response[:2000]}")
     outcome = update.error or update.gate.get("rejected") or f"applied {update.changed}"
-    rec.log("adapt/3_gate", rr.TextLog(str(outcome), level="WARN" if update.error or not update.changed else "INFO"))
-    rec.log("nmpc/status", rr.TextLog("frozen: λ update"))
+    cols.text("adapt/3_gate", str(outcome), level="WARN" if update.error or not update.changed else "INFO")
+    cols.text("nmpc/status", "frozen: λ update")
 
 
 def log_imu(rec: rr.RecordingStream, log: EpisodeLog) -> None:

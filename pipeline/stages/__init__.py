@@ -14,6 +14,7 @@ from types import ModuleType
 
 from omegaconf import DictConfig
 
+from pipeline import timing
 from pipeline.errors import ConfigError
 from pipeline.results import Scalar, validate_metrics, write_metrics
 from pipeline.seeding import seed_everything
@@ -62,8 +63,11 @@ def record(metrics: dict[str, object], out_dir: Path, run: MlflowRun) -> dict[st
 
 def run_stage(name: str, cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     """Stage ``name`` seeded from ``cfg.seed`` into ``out_dir``, its metrics recorded."""
-    module = load(name)
+    with timing.phase("imports"):
+        module = load(name)
     out_dir.mkdir(parents=True, exist_ok=True)
     seed_everything(int(cfg.seed))
     log.info("stage %s → %s", name, out_dir)
-    return record(module.run(cfg, out_dir, run), out_dir, run)
+    metrics = module.run(cfg, out_dir, run)
+    with timing.phase("finish"):
+        return record(metrics, out_dir, run)

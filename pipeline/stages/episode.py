@@ -9,12 +9,8 @@ from pathlib import Path
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-from pipeline.adapt.adaptive import AdaptiveNmpc
-from pipeline.adapt.clients import RulesClient
-from pipeline.adapt.prompt import footprint_reach
-from pipeline.adapt.regulator import LanguageRegulator
+from pipeline import timing
 from pipeline.control.geometric import GeometricController
-from pipeline.control.nmpc import neural_mpc
 from pipeline.errors import ConfigError
 from pipeline.imu.readers import write_sim_log
 from pipeline.metrics.indicators import indicator_signals, raw_indicators
@@ -22,16 +18,20 @@ from pipeline.metrics.penalties import run_penalty
 from pipeline.progress import Progress
 from pipeline.results import Scalar
 from pipeline.sim import recording
-from pipeline.sim.episode import Episode
+from pipeline.sim.episode import Episode, Observation
 from pipeline.sim.loop import Controller, drive
 from pipeline.sim.terrain import Terrain, build_terrain
 from pipeline.tracking.mlflow import MlflowRun, config_hash
+from pipeline.tracking.rerun import Columns
 from pipeline.tracking.rerun import recording as rerun_recording
 
 
 def oracle_mpc(cfg: DictConfig) -> Controller:
     """The fixed NMPC with a class's λ from the start: λ_0 plus ``controller.oracle_edits`` (null: the edits
     the rule table gives ``oracle_class``'s instruction), or only their ``oracle_keys``."""
+    from pipeline.adapt.clients import RulesClient
+    from pipeline.control.nmpc import neural_mpc
+
     c = cfg.controller
     edits = OmegaConf.to_container(c.oracle_edits, resolve=True) if c.oracle_edits is not None else None
     if edits is None:
@@ -52,20 +52,28 @@ def oracle_mpc(cfg: DictConfig) -> Controller:
 
 
 def make_controller(cfg: DictConfig, out_dir: Path | None = None) -> Controller:
+    """The controller ``cfg.controller`` names. Each kind imports what it needs here, so that a geometric
+    episode loads neither CasADi nor the LLM clients, and none loads torch but the PPO policy."""
     # the NMPC variants name the controller they build (``kind``); geometric and ppo are their own kind
     # (a key in geometric.yaml would change the dataset's hash: its driver is the geometric controller)
     kind = cfg.controller.get("kind", cfg.controller.name)
     if kind == "geometric":
         return GeometricController.from_config(cfg.controller, cfg.robot, float(cfg.sim.sensing.d_m))
-    if kind == "nmpc_fixed":
-        return neural_mpc(cfg)
-    if kind == "nmpc_oracle":
-        return oracle_mpc(cfg)
     if kind == "ppo":
         from pipeline.baselines.ppo import PpoController
 
         return PpoController(cfg.controller, cfg)
+    from pipeline.control.nmpc import neural_mpc
+
+    if kind == "nmpc_fixed":
+        return neural_mpc(cfg)
+    if kind == "nmpc_oracle":
+        return oracle_mpc(cfg)
     if kind == "nmpc_adaptive":
+        from pipeline.adapt.adaptive import AdaptiveNmpc
+        from pipeline.adapt.prompt import footprint_reach
+        from pipeline.adapt.regulator import LanguageRegulator
+
         regulator = LanguageRegulator(cfg.llm, cfg.adapt, float(cfg.sim.control_dt),
                                       float(cfg.controller.terminal_scale), out_dir)
         return AdaptiveNmpc(neural_mpc(cfg), regulator, cfg.controller.guidance, cfg.adapt,
@@ -86,6 +94,7 @@ def run_episode(cfg: DictConfig, out_dir: Path, run: MlflowRun, terrain_cfg: Dic
     """The episode on ``terrain_cfg`` (default ``cfg.terrain``); writes episode.npz, imu.npz, episode.rrd and
     what the controller writes (the adaptive one: adaptation.jsonl)."""
     episode_seed = int(cfg.seed) + int(cfg.repeat)  # a repeat varies sensor noise and start pose, not the model
+    build = time.perf_counter()
     terrain = build_terrain(terrain_cfg if terrain_cfg is not None else cfg.terrain, float(cfg.sim.sensing.d_m),
                             np.random.default_rng(episode_seed))
     controller = make_controller(cfg, out_dir)
@@ -96,15 +105,29 @@ def run_episode(cfg: DictConfig, out_dir: Path, run: MlflowRun, terrain_cfg: Dic
         x0 = float(obs.state[0])
         with Progress(terrain.goal_x - x0, f"{cfg.controller.name} on {terrain.name}", "m", decimals=2) as bar:
             recording.log_scene(rec, episode)
-            t0 = time.process_time()
+            cols = Columns(rec)
+            timing.add("build", time.perf_counter() - build)
+
+            # the loop's split (timing.json): the controller, the recording, and the physics the rest
+            def command(o: Observation) -> np.ndarray:
+                with timing.phase("loop.controller"):
+                    return controller(o)
 
             def logged(_, u: np.ndarray, nxt) -> None:
-                recording.log_step(rec, episode, nxt, u)
-                controller.log(rec)
+                with timing.phase("loop.recording"):
+                    recording.log_step(cols, episode, nxt, u)
+                    controller.log(cols)
                 bar.set(float(nxt.state[0]) - x0, t=f"{nxt.t:.1f}s")
 
-            drive(episode, controller, obs, logged)
+            t0 = time.process_time()
+            with timing.phase("loop"):
+                try:
+                    drive(episode, command, obs, logged)
+                finally:  # an interrupted episode keeps what it logged
+                    with timing.phase("loop.recording"):
+                        cols.send()
             cpu = time.process_time() - t0
+            artifacts = time.perf_counter()
             recording.log_imu(rec, episode.log)
             recording.log_height_map(rec, episode)  # as built by the end (sim.heightmap.source=scan grows it)
             log = episode.log.arrays()
@@ -133,4 +156,5 @@ def run_episode(cfg: DictConfig, out_dir: Path, run: MlflowRun, terrain_cfg: Dic
     metrics["penalty_physical"] = run_penalty(metrics, dict(cfg.compare.scales))
     metrics["sweep_objective"] = metrics["penalty_physical"] + float(cfg.compare.failure_cost) * (not success)
     metrics |= controller.metrics(out_dir, run)
+    timing.add("artifacts", time.perf_counter() - artifacts)
     return EpisodeResult(metrics, log, terrain, controller)

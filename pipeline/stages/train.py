@@ -15,8 +15,9 @@ from omegaconf import DictConfig
 
 from pipeline.kinematics import dataset as ds
 from pipeline.kinematics.evaluation import horizon_score, per_step_rmse
-from pipeline.kinematics.model import export, model_hash, store_dir
+from pipeline.kinematics.model import export
 from pipeline.kinematics.training import train
+from pipeline.kinematics.weights import model_hash, store_dir
 from pipeline.progress import Progress
 from pipeline.results import Scalar, replace_dir
 from pipeline.tracking.mlflow import MlflowRun

@@ -29,7 +29,7 @@ from pipeline.baselines.ppo import untrusted_checkpoint
 from pipeline.checks import check as check_config
 from pipeline.errors import ConfigError, PipelineError
 from pipeline.kinematics import dataset as ds
-from pipeline.kinematics.model import weights_path
+from pipeline.kinematics.weights import weights_path
 from pipeline.progress import Progress
 from pipeline.results import (
     LEDGER_COLUMNS,

@@ -11,6 +11,7 @@ import logging
 import os
 import socket
 import subprocess
+import time
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
@@ -18,6 +19,7 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
+from pipeline import timing
 from pipeline.errors import InputError, redact
 from pipeline.results import Scalar
 from pipeline.tracking.content import content_hash
@@ -195,8 +197,6 @@ class MlflowRun:
 
     def log_metrics(self, metrics: Mapping[str, Scalar], step: int = 0) -> None:
         """Numbers and booleans become metrics (one batched call); strings become tags."""
-        import time
-
         from mlflow.entities import Metric, RunTag
 
         ts = int(time.time() * 1000)
@@ -285,6 +285,7 @@ def job_run(cfg: DictConfig, out_dir: Path, sweep_dir: Path | None) -> Iterator[
     as params and the composed config and overrides as artifacts; tags the stage, controller, terrain,
     LLM, git commit, output dir and config hash.
     """
+    started = time.perf_counter()
     client, exp_id = ensure_experiment(cfg)
     for run_id in mark_stale_runs(client, exp_id):
         log.warning("MLflow run %s was left RUNNING by a process that is gone: marked KILLED", run_id)
@@ -297,7 +298,10 @@ def job_run(cfg: DictConfig, out_dir: Path, sweep_dir: Path | None) -> Iterator[
             p = out_dir / ".hydra" / f
             if p.exists():
                 run.log_artifact(p, "hydra")
+        timing.add("tracking", time.perf_counter() - started)
         yield run
+        ending = time.perf_counter()
+    timing.add("finish", time.perf_counter() - ending)
 
 
 def start_parent_run(cfg: DictConfig, sweep_dir: Path) -> str:

@@ -8,7 +8,9 @@ from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from datetime import timedelta
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
@@ -48,6 +50,69 @@ def recording(out_dir: Path, name: str, app_id: str, run: MlflowRun | None = Non
         if run is not None:
             run.set_tags({f"rerun.{name}": str(path)})
             run.log_artifact(path, "rerun")
+
+
+class Columns:
+    """A loop's per-cycle entities, held in memory and sent as columns (``rr.send_columns``): one call per
+    entity every ``flush_rows`` time steps and at ``send()``, instead of one ``rr.log`` per entity per cycle.
+    Each entity keeps its own time index, so one logged on some cycles only is exact; an entity's style
+    (radius, colour) is the first one given, logged once as static. The same calls give the same recording."""
+
+    def __init__(self, rec: rr.RecordingStream, timeline: str = SIM_TIME, flush_rows: int = 200) -> None:
+        self.rec, self.timeline, self.flush_rows = rec, timeline, flush_rows
+        self.t, self._times = 0.0, 0
+        self._rows: dict[tuple[str, str], list[tuple[float, Any]]] = {}
+        self._styled: set[str] = set()
+
+    def set_time(self, t: float) -> None:
+        """The time of the rows that follow; every ``flush_rows`` times, what is held is sent."""
+        self.t, self._times = float(t), self._times + 1
+        if self._times % self.flush_rows == 0:
+            self.send()
+
+    def _add(self, entity: str, kind: str, value: Any) -> None:
+        self._rows.setdefault((entity, kind), []).append((self.t, value))
+
+    def _style(self, entity: str, archetype: type, radius: float, color: tuple[int, int, int]) -> None:
+        if entity not in self._styled:
+            self._styled.add(entity)
+            self.rec.log(entity, archetype.from_fields(radii=radius, colors=[color]), static=True)
+
+    def scalar(self, entity: str, value: float) -> None:
+        self._add(entity, "scalar", float(value))
+
+    def transform(self, entity: str, translation: Sequence[float], quaternion: Sequence[float]) -> None:
+        self._add(entity, "transform", (translation, quaternion))
+
+    def text(self, entity: str, text: str, level: str = "INFO") -> None:
+        self._add(entity, "text", (text, level))
+
+    def points(self, entity: str, positions: np.ndarray, radius: float, color: tuple[int, int, int]) -> None:
+        self._style(entity, rr.Points3D, radius, color)
+        self._add(entity, "points", np.asarray(positions, float).reshape(-1, 3))
+
+    def strip(self, entity: str, strip: np.ndarray, radius: float, color: tuple[int, int, int]) -> None:
+        self._style(entity, rr.LineStrips3D, radius, color)
+        self._add(entity, "strip", np.asarray(strip, float).reshape(-1, 3))
+
+    def send(self) -> None:
+        """Everything held so far, one ``send_columns`` per entity."""
+        for (entity, kind), rows in self._rows.items():
+            times = [rr.TimeColumn(self.timeline, duration=np.array([t for t, _ in rows]))]
+            values = [v for _, v in rows]
+            if kind == "scalar":
+                columns = rr.Scalars.columns(scalars=np.array(values))
+            elif kind == "transform":
+                columns = rr.Transform3D.columns(translation=np.array([v[0] for v in values], float),
+                                                 quaternion=np.array([v[1] for v in values], float))
+            elif kind == "text":
+                columns = rr.TextLog.columns(text=[v[0] for v in values], level=[v[1] for v in values])
+            elif kind == "points":
+                columns = rr.Points3D.columns(positions=np.concatenate(values)).partition([len(v) for v in values])
+            else:
+                columns = rr.LineStrips3D.columns(strips=values)
+            self.rec.send_columns(entity, indexes=times, columns=columns)
+        self._rows.clear()
 
 
 def entity_paths(path: Path) -> set[str]:
