@@ -13,6 +13,34 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("PIPELINE_SHARED", REPO.parent / "shared"))
 
 
+# What a run stores, logs and caches inside the checkout (the git-ignored stores, the LLM cache and its
+# committed records): every test works in a root or store of its own, so the session fails if any of them
+# changed. (.build/ is left out: compiled f_θ libraries, named by what they are built from, like __pycache__.)
+CHECKOUT_STORES = (".datasets", ".models", ".mlflow", "mlruns", "outputs", "multirun", "cache")
+_STORES = pytest.StashKey[dict[str, tuple[int, int]]]()
+
+
+def _stores_fingerprint() -> dict[str, tuple[int, int]]:
+    return {str(p.relative_to(REPO)): (st.st_size, st.st_mtime_ns) for name in CHECKOUT_STORES
+            for p in (REPO / name).rglob("*") if p.is_file() and (st := p.stat())}
+
+
+def pytest_sessionstart(session) -> None:
+    if not hasattr(session.config, "workerinput"):  # once, in the xdist controller (or the only process)
+        session.config.stash[_STORES] = _stores_fingerprint()
+
+
+def pytest_sessionfinish(session) -> None:
+    before = session.config.stash.get(_STORES, None)
+    if before is None or session.exitstatus not in (pytest.ExitCode.OK, pytest.ExitCode.TESTS_FAILED):
+        return
+    after = _stores_fingerprint()
+    if changed := sorted(k for k in before.keys() | after.keys() if before.get(k) != after.get(k)):
+        print(f"\nerror: the tests wrote into the checkout's stores ({len(changed)} file(s), e.g. "
+              f"{', '.join(changed[:3])}); a test must use a root or store of its own", file=sys.stderr)
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED
+
+
 def pytest_collection_modifyitems(items: list) -> None:
     """The long tests first, longest first (their ``seconds``, as measured in CI): handed out one at a time
     (``--maxschedchunk 1``), they spread over both workers instead of leaving one to finish the last alone."""
@@ -102,6 +130,10 @@ def shared_dir(tmp_path_factory, worker_id: str) -> Path:
     """A folder every pytest-xdist worker of this session sees (the workers' base temp's parent)."""
     base = tmp_path_factory.getbasetemp()
     return base.parent if worker_id != "master" else base
+
+
+# The session's small model does not climb the block; 20 s of its episode show what the closed-loop tests check
+SHORT_EPISODE = "sim.timeout_s=20"
 
 
 @pytest.fixture(scope="session")

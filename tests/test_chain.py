@@ -12,14 +12,14 @@ import yaml
 from pipeline.results import read_ledger
 from pipeline.sim.terrain import build_terrain
 from pipeline.stages.generalize import segments
-from tests.conftest import REPO, mlflow_runs, run_cli
+from tests.conftest import REPO, SHORT_EPISODE, mlflow_runs, run_cli
 from tests.test_sim import config
 
 
 @pytest.mark.slow
 def test_the_smoke_chain_end_to_end(tmp_path) -> None:
-    """~12 min on 2 cores, so outside the CI set (`make test-slow`; `make golden` runs the same chain and CI
-    replays its ledger, tests/golden/)."""
+    """~5 min with both cores busy, so outside the CI set (`make test-slow`; `make golden` runs the same chain
+    and CI replays its ledger, tests/golden/)."""
     db = f"sqlite:///{tmp_path / 'mlflow.db'}"
     proc = run_cli("stage=all", "+experiment=smoke", "llm.cache.mode=record", f"llm.cache.dir={tmp_path / 'cache'}",
                    mlflow_uri=db, out_dir=tmp_path / "all")
@@ -172,7 +172,7 @@ def test_optuna_sweep_finds_the_best_trial_and_the_report_shows_it(tmp_path, tra
     # a database of its own: the report reads every run of its experiment, and other tests' episodes used
     # LLM caches this one does not have
     mlflow_db = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    proc = run_cli("+experiment=sweep_optuna", "terrain=block", "hydra.sweeper.n_trials=2",
+    proc = run_cli("+experiment=sweep_optuna", "terrain=block", "hydra.sweeper.n_trials=2", SHORT_EPISODE,
                    f"model.weights={trained_weights}", f"hydra.sweep.dir={tmp_path}", mlflow_uri=mlflow_db)
     assert proc.returncode == 0, proc.stderr[-3000:]
     best = yaml.safe_load((tmp_path / "optimization_results.yaml").read_text())
@@ -180,7 +180,8 @@ def test_optuna_sweep_finds_the_best_trial_and_the_report_shows_it(tmp_path, tra
     assert best["best_value"] == pytest.approx(min(j["sweep_objective"] for j in jobs))
     assert set(best["best_params"]) >= {"controller.params.v_ref", "controller.params.W_pitch"}
     committed = sorted(p.name for p in (REPO / "cache" / "llm").glob("*.json"))
-    proc = run_cli("stage=report", f"report.dir={tmp_path / 'report'}", mlflow_uri=mlflow_db, out_dir=tmp_path / "r")
+    proc = run_cli("stage=report", f"report.dir={tmp_path / 'report'}", f"llm.cache.dir={tmp_path / 'llm_cache'}",
+                   mlflow_uri=mlflow_db, out_dir=tmp_path / "r")
     assert proc.returncode == 0, proc.stderr[-3000:]
     # a report written elsewhere keeps its records beside it: the committed cache is untouched
     assert sorted(p.name for p in (REPO / "cache" / "llm").glob("*.json")) == committed
@@ -191,7 +192,7 @@ def test_optuna_sweep_finds_the_best_trial_and_the_report_shows_it(tmp_path, tra
 
 def test_grid_sweep_runs_every_point(tmp_path, trained_weights, mlflow_db) -> None:
     proc = run_cli("+experiment=sweep_grid", "terrain=block", "controller.params.v_ref=0.2,0.3",
-                   "controller.params.W_pitch=15.0", "controller.params.du_max=0.18",
+                   "controller.params.W_pitch=15.0", "controller.params.du_max=0.18", SHORT_EPISODE,
                    f"model.weights={trained_weights}", f"hydra.sweep.dir={tmp_path}", mlflow_uri=mlflow_db)
     assert proc.returncode == 0, proc.stderr[-3000:]
     rows = (tmp_path / "summary.csv").read_text().splitlines()

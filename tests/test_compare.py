@@ -9,7 +9,7 @@ import pytest
 
 from pipeline.metrics.penalties import INDICATORS, aggregate, improvements, penalties
 from pipeline.tracking.mlflow import parent_run_id_for
-from tests.conftest import mlflow_runs, run_cli
+from tests.conftest import SHORT_EPISODE, mlflow_runs, run_cli
 
 SCALES = dict.fromkeys(INDICATORS, 2.0)
 
@@ -91,7 +91,7 @@ def test_paired_intervals_resolve_a_shared_noise_effect_and_cover_zero_without_o
 @pytest.mark.long(seconds=50)
 def test_a_tiny_comparison_multirun_writes_the_table_and_json(tmp_path, mlflow_db, trained_weights) -> None:
     proc = run_cli("+experiment=compare", "terrain=block", "controller=geometric,nmpc_fixed,nmpc_adaptive",
-                   "repeat=0,1", f"model.weights={trained_weights}", f"hydra.sweep.dir={tmp_path}",
+                   "repeat=0,1", f"model.weights={trained_weights}", SHORT_EPISODE, f"hydra.sweep.dir={tmp_path}",
                    f"llm.cache.dir={tmp_path / 'cache'}", "llm.cache.mode=record", mlflow_uri=mlflow_db)
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = tmp_path / "comparison"

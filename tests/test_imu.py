@@ -219,23 +219,30 @@ def _bag_without_imu(path: Path) -> Path:
 
 
 @pytest.mark.parametrize(
-    ("make", "extra", "names"),
+    ("make", "fmt", "names"),
     [
-        (lambda d: (d / "garbage.bag").write_bytes(b"\x00\x01 not a bag") and d / "garbage.bag", [], "not a readable"),
-        (lambda d: (d / "log.xyz").write_text("time,ax\n") and d / "log.xyz", [], "imu.format"),
-        (lambda d: d / "missing.csv", [], "does not exist"),
-        (lambda d: (d / "log.csv").write_text("time,ax,ay,az,wx,wy,wz\n0,0,0,9.8,0,0,0\n") and d / "log.csv", [],
+        (lambda d: (d / "garbage.bag").write_bytes(b"\x00\x01 not a bag") and d / "garbage.bag", "auto",
+         "not a readable"),
+        (lambda d: (d / "log.xyz").write_text("time,ax\n") and d / "log.xyz", "auto", "imu.format"),
+        (lambda d: d / "missing.csv", "auto", "does not exist"),
+        (lambda d: (d / "log.csv").write_text("time,ax,ay,az,wx,wy,wz\n0,0,0,9.8,0,0,0\n") and d / "log.csv", "auto",
          "at least 2"),
-        (lambda d: _bag_without_imu(d / "chatter.bag"), [], "sensor_msgs/msg/Imu"),
-        (lambda d: IMU_DIR / LOGS["husky_flooring_01"], ["imu.format=nope"], "imu.format='nope'"),
-        (lambda d: (d / "cols.csv").write_text("stamp,foo\n0,1\n1,2\n") and d / "cols.csv", [], "imu.columns"),
+        (lambda d: _bag_without_imu(d / "chatter.bag"), "auto", "sensor_msgs/msg/Imu"),
+        (lambda d: IMU_DIR / LOGS["husky_flooring_01"], "nope", "imu.format='nope'"),
+        (lambda d: (d / "cols.csv").write_text("stamp,foo\n0,1\n1,2\n") and d / "cols.csv", "auto", "imu.columns"),
     ],
     ids=["unreadable", "unknown_suffix", "missing", "one_sample", "bag_without_imu", "unknown_format", "no_columns"],
 )
-def test_bad_logs_are_one_line_errors(tmp_path, mlflow_db, make, extra, names) -> None:
-    path = make(tmp_path)
-    proc = run_cli("stage=imu", f"imu.log={path}", *extra, mlflow_uri=mlflow_db, out_dir=tmp_path / "out")
+def test_bad_logs_are_one_line_errors(tmp_path, opts, make, fmt, names) -> None:
+    with pytest.raises(InputError) as err:
+        load(make(tmp_path), fmt, opts)
+    assert names in str(err.value) and "\n" not in str(err.value)
+
+
+def test_a_bad_log_ends_the_cli_in_one_line_and_its_run_failed(tmp_path, mlflow_db) -> None:
+    """The family above, through the CLI: one of them, as the user meets it."""
+    proc = run_cli("stage=imu", f"imu.log={tmp_path / 'missing.csv'}", mlflow_uri=mlflow_db, out_dir=tmp_path / "out")
     assert proc.returncode == 2, proc.stderr
     [line] = error_lines(proc)
-    assert names in line
+    assert "does not exist" in line
     assert not [r for r in mlflow_runs(mlflow_db) if r.info.status == "RUNNING"]

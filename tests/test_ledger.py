@@ -40,7 +40,7 @@ def verify(*overrides: str, mlflow_uri: str, out: Path) -> subprocess.CompletedP
                    env=offline_env(), timeout=1500, prefix=_unshared())
 
 
-@pytest.mark.long(seconds=230)
+@pytest.mark.long(seconds=170)
 def test_the_golden_replays_offline_bit_for_bit(tmp_path, mlflow_db) -> None:
     """Every golden row (comparison, generalisation course, best sweep trial) re-run in strict replay: the
     models, data and policy rebuilt from config (into a root of its own, as in a fresh clone: the checkout's

@@ -3,6 +3,8 @@
 bench:
   repeats: 2
   compose_repeats: 3
+sim:
+  timeout_s: 20.0   # not the paper's 60 s: an episode that cannot climb at this scale stops sooner
 data:
   samples: 1200
 model:
