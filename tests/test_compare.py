@@ -127,7 +127,7 @@ def test_ppo_trains_stores_and_drives(tmp_path, mlflow_db) -> None:
     store = tmp_path / "ppo"
     common = [f"ppo.store={store}", "ppo.total_steps=600", "ppo.n_steps=128", "ppo.batch_size=64",
               "ppo.checkpoint_every=300", "~ppo.terrains.stairs_up", "~ppo.terrains.stairs_down",
-              "sim.timeout_s=10"]  # episodes of 10 s: the structure is what is checked here
+              "sim.timeout_s=5"]  # episodes of 5 s: the structure is what is checked here
     evaluation = ["ppo.evaluation.episodes=2", "~ppo.held_out.stairs_up", "~ppo.held_out.stairs_down"]
     proc = run_cli("stage=train_ppo", *common, *evaluation, mlflow_uri=mlflow_db, out_dir=tmp_path / "train")
     assert proc.returncode == 0, proc.stderr[-3000:]

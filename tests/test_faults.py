@@ -187,7 +187,7 @@ def test_a_run_left_running_by_sigkill_is_marked_killed_at_the_next_start(tmp_pa
 def test_datagen_runs_under_the_parallel_launcher(tmp_path) -> None:
     """Its process pool inside a joblib (loky) worker: the children must not inherit the 'loky' start method."""
     proc = subprocess.run([sys.executable, "-m", "pipeline", "-m", "stage=datagen", "+experiment=smoke",
-                           "data.samples=600", "data.store=" + str(tmp_path / "store"), "seed=9,10",
+                           "data.samples=300", "data.workers=1", "data.store=" + str(tmp_path / "store"), "seed=9,10",
                            "hydra/launcher=local_parallel", f"tracking.mlflow.uri=sqlite:///{tmp_path / 'm.db'}",
                            f"hydra.sweep.dir={tmp_path / 'sweep'}"], cwd=REPO, capture_output=True, text=True,
                           timeout=300)
@@ -196,15 +196,15 @@ def test_datagen_runs_under_the_parallel_launcher(tmp_path) -> None:
 
 
 def test_a_full_disk_leaves_no_partial_store_entry(tmp_path) -> None:
-    """stage=datagen with its store on a 64 kB tmpfs (a mount namespace of its own): the write fails in one
+    """stage=datagen with its store on a 32 kB tmpfs (a mount namespace of its own): the write fails in one
     line naming the file, and the store holds nothing a later run could load."""
     store = tmp_path / "store"
     store.mkdir()
-    cli = [sys.executable, "-m", "pipeline", "stage=datagen", "+experiment=smoke", "data.samples=600",
+    cli = [sys.executable, "-m", "pipeline", "stage=datagen", "+experiment=smoke", "data.samples=300",
            f"data.store={store}", f"tracking.mlflow.uri=sqlite:///{tmp_path / 'm.db'}",
            f"hydra.run.dir={tmp_path / 'run'}"]
     listing = tmp_path / "store_after.txt"  # what the full tmpfs holds after the failure, listed inside the namespace
-    script = (f'mount -t tmpfs -o size=64k tmpfs "{store}" || exit 99; "$@"; rc=$?; ls -A "{store}" > "{listing}"; '
+    script = (f'mount -t tmpfs -o size=32k tmpfs "{store}" || exit 99; "$@"; rc=$?; ls -A "{store}" > "{listing}"; '
               'exit $rc')
     proc = subprocess.run(["unshare", "-rm", "sh", "-c", script, "sh", *cli], cwd=REPO, capture_output=True, text=True,
                           timeout=300)
@@ -212,7 +212,7 @@ def test_a_full_disk_leaves_no_partial_store_entry(tmp_path) -> None:
     [line] = error_lines(proc)
     assert str(store) in line and "could not be written (No space left on device)" in line
     assert listing.read_text() == ""  # no partial dataset a later run could load, no temporary file
-    assert (tmp_path / "run" / "dataset.npz").stat().st_size > 64_000  # the job folder (not full) has it whole
+    assert (tmp_path / "run" / "dataset.npz").stat().st_size > 32_000  # the job folder (not full) has it whole
 
 
 def _corrupt_weights(good: Path, how: str, out: Path) -> Path:

@@ -1,6 +1,6 @@
 """The PPO baseline (Sec. V-D) with stable-baselines3 on ``lgnmpc/TrackedRobot-v0``.
 
-Training: one env per terrain of ``ppo.terrains`` (geometry drawn per episode) in a ``DummyVecEnv``;
+Training: one env per terrain of ``ppo.terrains`` (geometry drawn per episode), each in a process of its own;
 FTR-Bench's action (flipper-pair rates at a fixed speed), observation, reward and termination
 (``ppo.gym``); the learning curve (mean episode return, length, success) goes to MLflow at every
 rollout; checkpoints every ``ppo.checkpoint_every`` steps. The policy is stored by config hash so
@@ -9,6 +9,7 @@ same env and seeds, so a learned policy is read against chance and against the g
 """
 
 import json
+import signal
 from collections.abc import Callable
 from pathlib import Path
 
@@ -35,18 +36,33 @@ def store_dir(cfg: DictConfig) -> Path:
 
 
 def make_envs(cfg: DictConfig):
-    from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
+    """Several envs run in a process each (each has its own simulator and RNG, so the steps are those of one
+    process), their rewards as float32 as one process keeps them: the same policy and returns, on every core."""
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnvWrapper, VecMonitor
+
+    class Float32Rewards(VecEnvWrapper):
+        def reset(self):
+            return self.venv.reset()
+
+        def step_wait(self):
+            obs, rewards, dones, infos = self.venv.step_wait()
+            return obs, rewards.astype(np.float32), dones, infos
+
+    apart = len(cfg.ppo.terrains) > 1
 
     def env_for(terrain: DictConfig):
-        def make() -> TrackedRobotEnv:
+        def make() -> TrackedRobotEnv:  # in the env's own process when apart
+            if apart:  # Ctrl-C is the trainer's to handle: it closes its envs
+                signal.signal(signal.SIGINT, signal.SIG_IGN)
             env_cfg = cfg.copy()
             env_cfg.terrain = terrain
             return TrackedRobotEnv(env_cfg)
         return make
 
-    envs = DummyVecEnv([env_for(t) for t in cfg.ppo.terrains.values()])
+    makers = [env_for(t) for t in cfg.ppo.terrains.values()]
+    envs = SubprocVecEnv(makers, start_method="spawn") if apart else DummyVecEnv(makers)
     envs.seed(int(cfg.seed))
-    return VecMonitor(envs, info_keywords=("success",))
+    return VecMonitor(Float32Rewards(envs), info_keywords=("success",))
 
 
 def train(cfg: DictConfig, run: MlflowRun) -> dict[str, float | int]:
@@ -88,11 +104,13 @@ def train(cfg: DictConfig, run: MlflowRun) -> dict[str, float | int]:
     checkpoints = CheckpointCallback(max(int(p.checkpoint_every) // envs.num_envs, 1), str(store / "checkpoints"),
                                      name_prefix="ppo")
     rollout = int(p.n_steps) * envs.num_envs  # PPO stops at the first whole rollout past total_steps
-    with Progress(-(-int(p.total_steps) // rollout) * rollout, "train_ppo", "step") as bar:
-        model.learn(total_timesteps=int(p.total_steps), callback=CallbackList([LearningCurve(), checkpoints]))
-        bar.close(f"{len(curve)} rollouts, success {curve[-1]['ppo.success_rate']:.2f} (last 20 episodes)"
-                  if curve else "no episode finished")
-    envs.close()
+    try:
+        with Progress(-(-int(p.total_steps) // rollout) * rollout, "train_ppo", "step") as bar:
+            model.learn(total_timesteps=int(p.total_steps), callback=CallbackList([LearningCurve(), checkpoints]))
+            bar.close(f"{len(curve)} rollouts, success {curve[-1]['ppo.success_rate']:.2f} (last 20 episodes)"
+                      if curve else "no episode finished")
+    finally:
+        envs.close()
     with atomic_path(store / "ppo.zip") as tmp:  # the policy controller=ppo loads: whole or absent
         model.save(tmp)
     (store / "curve.json").write_text(json.dumps(curve, indent=1))
