@@ -10,7 +10,7 @@ defaults:
   - /terrain@held_out.stairs_down: stairs_down
   - _self_
 
-total_steps: 100000         # the step budget; ~15–20 min on one core
+total_steps: 100000         # the step budget; ~15–20 min on 2 cores (the envs in a process each)
 n_steps: 1024               # rollout length per env (3 envs → 3072 samples per update)
 batch_size: 256
 n_epochs: 10
