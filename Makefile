@@ -1,6 +1,5 @@
 # The two commands of the README: `make run` (main job) and `make test` (CI set).
-# Both create .venv when missing; the install step re-runs only when pyproject.toml changes. --no-compile:
-# modules are byte-compiled when first imported, not all at install (torch alone: 37 s → 11 s here).
+# Both create .venv when missing; the install step re-runs only when pyproject.toml changes.
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
 PY := $(VENV)/bin/python
@@ -19,8 +18,8 @@ SWEEP_TERRAINS := $(if $(EXP),stairs_down,block stairs_up stairs_down)
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --disable-pip-version-check --no-compile torch==2.13.0
-	$(PY) -m pip install -q --disable-pip-version-check --no-compile -e '.[dev]' --config-settings editable_mode=compat
+	$(PY) -m pip install -q --disable-pip-version-check torch==2.13.0
+	$(PY) -m pip install -q --disable-pip-version-check -e '.[dev]' --config-settings editable_mode=compat
 	@touch $(STAMP)
 
 # The main job: datagen → train → ablation → train_ppo → generalize → imu, the comparison multirun
@@ -65,7 +64,10 @@ report: run
 # Two pytest-xdist workers, long tests first and one at a time (a clean clone on this 2-core machine: 12.4–14.3 min
 # of pytest with them, 21.4 without), then the few tests with a wall-clock bound alone (-m serial); the 25 slowest
 # are printed at every landing.
+# compileall: the byte code once for the few hundred processes the tests start (where PYTHONDONTWRITEBYTECODE
+# is set, as here, each would compile the package again)
 test: $(STAMP)
+	$(PY) -m compileall -q pipeline tests
 	$(PY) -m ruff check pipeline tests
 	$(VENV)/bin/lint-imports
 	$(PY) -m pytest -m "not slow and not serial" -q --durations=25 -n 2 --maxschedchunk 1

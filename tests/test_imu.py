@@ -239,7 +239,7 @@ def test_bad_logs_are_one_line_errors(tmp_path, opts, make, fmt, names) -> None:
     assert names in str(err.value) and "\n" not in str(err.value)
 
 
-def test_a_bad_log_ends_the_cli_in_one_line_and_its_run_failed(tmp_path, mlflow_db) -> None:
+def test_a_bad_log_ends_the_cli_in_one_line_and_leaves_no_run_running(tmp_path, mlflow_db) -> None:
     """The family above, through the CLI: one of them, as the user meets it."""
     proc = run_cli("stage=imu", f"imu.log={tmp_path / 'missing.csv'}", mlflow_uri=mlflow_db, out_dir=tmp_path / "out")
     assert proc.returncode == 2, proc.stderr

@@ -1,6 +1,6 @@
 """The PPO baseline (Sec. V-D) with stable-baselines3 on ``lgnmpc/TrackedRobot-v0``.
 
-Training: one env per terrain of ``ppo.terrains`` (geometry drawn per episode), each in a process of its own;
+Training: one env per terrain of ``ppo.terrains`` (geometry drawn per episode; several run a process each);
 FTR-Bench's action (flipper-pair rates at a fixed speed), observation, reward and termination
 (``ppo.gym``); the learning curve (mean episode return, length, success) goes to MLflow at every
 rollout; checkpoints every ``ppo.checkpoint_every`` steps. The policy is stored by config hash so
@@ -48,11 +48,11 @@ def make_envs(cfg: DictConfig):
             obs, rewards, dones, infos = self.venv.step_wait()
             return obs, rewards.astype(np.float32), dones, infos
 
-    apart = len(cfg.ppo.terrains) > 1
+    in_processes = len(cfg.ppo.terrains) > 1  # a single env gains nothing from a process of its own
 
     def env_for(terrain: DictConfig):
-        def make() -> TrackedRobotEnv:  # in the env's own process when apart
-            if apart:  # Ctrl-C is the trainer's to handle: it closes its envs
+        def make() -> TrackedRobotEnv:
+            if in_processes:  # this is the env's own process: Ctrl-C is the trainer's to handle (it closes its envs)
                 signal.signal(signal.SIGINT, signal.SIG_IGN)
             env_cfg = cfg.copy()
             env_cfg.terrain = terrain
@@ -60,7 +60,7 @@ def make_envs(cfg: DictConfig):
         return make
 
     makers = [env_for(t) for t in cfg.ppo.terrains.values()]
-    envs = SubprocVecEnv(makers, start_method="spawn") if apart else DummyVecEnv(makers)
+    envs = SubprocVecEnv(makers, start_method="spawn") if in_processes else DummyVecEnv(makers)
     envs.seed(int(cfg.seed))
     return VecMonitor(Float32Rewards(envs), info_keywords=("success",))
 
