@@ -23,7 +23,7 @@ from omegaconf import DictConfig
 from omegaconf.errors import OmegaConfBaseException
 
 from pipeline import CONF_DIR, timing
-from pipeline.errors import SECRET, PipelineError, Terminated, redact
+from pipeline.errors import SECRET, PipelineError, Terminated, one_line, redact
 
 _FAILED: list[Exception] = []  # a single run's failure, raised again once Hydra has returned
 
@@ -60,9 +60,11 @@ class _FailedJobLine:
 
     def write(self, text: str) -> int:
         if text.startswith(self.PREFIX):
+            from pipeline.results import join_overrides  # numpy's import: only on a failed job
+
             listed = text[len(self.PREFIX):].strip()
             try:
-                self.overrides = " ".join(ast.literal_eval(listed))
+                self.overrides = join_overrides(ast.literal_eval(listed))
             except (ValueError, SyntaxError):
                 self.overrides = listed
             return len(text)
@@ -74,23 +76,6 @@ class _FailedJobLine:
 
 def _terminate(*_: object) -> None:
     raise Terminated()
-
-
-def one_line(exc: BaseException) -> str:
-    """The message and the first line of each explicit cause, joined on one line.
-
-    OmegaConf errors append ``full_key:``/``object_type=`` detail lines; only their first line is kept.
-    """
-    parts: list[str] = []
-    while exc is not None:
-        lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
-        if isinstance(exc, OmegaConfBaseException):
-            lines = lines[:1]
-        text = " ".join(lines).split(" Config search path:")[0] or type(exc).__name__
-        if text not in parts:
-            parts.append(text)
-        exc = exc.__cause__
-    return " — ".join(parts)
 
 
 def short_help() -> str:

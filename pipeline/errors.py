@@ -37,3 +37,27 @@ def redact(text: str) -> str:
     for value in environment_secrets().values():
         text = text.replace(value, "***")
     return SECRET.sub("***", text)
+
+
+def first_line(exc: BaseException, limit: int = 160) -> str:
+    """The first non-empty line of an exception's message (its class name when it has none), at most
+    ``limit`` characters: a library's multi-line error inside one of ours."""
+    line = next((ln.strip() for ln in str(exc).splitlines() if ln.strip()), type(exc).__name__)
+    return line[:limit]
+
+
+def one_line(exc: BaseException) -> str:
+    """The message and the first line of each explicit cause, joined on one line.
+
+    OmegaConf errors append ``full_key:``/``object_type=`` detail lines; only their first line is kept.
+    """
+    parts: list[str] = []
+    while exc is not None:
+        lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+        if type(exc).__module__.split(".")[0] == "omegaconf":
+            lines = lines[:1]
+        text = " ".join(lines).split(" Config search path:")[0] or type(exc).__name__
+        if text not in parts:
+            parts.append(text)
+        exc = exc.__cause__
+    return " — ".join(parts)

@@ -8,19 +8,60 @@ determinism checks can drop those keys and compare the rest exactly.
 import json
 import math
 import os
+import shlex
 import shutil
 import uuid
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from pipeline.errors import PipelineError
 
 Scalar = bool | int | float | str
+# The files of a job folder that other stages read back.
 METRICS_FILE = "metrics.json"
 TIMING_FILE = "timing.json"  # where the job's wall time went (``pipeline.timing``): never compared
+ADAPTATION_FILE = "adaptation.jsonl"  # the adaptive controller's regulator passes, one ``Update`` a line
+INDICATORS_FILE = "indicators.npz"  # an episode's indicator signals (eqs. 20–24) against time and x
+OVERRIDES_FILE = ".hydra/overrides.yaml"  # the job's command-line overrides (Hydra's)
+
+
+def canonical(value: Any, where: str = "value") -> Any:
+    """JSON-ready value with one spelling per meaning: 0 == 0.0, numpy scalars as Python numbers; NaN, ±inf
+    and non-JSON types are errors naming ``where``."""
+    if hasattr(value, "item") and not isinstance(value, str | bytes):  # numpy scalar
+        value = value.item()
+    if isinstance(value, dict):
+        return {str(k): canonical(v, f"{where}.{k}") for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [canonical(v, f"{where}[{i}]") for i, v in enumerate(value)]
+    if isinstance(value, bool) or value is None or isinstance(value, str):
+        return value
+    if isinstance(value, int | float):
+        try:
+            number = float(value)
+        except OverflowError:  # an integer of hundreds of digits
+            raise ValueError(f"{where}: an integer of {len(str(value))} digits is out of range") from None
+        if not math.isfinite(number):
+            raise ValueError(f"{where}: {value!r} is not a finite number")
+        return int(number) if number.is_integer() and abs(number) < 2**53 else number
+    raise TypeError(f"{where}: {type(value).__name__} is not JSON data")
+
+
+def canonical_json(value: Any, normalise: bool = True, where: str = "value") -> str:
+    """The one text of a JSON value that is hashed: sorted keys, no white space; ``canonical`` numbers.
+
+    ``normalise=False`` is the config hashes' spelling (numbers as YAML wrote them, ±inf allowed, ASCII
+    escapes): the store names and the report's config hashes were made with it, and normalising would
+    rename every store."""
+    if not normalise:
+        return json.dumps(value, sort_keys=True, separators=(",", ":"))
+    return json.dumps(canonical(value, where), sort_keys=True, separators=(",", ":"), ensure_ascii=False,
+                      allow_nan=False)
 
 
 def is_wall_clock(key: str) -> bool:
@@ -109,17 +150,105 @@ def deterministic_part(metrics: Mapping[str, Scalar]) -> dict[str, Scalar]:
     return {k: v for k, v in metrics.items() if not is_wall_clock(k)}
 
 
-def sweep_rows(sweep_dir: Path) -> list[dict[str, Scalar]]:
-    """One row per finished job of a multirun: job number, its overrides, its metrics."""
+# ---------------------------------------------------------------------------------------- overrides
+# Overrides travel as lists; a table cell holds them joined by spaces, an override that holds white space or a
+# quote shell-quoted, so ``split_overrides(join_overrides(x)) == x`` for every list.
+
+
+def join_overrides(overrides: Iterable[str]) -> str:
+    return " ".join(o if o and not any(c.isspace() or c in "'\"\\" for c in o) else shlex.quote(o) for o in overrides)
+
+
+def split_overrides(cell: object) -> list[str]:
+    """A table cell's overrides (``join_overrides``); an empty cell (NaN from pandas included) is none."""
+    return shlex.split(cell) if isinstance(cell, str) else []
+
+
+def override_values(overrides: Iterable[str]) -> dict[str, str]:
+    """``key=value`` overrides as {key: value} (a ``+``/``~`` prefix kept in the key; a bare key maps to '')."""
+    return dict(o.partition("=")[::2] for o in overrides)
+
+
+def job_overrides(job_dir: Path) -> list[str]:
+    """The overrides a Hydra job ran with (``OVERRIDES_FILE``); none where it was not a Hydra job."""
     import yaml
 
+    path = Path(job_dir) / OVERRIDES_FILE
+    return [str(o) for o in yaml.safe_load(path.read_text()) or []] if path.exists() else []
+
+
+def sweep_rows(sweep_dir: Path) -> list[dict[str, Scalar]]:
+    """One row per finished job of a multirun: job number, its overrides (``join_overrides``), its metrics."""
     rows = []
     jobs = [p for p in Path(sweep_dir).iterdir() if (p / METRICS_FILE).exists()]
     for job in sorted(jobs, key=lambda p: (not p.name.isdigit(), int(p.name) if p.name.isdigit() else 0, p.name)):
-        overrides_file = job / ".hydra" / "overrides.yaml"
-        overrides = yaml.safe_load(overrides_file.read_text()) if overrides_file.exists() else []
-        rows.append({"job": job.name, "overrides": " ".join(overrides), **read_metrics(job)})
+        rows.append({"job": job.name, "overrides": join_overrides(job_overrides(job)), **read_metrics(job)})
     return rows
+
+
+# ----------------------------------------------------------------------------------- adaptation log
+@dataclass
+class Update:
+    """One pass through the regulator (Algorithm 1, steps 5–7), as logged to ``adaptation.jsonl``, MLflow and
+    the ``.rrd``: the instruction, the answer, the edits kept and dropped, the gate's verdict, λ before and after."""
+
+    t: float
+    cycle: int
+    instruction: str
+    terrain: dict
+    key: str = ""
+    cached: bool = False
+    response: str = ""
+    edits: dict[str, float] = field(default_factory=dict)
+    dropped: list[tuple[str, str]] = field(default_factory=list)
+    gate: dict = field(default_factory=dict)
+    error: str | None = None
+    before: dict[str, float] = field(default_factory=dict)
+    after: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def changed(self) -> dict[str, float]:
+        return {k: v for k, v in self.after.items() if v != self.before[k]}
+
+    @property
+    def valid(self) -> bool:
+        """A JSON object of numbers, every key in the editable set S, at least one, none outside its bounds."""
+        return self.error is None and bool(self.edits) and not self.dropped and not self.gate.get("clipped")
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, line: str) -> "Update":
+        doc: dict[str, Any] = json.loads(line)
+        return cls(**{**doc, "dropped": [tuple(d) for d in doc.get("dropped", [])]})
+
+
+def write_updates(out_dir: Path, updates: Sequence[Update]) -> Path:
+    path = Path(out_dir) / ADAPTATION_FILE
+    with atomic_path(path) as tmp:
+        tmp.write_text("".join(json.dumps(u.as_dict(), ensure_ascii=False) + "\n" for u in updates))
+    return path
+
+
+def read_updates(job_dir: Path) -> list[Update]:
+    """A job's regulator passes, in order; none for a job without an adaptive controller."""
+    path = Path(job_dir) / ADAPTATION_FILE
+    return [Update.from_json(line) for line in path.read_text().splitlines()] if path.exists() else []
+
+
+def answer_counts(updates: Sequence[Update]) -> dict[str, int]:
+    """Regulator passes: asked, valid (``Update.valid``), applied (λ changed), rejected by the gate, keys
+    dropped, transport errors."""
+    return {"asked": len(updates), "valid": sum(u.valid for u in updates),
+            "applied": sum(bool(u.changed) for u in updates),
+            "rejected": sum(bool(u.gate.get("rejected")) for u in updates),
+            "dropped": sum(len(u.dropped) for u in updates), "errors": sum(u.error is not None for u in updates)}
+
+
+def llm_keys(job_dir: Path) -> list[str]:
+    """The LLM cache keys a job's regulator passes used, in call order (an unasked pass has none)."""
+    return [u.key for u in read_updates(job_dir) if u.key]
 
 
 def headline_keys(keys: list[str], patterns: list[str]) -> list[str]:
@@ -178,6 +307,20 @@ def write_ledger(rows: list[dict[str, object]], path: Path) -> Path:
         writer.writerows([[ledger_cell(row.get(c)) for c in (*LEDGER_COLUMNS, *metric_columns)] for row in rows])
     os.chmod(path, 0o644)
     return path
+
+
+def ledger_numbers(rows: Sequence[Mapping[str, object]], **columns: str) -> list[int]:
+    """The numbers (from 1, as ``stage=verify`` names rows) of the ledger rows whose ``columns`` hold these values."""
+    return [i for i, row in enumerate(rows, 1) if all(str(row.get(k)) == v for k, v in columns.items())]
+
+
+def span(numbers: Sequence[int]) -> str:
+    """Ledger row numbers in words: "1–210" for a run of them, "211" for one, "" for none."""
+    if not numbers:
+        return ""
+    if list(numbers) != list(range(numbers[0], numbers[0] + len(numbers))):
+        return ", ".join(map(str, numbers))
+    return f"{numbers[0]}–{numbers[-1]}" if len(numbers) > 1 else str(numbers[0])
 
 
 def iter_ledger(path: Path) -> Iterator[dict[str, str]]:

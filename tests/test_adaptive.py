@@ -23,7 +23,7 @@ ADAPTIVE = ("stage=control", "controller=nmpc_adaptive")
 def _adaptive(cfg) -> AdaptiveNmpc:
     mpc = NeuralMpc(cfg.controller, cfg.robot, cfg.sim, analytic_model(32, 4, 0.1))
     return AdaptiveNmpc(mpc, LanguageRegulator(cfg.llm, cfg.adapt, 0.1, 1.0), cfg.controller.guidance, cfg.adapt,
-                        0.5, 0.6)
+                        float(cfg.sim.sensing.d_m), 0.5, 0.6)
 
 
 def _level(t: float, pitch: float = 0.0) -> SimpleNamespace:

@@ -16,7 +16,9 @@ from pathlib import Path
 import pytest
 
 from pipeline.adapt.cache import LlmCache, make_entry
-from pipeline.adapt.clients import Completion, LlmError, LlmRequest, complete, make_client
+from pipeline.adapt.clients import complete
+from pipeline.adapt.completion import Completion, LlmError, LlmRequest
+from pipeline.adapt.regulator import make_client
 from pipeline.errors import InputError
 from tests.conftest import REPO, error_lines, mlflow_runs, run_cli
 from tests.fake_llm import FakeLlm

@@ -76,9 +76,8 @@ BAD_VALUES = [
 @pytest.mark.parametrize(("override", "message"), BAD_VALUES)
 def test_a_bad_value_is_one_message_naming_its_key(override, message) -> None:
     """The family in-process (``checks.check`` on the composed config, as the job runner calls it first)."""
-    from pipeline.__main__ import one_line
     from pipeline.checks import check
-    from pipeline.errors import ConfigError
+    from pipeline.errors import ConfigError, one_line
     from tests.test_sim import config
 
     with pytest.raises(ConfigError) as err:

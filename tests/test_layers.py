@@ -29,9 +29,20 @@ def test_the_cache_cli_imports_no_solver_model_or_simulator(tmp_path) -> None:
     assert json.loads(proc.stdout.splitlines()[-1]) == []
 
 
+def test_no_module_imports_one_that_imports_it_back() -> None:
+    """The layers contract orders packages; inside a package, too, imports run one way (a lazy import
+    inside a function counts: grimp reads them all)."""
+    import grimp
+
+    graph = grimp.build_graph("pipeline", cache_dir=None)
+    circles = [(a, b) for a in sorted(graph.modules) for b in sorted(graph.find_modules_directly_imported_by(a))
+               if graph.chain_exists(importer=b, imported=a)]
+    assert circles == []
+
+
 def test_the_episode_loop_is_written_once() -> None:
     loops = [str(p.relative_to(REPO)) for p in [*(REPO / "pipeline").rglob("*.py"), *(REPO / "tests").glob("*.py")]
-             if re.search(r"while not \w+\.done", p.read_text())]
+             if re.search(r"while not (\w+\.)?done\b", p.read_text())]
     assert loops == ["pipeline/sim/loop.py"]
 
 

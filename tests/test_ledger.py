@@ -150,7 +150,7 @@ def test_a_corrupt_local_cache_database_is_one_clear_error(tmp_path) -> None:
 
 
 def test_recording_many_keys_leaves_a_bounded_number_of_lock_files(tmp_path) -> None:
-    from pipeline.adapt.clients import Completion, LlmRequest
+    from pipeline.adapt.completion import Completion, LlmRequest
 
     with LlmCache(tmp_path, "record", tmp_path / "llm") as cache:
         for i in range(300):

@@ -11,18 +11,11 @@ from omegaconf import OmegaConf
 
 from pipeline.adapt import cache as llm_cache
 from pipeline.adapt.cache import CacheMiss, LlmCache, request_key
-from pipeline.adapt.clients import (
-    Completion,
-    LlmError,
-    LlmRequest,
-    RulesClient,
-    complete,
-    make_client,
-    sampling_of,
-)
+from pipeline.adapt.clients import RulesClient, complete, sampling_of
+from pipeline.adapt.completion import Completion, LlmError, LlmRequest
 from pipeline.adapt.gate import EditableSet, has_json_object
 from pipeline.adapt.prompt import TEMPLATE_VERSION, build_messages, context_of, system_message, terrain_summary
-from pipeline.adapt.regulator import LanguageRegulator
+from pipeline.adapt.regulator import LanguageRegulator, make_client
 from pipeline.errors import ConfigError, InputError
 from pipeline.params import NmpcParams
 from tests.fake_llm import FakeLlm

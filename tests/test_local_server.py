@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 from omegaconf import OmegaConf
 
-from pipeline.adapt.clients import LlmRequest, complete
+from pipeline.adapt.clients import complete
+from pipeline.adapt.completion import LlmRequest
 from pipeline.adapt.gate import EditableSet, extract_edits
 from pipeline.adapt.prompt import TEMPLATES, build_messages, system_message, terrain_summary
 from pipeline.adapt.regulator import LanguageRegulator

@@ -1,4 +1,5 @@
-"""The metrics.json contract."""
+"""The job folder's formats: metrics.json, overrides in a table cell, the adaptation log, ledger row numbers,
+canonical JSON."""
 
 import math
 
@@ -6,7 +7,26 @@ import numpy as np
 import pytest
 
 from pipeline.errors import PipelineError
-from pipeline.results import deterministic_part, is_wall_clock, read_metrics, validate_metrics, write_metrics
+from pipeline.results import (
+    Update,
+    answer_counts,
+    canonical_json,
+    deterministic_part,
+    headline_keys,
+    is_wall_clock,
+    join_overrides,
+    ledger_numbers,
+    llm_keys,
+    override_values,
+    read_ledger,
+    read_metrics,
+    read_updates,
+    span,
+    split_overrides,
+    validate_metrics,
+    write_metrics,
+    write_updates,
+)
 
 
 def test_round_trip_plain_types(tmp_path) -> None:
@@ -37,3 +57,63 @@ def test_the_episode_split_divides_the_loop_and_counts_the_rest_as_overhead() ->
     assert (s["loop_physics"], s["loop_controller"], s["loop_recording"]) == (2.5, 1.0, 0.5)
     assert (s["total"], s["overhead"], s["overhead_per_loop"], s["recording_share"]) == (5.5, 1.5, 0.375, 0.125)
     assert s["compose"] == s["imports"] == 0.0  # a phase a job did not have counts 0
+
+
+# ----------------------------------------------------------------------------------- job-folder formats
+@pytest.mark.parametrize("overrides", [
+    ["controller.params.W_z=0.5", "controller.oracle_keys=[W_z,v_ref]", "+experiment=compare"],
+    ["llm.instruction=go slow near the edge", "name='quoted'", 'x="double"', "back\\slash", "~tracking.rerun"],
+    [],
+])
+def test_overrides_survive_a_table_cell(overrides) -> None:
+    cell = join_overrides(overrides)
+    assert split_overrides(cell) == overrides
+    assert "\n" not in cell
+
+
+def test_a_cell_of_plain_overrides_stays_readable_and_empty_cells_are_none() -> None:
+    assert join_overrides(["a=1", "b=[x,y]"]) == "a=1 b=[x,y]"
+    assert split_overrides(float("nan")) == [] and split_overrides("") == []
+    assert override_values(["a=1", "+b=x=y", "~c"]) == {"a": "1", "+b": "x=y", "~c": ""}
+
+
+def test_an_adaptation_log_reads_back_as_the_updates_written(tmp_path) -> None:
+    updates = [Update(0.0, 0, "go", {"class": "flat"}, before={"v_ref": 0.3}, after={"v_ref": 0.3}),
+               Update(4.2, 42, "climb slowly", {"class": "stairs_up"}, key="k1", response='{"v_ref": 0.2}',
+                      edits={"v_ref": 0.2, "W_z": 9.0}, dropped=[("W_z", "outside its bounds")],
+                      gate={"clipped": ["W_z"]}, before={"v_ref": 0.3, "W_z": 1.0}, after={"v_ref": 0.2, "W_z": 1.0}),
+               Update(8.0, 80, "stop", {"class": "flat"}, key="k2", error="HTTP 503", before={"v_ref": 0.2},
+                      after={"v_ref": 0.2})]
+    write_updates(tmp_path, updates)
+    assert read_updates(tmp_path) == updates
+    assert llm_keys(tmp_path) == ["k1", "k2"]
+    assert updates[1].changed == {"v_ref": 0.2}
+    assert answer_counts(updates) == {"asked": 3, "valid": 0, "applied": 1, "rejected": 0, "dropped": 1,
+                                      "errors": 1}
+    assert read_updates(tmp_path / "no-such-job") == []
+
+
+def test_ledger_rows_are_found_by_their_columns() -> None:
+    rows = [{"section": "comparison", "llm": "rules"}] * 3 + [{"section": "generalization", "llm": "rules"},
+                                                              {"section": "regulators", "llm": "smollm2"}]
+    assert span(ledger_numbers(rows, section="comparison")) == "1–3"
+    assert span(ledger_numbers(rows, section="regulators", llm="smollm2")) == "5"
+    assert span(ledger_numbers(rows, section="sweep")) == "" and span([2, 4]) == "2, 4"
+
+
+def test_the_control_stage_headline_names_metrics_an_episode_writes() -> None:
+    """Every headline pattern of ``stage=control`` matches a metric of the golden's episodes (all controllers)."""
+    import yaml
+
+    from tests.conftest import REPO
+
+    patterns = yaml.safe_load((REPO / "pipeline/conf/stage/control.yaml").read_text())["headline"]
+    keys = list(read_ledger(REPO / "tests/golden/runs.csv")[0])
+    assert [p for p in patterns if not headline_keys(keys, [p])] == []
+
+
+def test_canonical_json_has_one_spelling_per_value() -> None:
+    assert canonical_json({"b": 1.0, "a": [np.float64(2.5), np.int64(3)]}) == canonical_json({"a": [2.5, 3], "b": 1})
+    with pytest.raises(ValueError, match=r"value\.x: nan"):
+        canonical_json({"x": math.nan})
+    assert canonical_json({"x": -math.inf, "y": 1.0}, normalise=False) == '{"x":-Infinity,"y":1.0}'

@@ -12,31 +12,30 @@ regulator (an empty rule table: λ stays λ_0), the attribution row that prices 
 
 import json
 import logging
-from dataclasses import asdict
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 from omegaconf import DictConfig
 
 from pipeline.adapt.prompt import terrain_summary
-from pipeline.adapt.regulator import LanguageRegulator, Update
+from pipeline.adapt.regulator import LanguageRegulator
 from pipeline.errors import ConfigError
-from pipeline.results import Scalar
-from pipeline.sim import recording
+from pipeline.results import Scalar, Update, answer_counts, write_updates
 from pipeline.sim.episode import Observation
-from pipeline.sim.loop import Controller
+from pipeline.sim.loop import Controller, TunableController
 from pipeline.tracking.mlflow import MlflowRun
+from pipeline.tracking.rerun import Columns
 
 CLASSES = ("flat", "ascend", "descend")
 log = logging.getLogger(__name__)
 
 
 class AdaptiveNmpc(Controller):
-    """``mpc``: the fixed NMPC (``pipeline.control.nmpc.NeuralMpc``), whose λ the regulator edits."""
+    """``mpc``: the fixed NMPC (``pipeline.control.nmpc.NeuralMpc``), whose λ the regulator edits; ``d_m``: the
+    height sequence's spacing; ``track_length``, ``reach``: the footprint the terrain class is read under."""
 
-    def __init__(self, mpc: Any, regulator: LanguageRegulator, guidance: DictConfig, adapt: DictConfig,
-                 track_length: float, reach: float):
+    def __init__(self, mpc: TunableController, regulator: LanguageRegulator, guidance: DictConfig,
+                 adapt: DictConfig, d_m: float, track_length: float, reach: float):
         missing = set(CLASSES) - set(guidance.on_class)
         if missing:
             raise ConfigError(f"controller.guidance.on_class: no instruction for {sorted(missing)}")
@@ -46,7 +45,7 @@ class AdaptiveNmpc(Controller):
         self.schedule = sorted((float(e.at_s), str(e.text)) for e in guidance.schedule)
         self.hold_cycles, self.max_pitch = int(guidance.hold_cycles), float(guidance.max_pitch_rad)
         self.edits = bool(guidance.edits)
-        self.prompt_cfg, self.track_length, self.reach = adapt.prompt, track_length, reach
+        self.prompt_cfg, self.d_m, self.track_length, self.reach = adapt.prompt, d_m, track_length, reach
         self.active_class: str | None = None
         self._candidate, self._count, self.cycle = None, 0, 0
         self.updates: list[Update] = []
@@ -71,7 +70,7 @@ class AdaptiveNmpc(Controller):
         return self.on_class[terrain_class]
 
     def __call__(self, obs: Observation) -> np.ndarray:
-        terrain = terrain_summary(obs.height_sequence, self.mpc.d_m, self.track_length, self.reach, self.prompt_cfg)
+        terrain = terrain_summary(obs.height_sequence, self.d_m, self.track_length, self.reach, self.prompt_cfg)
         instruction = self._instruction(obs, terrain.terrain_class)
         self.cycle += 1
         self.frozen = instruction is not None
@@ -86,36 +85,40 @@ class AdaptiveNmpc(Controller):
         self.updates.append(update)
         return self.mpc.hold()
 
-    def log(self, cols: Any) -> None:
-        """A frozen cycle's update (instruction, answer, gate outcome) and the λ now in force, else the NMPC's
-        cycle (λ included: every cycle has its λ in the recording)."""
-        if self.frozen:
-            recording.log_update(cols, self.updates[-1])
-            recording.log_lambda(cols, asdict(self.mpc.params))
-        else:
+    def log(self, cols: Columns) -> None:
+        """A frozen cycle's update (the prompt's instruction and terrain context, the answer and the gate's
+        outcome) and the λ now in force, else the NMPC's cycle (λ included: every cycle has its λ)."""
+        if not self.frozen:
             self.mpc.log(cols)
+            return
+        update = self.updates[-1]
+        cols.text("adapt/1_prompt", f"{update.instruction} | terrain {json.dumps(update.terrain)}")
+        # not whether the answer came from the cache: a recording run and its replay give the same recording
+        cols.text("adapt/2_answer", f"{update.key[:12]}: {update.response[:2000]}")
+        outcome = update.error or update.gate.get("rejected") or f"applied {update.changed}"
+        cols.text("adapt/3_gate", str(outcome), level="WARN" if update.error or not update.changed else "INFO")
+        cols.text("nmpc/status", "frozen: λ update")
+        self.mpc.log_params(cols)
 
     def metrics(self, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
         """Every pass to ``adaptation.jsonl``, every λ change to MLflow (step = control cycle); the counts,
         the model and the final λ, then the NMPC's own numbers."""
         self.regulator.close()
         updates = self.updates
-        path = out_dir / "adaptation.jsonl"
-        path.write_text("".join(json.dumps(u.as_dict(), ensure_ascii=False) + "\n" for u in updates))
-        run.log_artifact(path)
+        run.log_artifact(write_updates(out_dir, updates))
         for u in updates:
             if u.changed:
                 run.log_metrics({f"lambda.{k}": v for k, v in u.changed.items()}, step=u.cycle)
         # how many answers came from the cache is bookkeeping, not a result: a first run records, a second replays
         run.set_tags({"llm.cache_hits": sum(u.cached for u in updates), "llm.model": self.regulator.model})
         final = self.regulator.editable.values(self.mpc.params)
-        errors = sum(u.error is not None for u in updates)
-        if errors:  # a 401 or a server down: the episode ran, but not as the method it is labelled
+        counts = answer_counts(updates)
+        if errors := counts["errors"]:  # a 401 or a server down: the episode ran, but not as the method it is labelled
             log.warning("%d of %d regulator passes failed (λ_{t−1} kept): this episode is marked adapt_degraded "
                         "and the comparison leaves it out", errors, len(updates))
             run.set_tags({"adapt_degraded": "true"})
-        return {"adapt_instructions": len(updates), "adapt_applied": sum(bool(u.changed) for u in updates),
-                "adapt_rejected": sum(bool(u.gate.get("rejected")) for u in updates),
-                "adapt_errors": errors, **({"adapt_degraded": True} if errors else {}),
-                "adapt_dropped_keys": sum(len(u.dropped) for u in updates), "llm_model": self.regulator.model,
+        return {"adapt_instructions": counts["asked"], "adapt_applied": counts["applied"],
+                "adapt_rejected": counts["rejected"], "adapt_errors": errors,
+                **({"adapt_degraded": True} if errors else {}), "adapt_dropped_keys": counts["dropped"],
+                "llm_model": self.regulator.model,
                 **{f"lambda_final.{n}": v for n, v in final.items()}, **self.mpc.metrics(out_dir, run)}

@@ -27,7 +27,6 @@ import argparse
 import datetime as dt
 import hashlib
 import json
-import math
 import os
 import sqlite3
 import sys
@@ -37,8 +36,9 @@ from pathlib import Path
 from typing import Any
 
 from pipeline import WORK_ROOT
-from pipeline.adapt.clients import SAMPLING_KEYS, Completion, LlmRequest
+from pipeline.adapt.completion import SAMPLING_KEYS, Completion, LlmRequest
 from pipeline.errors import SECRET, ConfigError, InputError, PipelineError, environment_secrets
+from pipeline.results import canonical, canonical_json
 
 KEY_SCHEMA = 2  # 2: records carry response_sha256
 MODES = ("replay", "record", "refresh", "off")
@@ -60,31 +60,6 @@ def instruction_line(messages: list[dict[str, str]]) -> str:
     return next((ln.strip() for ln in messages[-1]["content"].splitlines() if '"instruction"' in ln), "")
 
 
-def canonical(value: Any, where: str = "request") -> Any:
-    """JSON-ready value with one spelling per meaning: 0 == 0.0, numpy scalars as Python numbers."""
-    if hasattr(value, "item") and not isinstance(value, str | bytes):  # numpy scalar
-        value = value.item()
-    if isinstance(value, dict):
-        return {str(k): canonical(v, f"{where}.{k}") for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [canonical(v, f"{where}[{i}]") for i, v in enumerate(value)]
-    if isinstance(value, bool) or value is None or isinstance(value, str):
-        return value
-    if isinstance(value, int | float):
-        try:
-            number = float(value)
-        except OverflowError:  # an integer of hundreds of digits
-            raise ValueError(f"{where}: an integer of {len(str(value))} digits is out of range") from None
-        if not math.isfinite(number):
-            raise ValueError(f"{where}: {value!r} is not a finite number")
-        return int(number) if number.is_integer() and abs(number) < 2**53 else number
-    raise TypeError(f"{where}: {type(value).__name__} is not JSON data")
-
-
-def dumps(value: Any) -> str:
-    return json.dumps(canonical(value), sort_keys=True, separators=(",", ":"), ensure_ascii=False, allow_nan=False)
-
-
 def request_document(request: LlmRequest) -> dict[str, Any]:
     return {"schema": KEY_SCHEMA, "provider": request.provider, "model": request.model,
             "template_version": request.template_version, "messages": request.messages,
@@ -92,7 +67,7 @@ def request_document(request: LlmRequest) -> dict[str, Any]:
 
 
 def request_key(request: LlmRequest) -> str:
-    return hashlib.sha256(dumps(request_document(request)).encode()).hexdigest()
+    return hashlib.sha256(canonical_json(request_document(request), where="request").encode()).hexdigest()
 
 
 def _request_of(entry: dict) -> LlmRequest:
@@ -101,13 +76,13 @@ def _request_of(entry: dict) -> LlmRequest:
 
 
 def response_digest(response: dict[str, Any]) -> str:
-    return hashlib.sha256(dumps(response).encode()).hexdigest()
+    return hashlib.sha256(canonical_json(response).encode()).hexdigest()
 
 
 def make_entry(request: LlmRequest, completion: Completion) -> dict[str, Any]:
     doc = request_document(request)
     response = canonical({"text": completion.text, "returned_model": completion.returned_model,
-                          "finish_reason": completion.finish_reason, "usage": completion.usage})
+                          "finish_reason": completion.finish_reason, "usage": completion.usage}, "response")
     return canonical({"key": request_key(request), "request": doc, "response": response,
                       "response_sha256": response_digest(response),
                       "meta": {"created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
@@ -254,7 +229,7 @@ class LlmCache:
                 entry, bad = read_record(path)
                 if bad:
                     raise InputError(f"{path}: {bad[0]} (python -m pipeline.adapt.cache verify lists every problem)")
-                text = _CHECKED[seen] = dumps(entry)
+                text = _CHECKED[seen] = canonical_json(entry)
             if overwrite or self.db.get(path.stem) != text:
                 self._set(path.stem, text)
                 loaded += 1
@@ -298,7 +273,7 @@ class LlmCache:
             completion = call()
             entry = make_entry(request, completion)
             if not problems(entry, parseable, environment=True):  # parseable, no credential: the only kind stored
-                self._set(key, dumps(entry))
+                self._set(key, canonical_json(entry))
         return completion, key, False
 
     def _miss_message(self, key: str, request: LlmRequest) -> str:

@@ -9,48 +9,17 @@ import json
 import os
 import threading
 import time
-from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
+from pipeline.adapt.completion import SAMPLING_KEYS, Client, Completion, LlmError, LlmRequest
 from pipeline.adapt.prompt import context_of
 from pipeline.errors import ConfigError, environment_secrets
+from pipeline.results import canonical_json
 
-# Sampling parameters that reach the provider and the cache key; anything else in llm.sampling is an error,
-# so no setting can change the answer without changing the key.
-SAMPLING_KEYS = ("temperature", "seed", "top_p", "max_tokens", "response_format")
 # Past this an answer is not one (the task's answer is a few hundred characters): unusable, never parsed.
 MAX_ANSWER_CHARS = 65_536
-
-
-@dataclass(frozen=True)
-class LlmRequest:
-    provider: str
-    model: str
-    template_version: str
-    messages: list[dict[str, str]]
-    sampling: dict[str, Any] = field(default_factory=dict)
-
-
-@dataclass(frozen=True)
-class Completion:
-    text: str
-    returned_model: str
-    finish_reason: str
-    usage: dict[str, int]
-    latency_s: float
-    sdk: str
-    runtime: dict[str, str] = field(default_factory=dict)  # a local server's model file SHA-256 and version
-
-
-class LlmError(RuntimeError):
-    """``retry_after``: the seconds a 429 or 503 asked for (its Retry-After header), if any."""
-
-    def __init__(self, message: str, retryable: bool = False, retry_after: float | None = None):
-        super().__init__(message)
-        self.retryable, self.retry_after = retryable, retry_after
 
 
 def token_counts(usage: object) -> dict[str, int]:
@@ -66,13 +35,6 @@ def retry_after(headers: object) -> float | None:
     except (TypeError, ValueError):
         return None
     return value if value is not None and 0 <= value < 3600 else None
-
-
-class Client(Protocol):
-    provider: str
-    model: str
-
-    def __call__(self, request: LlmRequest, timeout_s: float) -> Completion: ...
 
 
 def sampling_of(llm: DictConfig) -> dict[str, Any]:
@@ -201,7 +163,7 @@ class RulesClient:
             missing = {"name", "terrain", "edits"} - set(rule)
             if missing:
                 raise ConfigError(f"llm.rules[{i}]: missing {sorted(missing)}")
-        table = json.dumps(self.rules, sort_keys=True, separators=(",", ":"))
+        table = canonical_json(self.rules, normalise=False)  # the spelling the committed rule-table ids were made with
         self.model = f"{llm.model}-{hashlib.sha256(table.encode()).hexdigest()[:10]}"
 
     def edits_for(self, terrain: str, instruction: str) -> tuple[list[str], dict[str, float]]:
@@ -230,18 +192,6 @@ CLIENTS: dict[str, type] = {"dashscope": DashScopeClient, "openai": OpenAICompat
 def model_id(llm: DictConfig) -> str:
     """The model name that goes into the cache key (the rule table's hash for ``rules``)."""
     return RulesClient(llm).model if llm.provider == "rules" else str(llm.model)
-
-
-def make_client(llm: DictConfig, log_dir: Path | None = None) -> Client:
-    """The provider's client; with ``llm.server``, a managed local server first (its log in ``log_dir``,
-    default the working directory)."""
-    if llm.provider not in CLIENTS:
-        raise ConfigError(f"llm.provider={llm.provider!r}: one of {', '.join(CLIENTS)}")
-    if llm.get("server"):
-        from pipeline.adapt.server import ManagedClient
-
-        return ManagedClient(llm, log_dir or Path.cwd())
-    return CLIENTS[str(llm.provider)](llm)
 
 
 def _attempt(client: Client, request: LlmRequest, timeout_s: float) -> Completion:

@@ -3,45 +3,33 @@
 or a missing key is a configuration error and stops the run."""
 
 import logging
-from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 from omegaconf import DictConfig
 
 from pipeline.adapt.cache import LlmCache
-from pipeline.adapt.clients import Client, LlmError, LlmRequest, complete, make_client, model_id, sampling_of
+from pipeline.adapt.clients import CLIENTS, complete, model_id, sampling_of
+from pipeline.adapt.completion import Client, LlmError, LlmRequest
 from pipeline.adapt.gate import EditableSet, extract_edits, guarded_update, has_json_object
 from pipeline.adapt.prompt import TEMPLATES, TerrainSummary, build_messages, system_message
+from pipeline.errors import ConfigError
 from pipeline.params import NmpcParams
+from pipeline.results import Update
 
 log = logging.getLogger(__name__)
 
 
-@dataclass
-class Update:
-    """One pass through the regulator, as logged to ``adaptation.jsonl``, MLflow and the ``.rrd``."""
+def make_client(llm: DictConfig, log_dir: Path | None = None) -> Client:
+    """The provider's client; with ``llm.server``, a managed local server first (its log in ``log_dir``,
+    default the working directory)."""
+    if llm.provider not in CLIENTS:
+        raise ConfigError(f"llm.provider={llm.provider!r}: one of {', '.join(CLIENTS)}")
+    if llm.get("server"):
+        from pipeline.adapt.server import ManagedClient  # only a recording run starts a server
 
-    t: float
-    cycle: int
-    instruction: str
-    terrain: dict
-    key: str = ""
-    cached: bool = False
-    response: str = ""
-    edits: dict[str, float] = field(default_factory=dict)
-    dropped: list[tuple[str, str]] = field(default_factory=list)
-    gate: dict = field(default_factory=dict)
-    error: str | None = None
-    before: dict[str, float] = field(default_factory=dict)
-    after: dict[str, float] = field(default_factory=dict)
-
-    @property
-    def changed(self) -> dict[str, float]:
-        return {k: v for k, v in self.after.items() if v != self.before[k]}
-
-    def as_dict(self) -> dict:
-        return asdict(self)
+        return ManagedClient(llm, log_dir or Path.cwd())
+    return CLIENTS[str(llm.provider)](llm)
 
 
 class LanguageRegulator:

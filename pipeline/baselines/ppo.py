@@ -16,12 +16,12 @@ from pathlib import Path
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-from pipeline.errors import InputError
+from pipeline.errors import InputError, first_line
 from pipeline.progress import Progress
 from pipeline.results import atomic_path
 from pipeline.sim.episode import Observation
 from pipeline.sim.gym_env import PolicyInterface, TrackedRobotEnv
-from pipeline.sim.loop import Controller
+from pipeline.sim.loop import Controller, drive
 from pipeline.tracking.content import content_hash
 from pipeline.tracking.mlflow import MlflowRun
 
@@ -130,14 +130,23 @@ def evaluate(job: tuple[DictConfig, str, DictConfig, int, EnvPolicy]) -> dict[st
     env_cfg.terrain = terrain
     env = TrackedRobotEnv(env_cfg)
     rng = np.random.default_rng(seed)
-    obs, _ = env.reset(seed=seed)
-    total, steps, done, info = 0.0, 0, False, {}
-    while not done:
-        obs, reward, terminated, truncated, info = env.step(policy(env.last, obs, rng))
-        total, steps, done = total + reward, steps + 1, terminated or truncated
+    env.reset(seed=seed)
+    steps: list[float] = []  # each step's reward
+
+    def act(obs: Observation) -> np.ndarray:
+        return env.policy.command(policy(obs, env.policy.observe(obs), rng))
+
+    def score(before: Observation, u: np.ndarray, obs: Observation) -> None:
+        steps.append(env.outcome(before, obs)[0])
+
+    drive(env.episode, act, env.last, score)
+    success, tipped = bool(env.episode.success), bool(env.episode.tipped)
     env.close()
-    return {"terrain": name, "seed": seed, "return": total, "success": bool(info["success"]),
-            "tipped": bool(info["tipped"]), "steps": steps}
+    total = 0.0
+    for reward in steps:  # left to right: sum() compensates its rounding from Python 3.12 on
+        total += reward
+    return {"terrain": name, "seed": seed, "return": total, "success": success, "tipped": tipped,
+            "steps": len(steps)}
 
 
 def untrusted_checkpoint(cfg: DictConfig) -> str | None:
@@ -196,8 +205,8 @@ class PpoController(Controller):
         try:
             self.model = PPO.load(path, device="cpu")
         except Exception as exc:
-            first = next((line for line in str(exc).splitlines() if line.strip()), "")
-            raise InputError(f"{path}: not a readable PPO policy ({type(exc).__name__}: {first[:120]})") from None
+            raise InputError(f"{path}: not a readable PPO policy ({type(exc).__name__}: {first_line(exc, 120)})") \
+                from None
         if self.model.observation_space.shape != self.policy.observation_space.shape:
             raise InputError(f"{path}: a policy for observations of shape {self.model.observation_space.shape}, "
                              f"this config gives {self.policy.observation_space.shape}")

@@ -13,10 +13,11 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from pipeline.adapt.cache import LlmCache, request_key
-from pipeline.adapt.clients import LlmRequest, complete, make_client
+from pipeline.adapt.clients import complete
+from pipeline.adapt.completion import LlmRequest
 from pipeline.adapt.gate import has_json_object
 from pipeline.adapt.prompt import TEMPLATE_VERSION, build_messages, footprint_reach, terrain_summary
-from pipeline.adapt.regulator import LanguageRegulator
+from pipeline.adapt.regulator import LanguageRegulator, make_client
 from pipeline.errors import ConfigError
 from pipeline.params import NmpcParams
 

@@ -20,7 +20,7 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from pipeline.adapt.cache import LlmCache, record_paths
-from pipeline.adapt.clients import Completion, LlmRequest
+from pipeline.adapt.completion import Completion, LlmRequest
 from pipeline.adapt.gate import EditableSet, extract_edits, has_json_object
 from pipeline.adapt.prompt import TEMPLATES, compact_messages, context_of, full_messages
 from pipeline.adapt.server import ManagedClient

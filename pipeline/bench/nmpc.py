@@ -40,6 +40,7 @@ from pipeline.control.ocp import stacked_references
 from pipeline.kinematics.features import absolute_history, n_inputs
 from pipeline.kinematics.model import ResidualMLP, export
 from pipeline.kinematics.weights import weights_path
+from pipeline.metrics.statistics import interval, resample_indices
 from pipeline.progress import Progress, progress_iter
 from pipeline.sim.episode import Episode, Observation
 from pipeline.sim.loop import drive
@@ -112,8 +113,8 @@ def closed_loop_comparison(cfg: DictConfig, weights: Path, converged_solver: dic
     fast, conv = np.array(totals["rti"]), np.array(totals["converged"])
     metrics["closed_loop_cost_gap"] = float(fast.sum() / conv.sum() - 1)
     # 90 % bootstrap interval: episodes resampled in pairs (same terrain and seed for both controllers)
-    draws = np.random.default_rng(int(cfg.seed)).integers(0, len(fast), size=(4000, len(fast)))
-    low, high = np.percentile(fast[draws].sum(1) / conv[draws].sum(1) - 1, [5, 95])
+    draws = resample_indices(np.zeros(len(fast)), 4000, int(cfg.seed))
+    low, high = interval(fast[draws].sum(1) / conv[draws].sum(1) - 1)
     metrics["closed_loop_cost_gap_low"], metrics["closed_loop_cost_gap_high"] = float(low), float(high)
     rows.append(("closed-loop cost gap, rti vs converged SQP (Σ J over episodes) [90 % interval]",
                  f"{100 * metrics['closed_loop_cost_gap']:.2f} [{100 * low:.1f}, {100 * high:.1f}]", "% (target ≤ 1)"))

@@ -45,7 +45,7 @@ solver in ``sqp.py``; this module is the controller that ties them together each
 """
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import casadi as ca
@@ -60,11 +60,11 @@ from pipeline.control.sqp import BOUND_TOLERANCE, InPlaceCall, QpFailure, sqp_it
 from pipeline.errors import ConfigError
 from pipeline.kinematics.features import absolute_history
 from pipeline.kinematics.weights import check_compatible, weights_path
-from pipeline.params import COST_TERMS, NmpcParams
+from pipeline.params import COST_TERMS, LAMBDA_GROUPS, STATE_NAMES, NmpcParams
 from pipeline.results import Scalar
-from pipeline.sim import recording
 from pipeline.sim.episode import Observation
 from pipeline.sim.loop import Controller
+from pipeline.tracking.rerun import Columns
 
 
 def _limited(targets: list[float], prev: float, lo: float, hi: float, du_max: float, alpha: float) -> list[float]:
@@ -279,9 +279,31 @@ class NeuralMpc(Controller):
             self.plan = None
             self.stats.safe_stops += 1
 
-    def log(self, cols) -> None:
-        """The cycle just solved into the episode's recording (``recording.log_plan``)."""
-        recording.log_plan(cols, self)
+    def log(self, cols: Columns) -> None:
+        """The cycle just solved: predicted horizon and references (x–z paths), the next stage's reference
+        per state, cost and its terms, solve time, status, λ."""
+        if self.predicted is not None:
+            path = np.column_stack([self.predicted[:, 0], np.zeros(len(self.predicted)), self.predicted[:, 1]])
+            cols.strip("world/nmpc/predicted", path, 0.008, (0, 200, 255))
+        if self.s_ref is not None:
+            ref = self.s_ref
+            cols.strip("world/nmpc/reference", np.column_stack([ref[:, 0], np.zeros(len(ref)), ref[:, 1]]),
+                       0.006, (255, 0, 200))
+            for name, value in zip(STATE_NAMES, ref[1], strict=True):
+                cols.scalar(f"reference/{name}", value)
+        self.log_params(cols)
+        cols.scalar("nmpc/cost", self.stats.cost[-1])
+        for name, value in self.stats.cost_terms[-1].items():
+            cols.scalar(f"nmpc/cost_terms/{name}", value)
+        cols.scalar("wall/nmpc_solve_ms", self.stats.solve_ms[-1])  # /wall/*: the only non-reproducible entities
+        cols.text("nmpc/status", self.stats.status[-1])
+
+    def log_params(self, cols: Columns) -> None:
+        """λ in force this cycle (every cycle, so it plots as steps), one plot per unit group."""
+        values = asdict(self.params)
+        for group, names in LAMBDA_GROUPS.items():
+            for name in names:
+                cols.scalar(f"lambda/{group}/{name}", values[name])
 
     def metrics(self, out_dir: Path | None = None, run: object = None) -> dict[str, Scalar]:
         """The solver's numbers for the episode's metrics.json (solve times are wall-clock)."""

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from pipeline.errors import InputError
+from pipeline.errors import InputError, first_line
 from pipeline.imu.log import ImuLog, SpeedReference, TimebasePolicy, clean_timebase
 
 if TYPE_CHECKING:  # pandas is imported by the CSV readers only: an episode writing its sim log needs none of it
@@ -395,9 +395,8 @@ def read_sim(path: Path, opts: Mapping) -> ImuLog:
         with np.load(path, allow_pickle=False) as npz:
             z = {k: npz[k] for k in npz.files}  # read every member now: a truncated file fails here
     except Exception as exc:
-        first = next((line for line in str(exc).splitlines() if line.strip()), type(exc).__name__)
-        raise InputError(f"{path}: not a readable simulator IMU log (.npz) ({type(exc).__name__}: {first[:120]})") \
-            from None
+        raise InputError(f"{path}: not a readable simulator IMU log (.npz) "
+                         f"({type(exc).__name__}: {first_line(exc, 120)})") from None
     missing = [k for k in ("t", "accel", "gyro") if k not in z]
     if missing:
         raise InputError(f"{path}: simulator IMU log lacks {missing} (has {sorted(z)})")

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 from omegaconf import DictConfig
 
-from pipeline.errors import InputError
+from pipeline.errors import InputError, first_line
 from pipeline.tracking.content import content_hash
 
 
@@ -23,8 +23,8 @@ def read_weights(path: Path) -> tuple[dict[str, np.ndarray], dict]:
         meta = json.loads(str(arrays.pop("meta")))
         n_in, hidden, blocks = int(meta["n_in"]), int(meta["hidden"]), int(meta["blocks"])
     except Exception as exc:
-        first = next((line for line in str(exc).splitlines() if line.strip()), "")
-        raise InputError(f"{path}: not a readable weights file ({type(exc).__name__}: {first[:120]})") from None
+        raise InputError(f"{path}: not a readable weights file ({type(exc).__name__}: {first_line(exc, 120)})") \
+            from None
     expected = {"in_mean": (n_in,), "in_std": (n_in,), "out_mean": (5,), "out_std": (5,), "W0": (hidden, n_in),
                 "b0": (hidden,), "W_head": (5, hidden), "b_head": (5,),
                 **{f"W{i}": (hidden, hidden) for i in range(1, blocks + 1)},

@@ -3,7 +3,6 @@ the adaptive controller, against the fixed NMPC's over the same stretch of terra
 robot covered in that window) on the same seed. It isolates what an edit does where it is made, which
 the whole-episode maxima blur. Reads each job's ``adaptation.jsonl`` and ``indicators.npz``."""
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +11,7 @@ import pandas as pd
 from pipeline.metrics.indicators import LABELS
 from pipeline.metrics.penalties import physical_terms
 from pipeline.metrics.statistics import improvement_pct, resample_indices
+from pipeline.results import INDICATORS_FILE, read_updates
 
 
 def _maxima(signals: dict, inside: np.ndarray) -> dict[str, float]:
@@ -27,21 +27,20 @@ def event_rows(runs: pd.DataFrame, scales: dict[str, float], window_s: float, me
     for r in runs[runs.method == method].itertuples():
         if (r.terrain, r.repeat) not in ref:
             continue
-        ours = dict(np.load(Path(r.job_dir) / "indicators.npz"))
-        theirs = dict(np.load(Path(ref[r.terrain, r.repeat]) / "indicators.npz"))
-        for line in (Path(r.job_dir) / "adaptation.jsonl").read_text().splitlines():
-            update = json.loads(line)
-            if update["t"] <= 0:
+        ours = dict(np.load(Path(r.job_dir) / INDICATORS_FILE))
+        theirs = dict(np.load(Path(ref[r.terrain, r.repeat]) / INDICATORS_FILE))
+        for update in read_updates(Path(r.job_dir)):
+            if update.t <= 0:
                 continue  # the first instruction, before the robot moves
-            inside = np.abs(ours["t"] - update["t"]) <= window_s
+            inside = np.abs(ours["t"] - update.t) <= window_s
             if not inside.any():
                 continue
             lo, hi = ours["x"][inside].min(), ours["x"][inside].max()
             there = (theirs["x"] >= lo) & (theirs["x"] <= hi)
             if not there.any():
                 continue
-            rows.append({"terrain": r.terrain, "repeat": r.repeat, "class": update["terrain"]["class"],
-                         "t": update["t"], "x_from": float(lo), "x_to": float(hi),
+            rows.append({"terrain": r.terrain, "repeat": r.repeat, "class": update.terrain["class"],
+                         "t": update.t, "x_from": float(lo), "x_to": float(hi),
                          "ours": physical_terms(_maxima(ours, inside), scales)["aggregate_physical"],
                          "theirs": physical_terms(_maxima(theirs, there), scales)["aggregate_physical"]})
     return pd.DataFrame(rows)

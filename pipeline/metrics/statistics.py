@@ -1,4 +1,5 @@
-"""Paired-bootstrap intervals (the comparison, the sensitivity probes, the event-aligned view).
+"""Paired-bootstrap intervals (the comparison, the sensitivity probes, the event-aligned view, the loss
+ablation's test windows, the NMPC bench's episodes).
 
 Episodes of two methods on the same seed are a pair. Resampling pairs — within each stratum (a
 terrain), as many as it holds — keeps the pairing, so an interval is that of the difference between
@@ -22,9 +23,15 @@ def resample_indices(strata: np.ndarray, resamples: int, seed: int) -> np.ndarra
     return idx
 
 
-def interval(samples: np.ndarray) -> list[float]:
+def bounds(samples: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The ``LEVEL`` percentile interval over the resamples (axis 0), elementwise for the axes behind it."""
     tail = 100 * (1 - LEVEL) / 2
-    lo, hi = np.percentile(samples, [tail, 100 - tail])
+    lo, hi = np.percentile(samples, [tail, 100 - tail], axis=0)
+    return lo, hi
+
+
+def interval(samples: np.ndarray) -> list[float]:
+    lo, hi = bounds(np.asarray(samples).ravel())
     return [float(lo), float(hi)]
 
 

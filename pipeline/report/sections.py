@@ -15,7 +15,15 @@ from pipeline.metrics.penalties import TERMS, physical_terms
 from pipeline.metrics.statistics import verdict
 from pipeline.params import STATE_NAMES
 from pipeline.report.page import Section
-from pipeline.results import read_metrics
+from pipeline.results import (
+    Update,
+    answer_counts,
+    llm_keys,
+    override_values,
+    read_metrics,
+    read_updates,
+    split_overrides,
+)
 from pipeline.tracking.discovery import Source
 
 
@@ -39,9 +47,9 @@ def _interval(stat: dict | None, unit: str = "") -> str:
         f"{stat['mean']:.3f} [{lo:.3f}, {hi:.3f}]"
 
 
-def comparison(src: Source | None, paper: DictConfig, regulator: str) -> tuple[Section, dict]:
-    """``regulator``: who answered the adaptive NMPC's prompts, in words. The comparison's episodes are the
-    ledger's first rows, in the order of its ``runs.csv``."""
+def comparison(src: Source | None, paper: DictConfig, regulator: str, rows: str) -> tuple[Section, dict]:
+    """``regulator``: who answered the adaptive NMPC's prompts, in words; ``rows``: the ledger rows of its
+    episodes."""
     s = Section("Comparison across terrains (Sec. V-D, Table II, eq. 20)")
     if src is None:
         return _missing(s, "python -m pipeline +experiment=compare"), {}
@@ -57,7 +65,7 @@ def comparison(src: Source | None, paper: DictConfig, regulator: str) -> tuple[S
                "a refused key: λ_{t−1} kept, so not the method named), with their repeats' pairs: "
                + ", ".join(f"{e['terrain']}/{e['method']} repeat {e['repeat']} ({e['adapt_errors']} error(s))"
                            for e in excluded) + ".")
-    s.text(f"Source: {src.line(f'1–{len(runs)}')}. {n} repeats per terrain and method; repeat r of every method "
+    s.text(f"Source: {src.line(rows)}. {n} repeats per terrain and method; repeat r of every method "
            "runs on the same episode seed (sensor noise, start pose), so methods are compared on paired seeds. "
            "Penalties are means over repeats; lower is better. *physical*: each indicator divided by a fixed "
            "reference scale (`compare.scales`), with its 90 % paired-bootstrap interval "
@@ -153,8 +161,8 @@ def best_trials(found: list[Source]) -> list[tuple[Source, Any, Any]]:
     return best
 
 
-def sweep(found: list[Source], compare_src: Source | None, first_row: int, regulator: str) -> Section:
-    """``first_row``: the ledger row of the first terrain's best trial (the ledger lists them in this order)."""
+def sweep(found: list[Source], compare_src: Source | None, numbers: list[int], regulator: str) -> Section:
+    """``numbers``: the ledger rows of the terrains' best trials, in ``best_trials``' order."""
     s = Section("λ sweeps: the black-box upper bound for adaptation (grid and Optuna)")
     if not found:
         return _missing(s, "python -m pipeline +experiment=sweep_optuna terrain=stairs_down")
@@ -168,9 +176,9 @@ def sweep(found: list[Source], compare_src: Source | None, first_row: int, regul
     rows = []
     for src, group, best in best_trials(found):
         terrain = best.terrain
-        lam = ", ".join(f"{k}={float(v):.3g}" for k, v in (o.removeprefix("controller.params.").split("=")
-                                                           for o in str(best.overrides).split()
-                                                           if o.startswith("controller.params.")))
+        lam = ", ".join(f"{k.removeprefix('controller.params.')}={float(v):.3g}"
+                        for k, v in override_values(split_overrides(best.overrides)).items()
+                        if k.startswith("controller.params."))
         kind = "optuna" if (src.directory / "optimization_results.yaml").exists() else "grid"
 
         def mean_of(method: str, terrain=terrain) -> float | None:
@@ -178,7 +186,7 @@ def sweep(found: list[Source], compare_src: Source | None, first_row: int, regul
             return float(sel.sweep_objective.mean()) if len(sel) and "sweep_objective" in sel else None
 
         rows.append([terrain, kind, len(group), float(best.sweep_objective), lam, mean_of("nmpc_adaptive"),
-                     mean_of("nmpc_fixed"), f"{first_row + len(rows)} / `{src.config_hash}`"])
+                     mean_of("nmpc_fixed"), f"{numbers[len(rows)]} / `{src.config_hash}`"])
     s.table(["terrain", "search", "runs", "best objective", "best λ", "adaptive (language)", "fixed (paper λ)",
              "ledger row / config hash"], rows)
     return s
@@ -237,8 +245,8 @@ def loss_search_lines(path: Path, used: dict) -> list[str]:
     trials = pd.read_csv(path)
 
     def weights(trial: Any) -> dict[str, float]:
-        return {k.removeprefix("model.loss."): float(v) for k, v in (o.split("=") for o in str(trial.overrides).split())
-                if k.startswith("model.loss.")}
+        return {k.removeprefix("model.loss."): float(v)
+                for k, v in override_values(split_overrides(trial.overrides)).items() if k.startswith("model.loss.")}
 
     def is_used(trial: Any) -> bool:
         return all(abs(float(used[k]) - v) <= 1e-3 * abs(v) for k, v in weights(trial).items())
@@ -361,22 +369,10 @@ def imu(src: Source | None) -> Section:
 
 
 
-def answer_counts(job_dir: Path) -> dict[str, int]:
-    """One episode's regulator passes (``adaptation.jsonl``): asked, valid (a JSON object of numbers, every key
-    in S, at least one, none outside its bounds), applied (λ changed), rejected by the gate, keys dropped,
-    transport errors."""
-    updates = _updates(job_dir)
-    changed = [bool(_changed(u)) for u in updates]
-    return {"asked": len(updates), "valid": sum(u["error"] is None and bool(u["edits"]) and not u["dropped"]
-                                                and not u["gate"].get("clipped") for u in updates),
-            "applied": sum(changed), "rejected": sum(bool(u["gate"].get("rejected")) for u in updates),
-            "dropped": sum(len(u["dropped"]) for u in updates), "errors": sum(u["error"] is not None for u in updates)}
-
-
-def _quote(s: Section, update: dict, record: dict) -> None:
+def _quote(s: Section, update: Update, record: dict) -> None:
     """One prompt → answer → gate outcome, in full."""
-    gate = {"edits": update["edits"], "dropped": update["dropped"], **update["gate"],
-            "changed (before, after)": _changed(update)}
+    gate = {"edits": update.edits, "dropped": update.dropped, **update.gate,
+            "changed (before, after)": {k: [update.before[k], v] for k, v in update.changed.items()}}
     usage = record["response"]["usage"]
     s.text(f"Prompt (key `{record['key'][:16]}…`, template `{record['request']['template_version']}`, "
            f"{usage.get('prompt_tokens', '?')} prompt tokens):")
@@ -389,30 +385,48 @@ def _quote(s: Section, update: dict, record: dict) -> None:
 
 
 def regulators(compare_src: Source | None, found: dict[str, Source | None], course: dict[str, Source | None],
-               compare: dict, seed: int, first_row: int, records: Path, bench: Path) -> Section:
+               compare: dict, seed: int, numbers: dict[str, str], records: Path, bench: Path) -> Section:
     """The adaptive NMPC under each regulator on the comparison's paired seeds: ``found`` maps a regulator
     (an ``llm`` group) to its ``+experiment=regulators`` multirun (the rule table's episodes are the
-    comparison's); ``course``: the generalisation course per regulator; ``first_row``: the ledger row of the
-    first regulator episode; ``records``: the committed cache records; ``bench``: ``stage=bench bench=llm``'s
+    comparison's); ``course``: the generalisation course per regulator; ``numbers``: each regulator's ledger
+    rows; ``records``: the committed cache records; ``bench``: ``stage=bench bench=llm``'s
     metrics.json, committed."""
     s = Section("Regulators side by side")
     if compare_src is None or not any(found.values()):
         return _missing(s, "python -m pipeline +experiment=regulators llm.cache.mode=record (make local-llm first)")
+    runs = regulator_runs(compare_src, found)
+    names = [name for name, src in found.items() if src is not None]
+    _regulator_comparison(s, runs, {n: numbers[n] for n in names}, compare, seed)
+    _regulator_courses(s, course)
+    bench_doc = json.loads(bench.read_text()) if bench.exists() else None
+    if bench_doc is not None:
+        _llm_bench(s, bench_doc)
+    for name in names:
+        _recorded_answers(s, name, list(runs[runs.method == name].job_dir), records, bench_doc)
+    return s
+
+
+def regulator_runs(compare_src: Source, found: dict[str, Source | None]) -> Any:
+    """One row per episode: the comparison's fixed and freeze-only rows, its adaptive rows as ``rules``, then
+    each found regulator's multirun (``method`` = the regulator's name)."""
     import pandas as pd
 
-    from pipeline.metrics.comparison import regulator_statistics, runs_of
+    from pipeline.metrics.comparison import runs_of
 
     base = pd.read_csv(compare_src.directory / "runs.csv")
     runs = [base[base.method.isin(["nmpc_fixed", "nmpc_freeze_only"])],
             base[base.method == "nmpc_adaptive"].assign(method="rules")]
-    rows_of: dict[str, str] = {}
-    for name, src in found.items():
-        if src is not None:
-            mine = runs_of(src.directory).assign(method=name)
-            rows_of[name] = f"{first_row}–{first_row + len(mine) - 1}"
-            first_row += len(mine)
-            runs.append(mine)
-    runs = pd.concat(runs, ignore_index=True)
+    runs += [runs_of(src.directory).assign(method=name) for name, src in found.items() if src is not None]
+    return pd.concat(runs, ignore_index=True)
+
+
+def _regulator_comparison(s: Section, runs: Any, rows_of: dict[str, str], compare: dict, seed: int) -> None:
+    """Per terrain and regulator: the physical aggregate with its interval, success and the answer counts;
+    then each language model against the rule table, the fixed NMPC and freeze-only, said plainly."""
+    import pandas as pd
+
+    from pipeline.metrics.comparison import regulator_statistics
+
     scales = {k: float(v) for k, v in compare["scales"].items()}
     cells, block = regulator_statistics(runs, scales, int(compare["bootstrap"]["resamples"]), seed)
     model = {name: str(r.llm_model) for name, r in runs.groupby("method").first().iterrows() if "llm_model" in r}
@@ -428,7 +442,7 @@ def regulators(compare_src: Source | None, found: dict[str, Source | None], cour
            "*applied*: the gate changed λ; *rejected*: the gate refused the whole update; *dropped*: keys or "
            "values the extraction removed.")
     asked = runs[~runs.method.isin(["nmpc_fixed", "nmpc_freeze_only"])]  # the rows with a regulator
-    counts_of = {j: answer_counts(Path(j)) for j in asked.job_dir}
+    counts_of = {j: answer_counts(read_updates(Path(j))) for j in asked.job_dir}
     table = []
     for terrain in dict.fromkeys(runs.terrain):
         for method in dict.fromkeys(runs.method):
@@ -460,12 +474,16 @@ def regulators(compare_src: Source | None, found: dict[str, Source | None], cour
                             "or lies below it)")
         if verdicts:
             s.text(f"**Said plainly**: with `{name}`, " + "; ".join(verdicts) + ".")
+
+
+def _regulator_courses(s: Section, course: dict[str, Source | None]) -> None:
+    """The generalisation course under each regulator: heights passed, the mean aggregate, the answer counts."""
     course_rows = []
     for name, src in course.items():
         if src is not None:
             heights = json.loads((src.directory / "per_height.json").read_text())
             scored = [h["aggregate_physical"] for h in heights if h["aggregate_physical"] is not None]
-            c = answer_counts(src.directory)
+            c = answer_counts(read_updates(src.directory))
             course_rows.append([name, f"{sum(bool(h['passed']) for h in heights)} of {len(heights)}",
                                 f"{np.mean(scored):.3f} ({len(scored)} heights)" if scored else "–", c["asked"],
                                 c["valid"], c["applied"], c["rejected"], c["dropped"]])
@@ -473,59 +491,50 @@ def regulators(compare_src: Source | None, found: dict[str, Source | None], cour
         s.text("The generalisation course (Sec. V-E) under each regulator: one episode each.")
         s.table(["regulator", "heights passed", "mean aggregate over heights (physical)", "asked", "valid",
                  "applied", "rejected", "dropped"], course_rows)
-    if bench.exists():
-        b = json.loads(bench.read_text())
-        s.text(f"`stage=bench bench=llm` ({b['runtime.runtime']}, {b['runtime.server.n_threads']} threads, alone on "
-               f"this machine): {b['contexts']} real prompts (the committed rule-table records' contexts) in each "
-               "template, with and without the editable set's JSON Schema. *keys in S*: one JSON object of numbers, "
-               "every key in S; *valid*: that, each value inside its bounds; *changes λ*: some value differs from "
-               "λ_{t−1}. The recorded configuration is "
-               f"`{b['recorded_configuration']}`.")
-        s.table(["template", "schema", "keys in S", "valid", "changes λ", "prompt tokens", "generated tokens",
-                 "latency (s)", "prefill (tokens/s)", "decode (tokens/s)"],
-                [[t, sch, b.get(f"{t}.{sch}.in_set_rate", "–"), b[f"{t}.{sch}.valid_rate"],
-                  b[f"{t}.{sch}.changes_rate"], int(b[f"{t}.{sch}.prompt_tokens_median"]),
-                  int(b[f"{t}.{sch}.completion_tokens_median"]), b[f"{t}.{sch}.latency_s_median"],
-                  b[f"{t}.{sch}.prefill_tok_s_median"], b[f"{t}.{sch}.decode_tok_s_median"]]
-                 for t in ("full", "compact") for sch in ("free", "schema") if f"{t}.{sch}.valid_rate" in b])
-    for name in rows_of:
-        jobs = list(runs[runs.method == name].job_dir)
-        keys = [k for j in jobs for k in _keys(Path(j))]
-        recs = [json.loads((records / f"{k}.json").read_text()) for k in dict.fromkeys(keys)
-                if (records / f"{k}.json").exists()]
-        if not recs:
-            continue
-        lat = np.array([r["meta"]["latency_s"] for r in recs])
-        tokens = [r["response"]["usage"] for r in recs]
-        runtime = recs[0]["meta"].get("runtime", {})
-        hit = json.loads(bench.read_text())["cache_hit_ms"] if bench.exists() else None
-        s.text(f"`{name}`'s {len(recs)} recorded answers ({runtime.get('runtime', '?')}, model file "
-               f"`{runtime.get('model_file', '?')}`, SHA-256 `{runtime.get('model_sha256', '?')[:16]}…`): latency "
-               f"median {np.median(lat):.1f} s (range {lat.min():.1f}–{lat.max():.1f} s), median "
-               f"{np.median([t.get('prompt_tokens', 0) for t in tokens]):.0f} prompt and "
-               f"{np.median([t.get('completion_tokens', 0) for t in tokens]):.0f} generated tokens; a cache hit "
-               + (f"takes {hit:.3g} ms (`stage=bench bench=llm`), {1e3 * np.median(lat) / hit:,.0f}× faster."
-                  if hit else "is timed by `stage=bench bench=llm` (not run)."))
-        by_key = {r["key"]: r for r in recs}
-        passes = [u for j in jobs for u in _updates(Path(j)) if u["key"] in by_key]
-        changed = [u for u in passes if _changed(u)]
-        quoted = next(((u, by_key[u["key"]]) for u in changed or passes), None)  # one that changed λ, if any
-        if quoted:
-            s.text(f"One of `{name}`'s passes, quoted in full (terrain class `{quoted[0]['terrain']['class']}`, "
-                   f"t = {quoted[0]['t']:.1f} s):")
-            _quote(s, *quoted)
-    return s
 
 
-def _changed(update: dict) -> dict[str, list[float]]:
-    """The parameters a logged pass changed: name → [before, after] (``Update.changed``, read from its JSON)."""
-    return {k: [v, update["after"][k]] for k, v in update["before"].items() if update["after"][k] != v}
+def _llm_bench(s: Section, b: dict) -> None:
+    """``stage=bench bench=llm``'s table: each template with and without the schema, on real prompts."""
+    s.text(f"`stage=bench bench=llm` ({b['runtime.runtime']}, {b['runtime.server.n_threads']} threads, alone on "
+           f"this machine): {b['contexts']} real prompts (the committed rule-table records' contexts) in each "
+           "template, with and without the editable set's JSON Schema. *keys in S*: one JSON object of numbers, "
+           "every key in S; *valid*: that, each value inside its bounds; *changes λ*: some value differs from "
+           "λ_{t−1}. The recorded configuration is "
+           f"`{b['recorded_configuration']}`.")
+    s.table(["template", "schema", "keys in S", "valid", "changes λ", "prompt tokens", "generated tokens",
+             "latency (s)", "prefill (tokens/s)", "decode (tokens/s)"],
+            [[t, sch, b.get(f"{t}.{sch}.in_set_rate", "–"), b[f"{t}.{sch}.valid_rate"],
+              b[f"{t}.{sch}.changes_rate"], int(b[f"{t}.{sch}.prompt_tokens_median"]),
+              int(b[f"{t}.{sch}.completion_tokens_median"]), b[f"{t}.{sch}.latency_s_median"],
+              b[f"{t}.{sch}.prefill_tok_s_median"], b[f"{t}.{sch}.decode_tok_s_median"]]
+             for t in ("full", "compact") for sch in ("free", "schema") if f"{t}.{sch}.valid_rate" in b])
 
 
-def _updates(job_dir: Path) -> list[dict]:
-    path = job_dir / "adaptation.jsonl"
-    return [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
+def _recorded_answers(s: Section, name: str, jobs: list[str], records: Path, bench: dict | None) -> None:
+    """A regulator's recorded answers (latency, tokens, what answered them), and one pass quoted in full."""
+    keys = [k for j in jobs for k in llm_keys(Path(j))]
+    recs = [json.loads((records / f"{k}.json").read_text()) for k in dict.fromkeys(keys)
+            if (records / f"{k}.json").exists()]
+    if not recs:
+        return
+    lat = np.array([r["meta"]["latency_s"] for r in recs])
+    tokens = [r["response"]["usage"] for r in recs]
+    runtime = recs[0]["meta"].get("runtime", {})
+    hit = bench["cache_hit_ms"] if bench is not None else None
+    s.text(f"`{name}`'s {len(recs)} recorded answers ({runtime.get('runtime', '?')}, model file "
+           f"`{runtime.get('model_file', '?')}`, SHA-256 `{runtime.get('model_sha256', '?')[:16]}…`): latency "
+           f"median {np.median(lat):.1f} s (range {lat.min():.1f}–{lat.max():.1f} s), median "
+           f"{np.median([t.get('prompt_tokens', 0) for t in tokens]):.0f} prompt and "
+           f"{np.median([t.get('completion_tokens', 0) for t in tokens]):.0f} generated tokens; a cache hit "
+           + (f"takes {hit:.3g} ms (`stage=bench bench=llm`), {1e3 * np.median(lat) / hit:,.0f}× faster."
+              if hit else "is timed by `stage=bench bench=llm` (not run)."))
+    by_key = {r["key"]: r for r in recs}
+    passes = [u for j in jobs for u in read_updates(Path(j)) if u.key in by_key]
+    changed = [u for u in passes if u.changed]
+    quoted = next(((u, by_key[u.key]) for u in changed or passes), None)  # one that changed λ, if any
+    if quoted:
+        s.text(f"One of `{name}`'s passes, quoted in full (terrain class `{quoted[0].terrain['class']}`, "
+               f"t = {quoted[0].t:.1f} s):")
+        _quote(s, *quoted)
 
 
-def _keys(job_dir: Path) -> list[str]:
-    return [u["key"] for u in _updates(job_dir) if u["key"]]

@@ -116,10 +116,9 @@ class TrackedRobotEnv(gym.Env):
         return float(-w["stall"] * stalled - w["height"] * lifted - w["pitch"] * pitch ** 2 - w["roll"] * obs.roll ** 2
                      - self.rate_weights @ rates)
 
-    def step(self, action):
-        u = self.policy.command(action)
-        before = self.last
-        self.last = obs = self.episode.step(u)
+    def outcome(self, before: Observation, obs: Observation) -> tuple[float, bool, bool, dict]:
+        """The step from ``before`` to ``obs`` just taken: (reward with the terminal terms, terminated,
+        truncated, info). Called once a step, in order (the stall term keeps a window of x)."""
         w = self.reward_weights
         reward = self.reward(before, obs)
         terminated = self.episode.success or self.episode.tipped
@@ -129,7 +128,12 @@ class TrackedRobotEnv(gym.Env):
             reward -= w["rollover"]
         truncated = not terminated and self.episode.done
         info = {"success": bool(self.episode.success), "tipped": bool(self.episode.tipped), "x": float(obs.state[0])}
-        return self.policy.observe(obs), float(reward), bool(terminated), bool(truncated), info
+        return float(reward), bool(terminated), bool(truncated), info
+
+    def step(self, action):
+        before = self.last
+        self.last = obs = self.episode.step(self.policy.command(action))
+        return self.policy.observe(obs), *self.outcome(before, obs)
 
     def render(self) -> np.ndarray | None:
         """An RGB frame (height × width × 3, uint8) of the robot from its left side, 2.5 m away."""

@@ -5,15 +5,22 @@ data generation, the benchmarks and the tests.
 A controller of a stage's episode is a ``Controller``: ``__call__`` (observation → command), ``log``
 (what it did this cycle, into the episode's Rerun recording) and ``metrics`` (its own numbers for
 metrics.json, and its artifacts in the job folder and MLflow run). The loop never asks which kind it is.
+A ``TunableController`` is one whose λ an outer loop edits between cycles (the adaptive NMPC's inner NMPC).
 """
+
+from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
+from pipeline.params import NmpcParams
 from pipeline.sim.episode import Episode, Observation
+
+if TYPE_CHECKING:  # the Rerun SDK loads with the recording, not with every episode loop (datagen's)
+    from pipeline.tracking.rerun import Columns
 
 
 class Controller:
@@ -22,12 +29,33 @@ class Controller:
     def __call__(self, obs: Observation) -> np.ndarray:
         raise NotImplementedError
 
-    def log(self, cols: Any) -> None:
-        """This cycle's own entities in the recording (``tracking.rerun.Columns``); none by default."""
+    def log(self, cols: Columns) -> None:
+        """This cycle's own entities in the recording; none by default."""
 
     def metrics(self, out_dir: Path, run: Any) -> dict[str, Any]:
         """Its numbers at the end of the episode (and its artifacts under ``out_dir``/``run``); none by default."""
         return {}
+
+
+class TunableController(Protocol):
+    """A ``Controller`` with λ (Algorithm 1): ``params`` in force, ``set_params`` for a guarded update,
+    ``hold`` for the frozen cycle it is applied in, ``u_prev`` the command in force (for the prompt) and
+    ``log_params`` to record λ on a cycle it did not solve."""
+
+    params: NmpcParams
+    u_prev: np.ndarray
+
+    def __call__(self, obs: Observation) -> np.ndarray: ...
+
+    def set_params(self, params: NmpcParams) -> None: ...
+
+    def hold(self) -> np.ndarray: ...
+
+    def log(self, cols: Columns) -> None: ...
+
+    def log_params(self, cols: Columns) -> None: ...
+
+    def metrics(self, out_dir: Path, run: Any) -> dict[str, Any]: ...
 
 
 Command = Callable[[Observation], np.ndarray]

@@ -1,9 +1,8 @@
 """An episode in Rerun, on the ``sim_time`` timeline: terrain, robot links, lidar cloud, height
 sequence, task state, commands and IMU. Logged next to the episode loop (``log_step``, held as columns
-and sent in batches: ``tracking.rerun.Columns``) and once at the end at IMU rate (``log_imu``)."""
-
-import json
-from dataclasses import asdict
+and sent in batches: ``tracking.rerun.Columns``) and once at the end at IMU rate (``log_imu``). A controller
+logs its own entities where it computes them (``Controller.log``: the NMPC's plan, cost and λ; the
+adaptation's prompt, answer and gate outcome); ``views`` lays them all out."""
 
 import numpy as np
 import rerun as rr
@@ -98,44 +97,6 @@ def log_step(cols: Columns, episode: Episode, obs: Observation, u: np.ndarray) -
     for name, value in zip(INPUT_NAMES, u, strict=True):
         cols.scalar(f"command/{name}", value)
     cols.scalar("contact/chassis_impulse", obs.chassis_impulse)
-
-
-def log_lambda(cols: Columns, values: dict[str, float]) -> None:
-    """λ in force this cycle (every cycle, so it plots as steps), one plot per unit group."""
-    for group, names in LAMBDA_GROUPS.items():
-        for name in names:
-            cols.scalar(f"lambda/{group}/{name}", values[name])
-
-
-def log_plan(cols: Columns, mpc) -> None:
-    """The NMPC cycle just solved: predicted horizon and references (x–z paths), the next stage's
-    reference per state, cost and its terms, solve time, status, λ."""
-    if mpc.predicted is not None:
-        path = np.column_stack([mpc.predicted[:, 0], np.zeros(len(mpc.predicted)), mpc.predicted[:, 1]])
-        cols.strip("world/nmpc/predicted", path, 0.008, (0, 200, 255))
-    if mpc.s_ref is not None:
-        ref = mpc.s_ref
-        cols.strip("world/nmpc/reference", np.column_stack([ref[:, 0], np.zeros(len(ref)), ref[:, 1]]),
-                   0.006, (255, 0, 200))
-        for name, value in zip(STATE_NAMES, ref[1], strict=True):
-            cols.scalar(f"reference/{name}", value)
-    log_lambda(cols, asdict(mpc.params))
-    cols.scalar("nmpc/cost", mpc.stats.cost[-1])
-    for name, value in mpc.stats.cost_terms[-1].items():
-        cols.scalar(f"nmpc/cost_terms/{name}", value)
-    cols.scalar("wall/nmpc_solve_ms", mpc.stats.solve_ms[-1])  # /wall/*: the only non-reproducible entities
-    cols.text("nmpc/status", mpc.stats.status[-1])
-
-
-def log_update(cols: Columns, update) -> None:
-    """A language-guided update (a frozen cycle): the prompt's instruction and terrain context, the answer
-    and the gate's outcome."""
-    cols.text("adapt/1_prompt", f"{update.instruction} | terrain {json.dumps(update.terrain)}")
-    # not whether the answer came from the cache: a recording run and its replay give the same recording
-    cols.text("adapt/2_answer", f"{update.key[:12]}: {update.response[:2000]}")
-    outcome = update.error or update.gate.get("rejected") or f"applied {update.changed}"
-    cols.text("adapt/3_gate", str(outcome), level="WARN" if update.error or not update.changed else "INFO")
-    cols.text("nmpc/status", "frozen: λ update")
 
 
 def log_imu(rec: rr.RecordingStream, log: EpisodeLog) -> None:

@@ -25,6 +25,7 @@ from pipeline.kinematics.dataset import Dataset
 from pipeline.kinematics.evaluation import rollout, windows
 from pipeline.kinematics.figures import plot_rmse, plot_trajectories
 from pipeline.kinematics.training import train
+from pipeline.metrics.statistics import bounds, interval, resample_indices
 from pipeline.params import STATE_NAMES
 from pipeline.progress import Progress
 from pipeline.results import Scalar
@@ -67,8 +68,7 @@ def _fit(job: tuple) -> tuple[str, int, object, dict, np.ndarray]:
 
 def bootstrap_rmse(sq: dict[str, list[np.ndarray]], resamples: int, seed: int) -> dict[str, np.ndarray]:
     """{variant: (B, H, 5)} RMSE, mean over seeds, for B resamples of the test windows (shared by all)."""
-    n = next(iter(sq.values()))[0].shape[0]
-    idx = np.random.default_rng(seed).integers(0, n, (resamples, n))
+    idx = resample_indices(np.zeros(next(iter(sq.values()))[0].shape[0]), resamples, seed)
     return {v: np.mean([np.sqrt(e[idx].mean(1)) for e in runs], 0) for v, runs in sq.items()}
 
 
@@ -100,13 +100,13 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     per_seed = {v: np.sqrt(np.stack(runs).mean(1)) for v, runs in sq.items()}  # (seeds, H, 5)
     table: dict = {}
     for v in sq:
-        lo, hi = np.percentile(boot[v], [5, 95], axis=0)
+        lo, hi = bounds(boot[v])
         table[v] = {c: {"mean": per_seed[v].mean(0)[:, i].tolist(), "std": per_seed[v].std(0)[:, i].tolist(),
                         "ci90": [[float(x), float(y)] for x, y in zip(lo[:, i], hi[:, i], strict=True)]}
                     for i, c in enumerate(STATE_NAMES)}
     # paired step-H differences against Type 3 (negative: the variant predicts better than Type 3)
     vs_type3 = {v: {c: {"mean": float(per_seed[v].mean(0)[-1, i] - per_seed["3"].mean(0)[-1, i]),
-                        "ci90": [float(x) for x in np.percentile(boot[v][:, -1, i] - boot["3"][:, -1, i], [5, 95])]}
+                        "ci90": interval(boot[v][:, -1, i] - boot["3"][:, -1, i])}
                     for i, c in enumerate(STATE_NAMES)} for v in sq if v != "3"}
     card = data.card
     splits = {"train": {"episodes": len(np.unique(train_data.arrays["episode"])), "samples": train_data.n},

@@ -15,7 +15,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from pipeline.errors import InputError
 from pipeline.metrics.comparison import runs_of, write_comparison, write_sensitivity
-from pipeline.results import Scalar
+from pipeline.results import Scalar, override_values, split_overrides
 from pipeline.tracking import mlflow as tracking
 from pipeline.tracking.mlflow import MlflowRun
 
@@ -70,7 +70,8 @@ class SensitivityCallback(Callback):
     def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
         sweep_dir = Path(config.hydra.sweep.dir)
         runs = runs_of(sweep_dir)
-        runs["probe"] = runs["overrides"].str.extract(r"controller\.oracle_keys=(\[[^\]]*\])", expand=False)
+        runs["probe"] = [override_values(split_overrides(cell)).get("controller.oracle_keys")
+                         for cell in runs["overrides"]]
         runs["oracle_class"] = str(config.controller.oracle_class)
         _, paths = write_sensitivity(runs, compare_config(config)["scales"], int(config.compare.bootstrap.resamples),
                                      int(config.seed), sweep_dir / "sensitivity")

@@ -16,7 +16,7 @@ from pipeline.imu.readers import write_sim_log
 from pipeline.metrics.indicators import indicator_signals, raw_indicators
 from pipeline.metrics.penalties import run_penalty
 from pipeline.progress import Progress
-from pipeline.results import Scalar
+from pipeline.results import INDICATORS_FILE, Scalar
 from pipeline.sim import recording
 from pipeline.sim.episode import Episode, Observation
 from pipeline.sim.loop import Controller, drive
@@ -77,7 +77,7 @@ def make_controller(cfg: DictConfig, out_dir: Path | None = None) -> Controller:
         regulator = LanguageRegulator(cfg.llm, cfg.adapt, float(cfg.sim.control_dt),
                                       float(cfg.controller.terminal_scale), out_dir)
         return AdaptiveNmpc(neural_mpc(cfg), regulator, cfg.controller.guidance, cfg.adapt,
-                            float(cfg.robot.track.wheel_base), footprint_reach(cfg.robot))
+                            float(cfg.sim.sensing.d_m), float(cfg.robot.track.wheel_base), footprint_reach(cfg.robot))
     raise ConfigError(f"controller.kind={kind!r} is not a controller; available: geometric, nmpc_fixed, "
                       "nmpc_oracle, nmpc_adaptive, ppo")
 
@@ -138,7 +138,7 @@ def run_episode(cfg: DictConfig, out_dir: Path, run: MlflowRun, terrain_cfg: Dic
             "t", "state", "command", "height_sequence", "history", "rates", "chassis_impulse")})
         write_sim_log(out_dir / "imu.npz", log["imu_t"], log["imu"][:, :3], log["imu"][:, 3:], log["true_speed"])
         # the indicators' signals against time and x at IMU rate: windows of an episode (the event-aligned view)
-        np.savez_compressed(out_dir / "indicators.npz", t=log["imu_t"],
+        np.savez_compressed(out_dir / INDICATORS_FILE, t=log["imu_t"],
                             x=np.interp(log["imu_t"], log["t"], log["state"][:, 0]), **indicator_signals(log))
         success, tipped, sim_t = episode.success, episode.tipped, episode.t
     metrics: dict[str, Scalar] = {

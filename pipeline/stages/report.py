@@ -22,7 +22,7 @@ from pipeline.errors import InputError
 from pipeline.kinematics.dataset import terrain_ranges
 from pipeline.report import sections as report_sections
 from pipeline.report.page import Section, write
-from pipeline.results import Scalar, iter_ledger, read_metrics, sweep_rows, write_ledger
+from pipeline.results import Scalar, iter_ledger, ledger_numbers, read_metrics, span, sweep_rows, write_ledger
 from pipeline.stages.compare import compare_config
 from pipeline.tracking.discovery import Source, latest_comparison, latest_regulator_sweep, latest_stage, sweeps
 from pipeline.tracking.ledger import episode_row
@@ -135,19 +135,22 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
         raise InputError(why)
     exported, pruned = commit_records(cfg, rows)  # first: the regulators section reads the records
     regulator = regulator_words([r for r in rows if r["llm"] not in others])
-    compare_section, summary = report_sections.comparison(sources["compare"], paper, regulator)
-    generalize_row = sum(r["section"] == "comparison" for r in rows) + 1  # the ledger's order: ledger_rows
-    first_regulator_row = next((i for i, r in enumerate(rows, 1) if r["section"] == "regulators"), len(rows) + 1)
+    compare_section, summary = report_sections.comparison(sources["compare"], paper, regulator,
+                                                          span(ledger_numbers(rows, section="comparison")))
+    generalize_row = next(iter(ledger_numbers(rows, section="generalization")), 0)  # the comparison regulator's
     ablation_section, ablation = report_sections.ablation(sources["ablation"], paper, Path(cfg.report.loss_search))
     sections = [compare_section, report_sections.sensitivity(Path(cfg.report.sensitivity)),
-                report_sections.sweep(found_sweeps, sources["compare"], generalize_row + 1, regulator),
+                report_sections.sweep(found_sweeps, sources["compare"], ledger_numbers(rows, section="sweep"),
+                                      regulator),
                 report_sections.generalization(sources["generalize"], paper, generalize_row, regulator,
                                                trained_heights(cfg.data)),
                 ablation_section,
                 report_sections.ppo(sources["train_ppo"], cfg.ppo, paper), report_sections.imu(sources["imu"]),
                 report_sections.regulators(sources["compare"], found_regulators,
                                            {"rules": sources["generalize"], **courses}, compare_config(cfg),
-                                           int(cfg.seed), first_regulator_row, Path(cfg.report.llm_records),
+                                           int(cfg.seed),
+                                           {n: span(ledger_numbers(rows, section="regulators", llm=n)) for n in others},
+                                           Path(cfg.report.llm_records),
                                            Path(cfg.report.bench_llm))]
     now = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
     intro = Section("About this report")

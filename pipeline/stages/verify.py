@@ -27,7 +27,7 @@ from pipeline.adapt.cache import CacheMiss
 from pipeline.baselines.ppo import store_dir as policy_dir
 from pipeline.baselines.ppo import untrusted_checkpoint
 from pipeline.checks import check as check_config
-from pipeline.errors import ConfigError, PipelineError
+from pipeline.errors import ConfigError, PipelineError, first_line
 from pipeline.kinematics import dataset as ds
 from pipeline.kinematics.weights import weights_path
 from pipeline.progress import Progress
@@ -38,11 +38,12 @@ from pipeline.results import (
     is_wall_clock,
     iter_ledger,
     ledger_cell,
+    llm_keys,
     write_metrics,
     write_table,
 )
 from pipeline.stages import run_stage
-from pipeline.tracking.ledger import SECTION_STAGE, llm_keys, rerun_overrides
+from pipeline.tracking.ledger import SECTION_STAGE, rerun_overrides
 from pipeline.tracking.mlflow import MlflowRun
 
 log = logging.getLogger(__name__)
@@ -81,7 +82,7 @@ def row_config(number: int, overrides: list[str]) -> DictConfig:
         if why := untrusted_checkpoint(cfg):  # refused before any file of the row is opened
             raise ConfigError(why)
     except (HydraException, PipelineError) as exc:
-        raise ConfigError(f"ledger row {number}: {str(exc).splitlines()[0] if str(exc) else exc!r}") from None
+        raise ConfigError(f"ledger row {number}: {first_line(exc, 1000)}") from None
     return cfg
 
 

@@ -9,11 +9,12 @@ changing ``data.workers``, keeps every dataset, model, policy and config hash.
 """
 
 import hashlib
-import json
 from collections.abc import Iterable
 from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
+
+from pipeline.results import canonical_json
 
 STORAGE_KEYS = frozenset({"store", "dir", "build_dir", "local_dir", "records", "llm_records", "root", "shared",
                           "sweep_dir"})
@@ -40,5 +41,5 @@ def content_hash(cfg: DictConfig, include: Iterable[str], exclude: Iterable[str]
     for key in include:
         node = OmegaConf.select(cfg, key, throw_on_missing=True)
         doc[key] = OmegaConf.to_container(node, resolve=True) if OmegaConf.is_config(node) else node
-    text = json.dumps(_relocatable(doc, root, "", frozenset(exclude)), sort_keys=True, separators=(",", ":"))
+    text = canonical_json(_relocatable(doc, root, "", frozenset(exclude)), normalise=False)
     return hashlib.sha256(text.encode()).hexdigest()[:12]

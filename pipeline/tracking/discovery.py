@@ -5,6 +5,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from pipeline.results import override_values, split_overrides
+
 
 @dataclass(frozen=True)
 class Source:
@@ -66,14 +68,15 @@ def latest_comparison(client: Any, exp_id: str) -> Source | None:
     return max(candidates, key=lambda s: s.started) if candidates else None
 
 
-def _summary_overrides(sweep_dir: Path) -> list[str]:
+def _summary_overrides(sweep_dir: Path) -> list[dict[str, str]]:
+    """Each job's overrides ({key: value}) from the multirun's ``summary.csv`` (``results.sweep_rows``)."""
     import csv
 
     summary = sweep_dir / "summary.csv"
     if not summary.exists():
         return []
     with summary.open() as f:
-        return [row.get("overrides", "") for row in csv.DictReader(f)]
+        return [override_values(split_overrides(row.get("overrides", ""))) for row in csv.DictReader(f)]
 
 
 def latest_regulator_sweep(client: Any, exp_id: str, llm: str) -> Source | None:
@@ -81,23 +84,17 @@ def latest_regulator_sweep(client: Any, exp_id: str, llm: str) -> Source | None:
     for r in control_multiruns(client, exp_id):
         sweep_dir = Path(r.data.tags.get("hydra.sweep_dir", ""))
         overrides = _summary_overrides(sweep_dir)
-        if overrides and all(f"llm={llm}" in o.split() for o in overrides):
+        if overrides and all(o.get("llm") == llm for o in overrides):
             return Source(r.info.run_id, r.data.tags.get("config_hash", "?"), sweep_dir, r.info.start_time)
     return None
 
 
 def sweeps(client: Any, exp_id: str) -> list[Source]:
     """Finished λ sweeps (multiruns over ``controller.params``), newest first."""
-    import csv
-
-    parents = control_multiruns(client, exp_id)
     found = []
-    for r in parents:
-        summary = Path(r.data.tags.get("hydra.sweep_dir", "")) / "summary.csv"
-        if summary.exists():
-            with summary.open() as f:
-                if any("controller.params." in row.get("overrides", "") for row in csv.DictReader(f)):
-                    found.append(Source(r.info.run_id, r.data.tags.get("config_hash", "?"), summary.parent,
-                                        r.info.start_time))
+    for r in control_multiruns(client, exp_id):
+        sweep_dir = Path(r.data.tags.get("hydra.sweep_dir", ""))
+        if any(k.lstrip("+").startswith("controller.params.") for job in _summary_overrides(sweep_dir) for k in job):
+            found.append(Source(r.info.run_id, r.data.tags.get("config_hash", "?"), sweep_dir, r.info.start_time))
     return found
 

@@ -13,7 +13,7 @@ import yaml
 
 from pipeline import CONF_DIR
 from pipeline.errors import InputError
-from pipeline.results import read_metrics
+from pipeline.results import llm_keys, read_metrics
 
 SECTION_STAGE = {"comparison": "control", "sweep": "control", "generalization": "generalize", "regulators": "control"}
 # Overrides the ledger's own columns carry, and those that only say where things are stored, logged or served.
@@ -51,11 +51,6 @@ def _hydra_dir(job_dir: Path) -> Path:
         if (d / ".hydra" / "hydra.yaml").exists():
             return d / ".hydra"
     raise InputError(f"{job_dir}: no .hydra/hydra.yaml beside the job (was it a Hydra job?)")
-
-
-def llm_keys(job_dir: Path) -> list[str]:
-    path = job_dir / "adaptation.jsonl"
-    return [k for line in path.read_text().splitlines() if (k := json.loads(line)["key"])] if path.exists() else []
 
 
 def episode_row(job_dir: Path, section: str) -> dict[str, object]:

@@ -20,7 +20,7 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 
 from pipeline import timing
-from pipeline.errors import InputError, redact
+from pipeline.errors import InputError, first_line, redact
 from pipeline.results import Scalar
 from pipeline.tracking.content import content_hash
 
@@ -81,9 +81,8 @@ def ensure_experiment(cfg: DictConfig) -> tuple[Any, str]:
         client = _client(cfg)
         exp = client.get_experiment_by_name(name)
     except Exception as exc:
-        first = next((line for line in str(exc).splitlines() if line.strip()), type(exc).__name__)
         raise InputError(f"tracking.mlflow.uri={tracking_uri(cfg)}: the tracking store does not answer "
-                         f"({type(exc).__name__}: {first[:160]})") from None
+                         f"({type(exc).__name__}: {first_line(exc)})") from None
     if exp is not None:
         return client, exp.experiment_id
     uri = tracking_uri(cfg)

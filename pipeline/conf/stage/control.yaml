@@ -3,4 +3,4 @@ name: control
 # Tracking and the end-of-job summary (pipeline.tracking.mlflow, pipeline.results.summary):
 run_name: control/${controller.name}/${terrain.name}/s${seed}-r${repeat}
 tracked_groups: [sim, robot, terrain, controller, compare]   # config groups logged as MLflow params, with the controller's own
-headline: [success, time_to_goal_s, final_x, penalty_physical, max_abs_pitch, max_abs_az, nmpc_solve_ms_median, adapt_updates]   # metrics (fnmatch patterns) the summary shows first
+headline: [success, time_to_goal_s, final_x, penalty_physical, max_abs_pitch, max_abs_az, wall_solve_ms_median, adapt_applied]   # metrics (fnmatch patterns) the summary shows first
