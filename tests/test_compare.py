@@ -89,6 +89,17 @@ def test_paired_intervals_resolve_a_shared_noise_effect_and_cover_zero_without_o
 
 
 @pytest.mark.long(seconds=50)
+def test_the_interval_is_the_5th_to_95th_percentile_elementwise() -> None:
+    """One interval for every caller: a vector of resamples, or resamples × cells (the ablation's)."""
+    from pipeline.metrics.statistics import bounds, interval, resample_indices
+
+    assert interval(np.arange(101.0)) == [5.0, 95.0]
+    lo, hi = bounds(np.stack([np.arange(101.0), 2 * np.arange(101.0)], -1))
+    assert lo.tolist() == [5.0, 10.0] and hi.tolist() == [95.0, 190.0]
+    idx = resample_indices(np.array(["a", "a", "b", "b", "b"]), 50, 0)
+    assert set(idx[:, :2].ravel()) <= {0, 1} and set(idx[:, 2:].ravel()) <= {2, 3, 4}
+
+
 def test_a_tiny_comparison_multirun_writes_the_table_and_json(tmp_path, mlflow_db, trained_weights) -> None:
     proc = run_cli("+experiment=compare", "terrain=block", "controller=geometric,nmpc_fixed,nmpc_adaptive",
                    "repeat=0,1", f"model.weights={trained_weights}", SHORT_EPISODE, f"hydra.sweep.dir={tmp_path}",

@@ -25,7 +25,7 @@ def resample_indices(strata: np.ndarray, resamples: int, seed: int) -> np.ndarra
 
 def bounds(samples: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The ``LEVEL`` percentile interval over the resamples (axis 0), elementwise for the axes behind it."""
-    tail = 100 * (1 - LEVEL) / 2
+    tail = round(50 * (1 - LEVEL), 9)  # 5 %, exactly: 100 (1 − 0.9) / 2 is 4.999… in floating point
     lo, hi = np.percentile(samples, [tail, 100 - tail], axis=0)
     return lo, hi
 
