@@ -14,9 +14,8 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 from pipeline import timing
-from pipeline.checks import check
 from pipeline.results import METRICS_FILE, Scalar, headline_keys, is_wall_clock, write_timing
-from pipeline.stages import record, run_stage
+from pipeline.stages import check_job, record, run_stage
 from pipeline.tracking.callbacks import sweep_dir_if_multirun
 from pipeline.tracking.mlflow import MlflowRun, config_hash, git_state, job_run, tracking_uri
 
@@ -37,7 +36,7 @@ def run_all(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]
 
 
 def run_job(cfg: DictConfig) -> dict[str, Scalar]:
-    check(cfg)  # before any run is opened: a bad value ends here, in one line naming its key
+    check_job(cfg)  # before any run is opened: a bad value ends here, in one line naming its key
     out_dir = Path(HydraConfig.get().runtime.output_dir)
     name, sweep_dir, t0 = cfg.stage.name, sweep_dir_if_multirun(), time.monotonic()
     try:

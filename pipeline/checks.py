@@ -10,7 +10,6 @@ from omegaconf import DictConfig, OmegaConf
 from pipeline.errors import SECRET, ConfigError
 
 Rule = tuple[str, type, Callable[[float], bool], str]
-MAX_HORIZON = 200  # stages: the condensed QP's memory grows with H² (H = 10,000 asked for 596 GiB)
 POSITIVE, NON_NEGATIVE = (lambda v: v > 0, "> 0"), (lambda v: v >= 0, "≥ 0")
 RULES: list[Rule] = [
     ("seed", int, *NON_NEGATIVE), ("repeat", int, *NON_NEGATIVE),
@@ -20,12 +19,10 @@ RULES: list[Rule] = [
     ("terrain.height", float, *POSITIVE), ("terrain.length", float, *POSITIVE),
     ("sim.physics_hz", float, *POSITIVE), ("sim.lidar.rays_per_fan", int, lambda v: v >= 1, "≥ 1"),
     ("terrain.goal_x", float, lambda v: True, "finite"),
-    ("controller.horizon", int, lambda v: 1 <= v <= MAX_HORIZON, f"in [1, {MAX_HORIZON}]"),
     ("verify.limit", int, lambda v: v >= 1, "≥ 1 (null: every row)"), ("verify.row_timeout_s", float, *POSITIVE),
     ("llm.timeout_s", float, *POSITIVE), ("llm.deadline_s", float, *POSITIVE), ("llm.max_retries", int, *NON_NEGATIVE),
     ("data.samples", int, *POSITIVE), ("data.workers", int, lambda v: v >= 1, "≥ 1"),
 ]
-CHOICES = {"controller.solver.qp": ("daqp", "qrqp", "qpoases", "osqp")}
 
 
 def _number(key: str, value: object, kind: type) -> float:
@@ -42,10 +39,6 @@ def check(cfg: DictConfig) -> None:
         value = OmegaConf.select(cfg, key, default=None)
         if value is not None and not ok(_number(key, value, kind)):
             raise ConfigError(f"{key}={value!r}: must be {expected}")
-    for key, allowed in CHOICES.items():
-        value = OmegaConf.select(cfg, key, default=None)
-        if value is not None and value not in allowed:
-            raise ConfigError(f"{key}={value!r}: one of {', '.join(allowed)}")
     d_m, resolution = OmegaConf.select(cfg, "sim.sensing.d_m"), OmegaConf.select(cfg, "sim.heightmap.resolution")
     if d_m is not None and resolution is not None and resolution > d_m + 1e-12:
         raise ConfigError(f"sim.heightmap.resolution={resolution}: must be ≤ sim.sensing.d_m={d_m} (a coarser map "

@@ -2,6 +2,7 @@
 the real CLI, replay determinism offline, and no secret anywhere after a run with a key."""
 
 import json
+from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -10,8 +11,10 @@ import pytest
 
 from pipeline.adapt.adaptive import AdaptiveNmpc
 from pipeline.adapt.regulator import LanguageRegulator
+from pipeline.adapt.specs import AdaptationSpec, PromptSpec
 from pipeline.control.model import analytic_model
 from pipeline.control.nmpc import NeuralMpc
+from pipeline.control.specs import NmpcSpec
 from pipeline.tracking.rerun import entity_paths
 from tests.conftest import REPO, mlflow_runs, offline_env, run_cli, same_recording
 from tests.fake_llm import FakeLlm
@@ -21,9 +24,9 @@ ADAPTIVE = ("stage=control", "controller=nmpc_adaptive")
 
 
 def _adaptive(cfg) -> AdaptiveNmpc:
-    mpc = NeuralMpc(cfg.controller, cfg.robot, cfg.sim, analytic_model(32, 4, 0.1))
-    return AdaptiveNmpc(mpc, LanguageRegulator(cfg.llm, cfg.adapt, 0.1, 1.0), cfg.controller.guidance, cfg.adapt,
-                        float(cfg.sim.sensing.d_m), 0.5, 0.6)
+    mpc = NeuralMpc(NmpcSpec.from_config(cfg), analytic_model(32, 4, 0.1))
+    spec = replace(AdaptationSpec.from_config(cfg), track_length=0.5, reach=0.6)
+    return AdaptiveNmpc(mpc, LanguageRegulator(cfg.llm, spec.editable, 0.1, 1.0), spec)
 
 
 def _level(t: float, pitch: float = 0.0) -> SimpleNamespace:
@@ -57,7 +60,7 @@ def test_the_footprint_decides_the_class_front_edge_first() -> None:
 
     cfg = config("controller=nmpc_adaptive")
     offsets = np.arange(-32, 33) * 0.0625
-    summary = lambda h: terrain_summary(h, 0.0625, 0.55, 0.6, cfg.adapt.prompt)  # noqa: E731
+    summary = lambda h: terrain_summary(h, 0.0625, 0.55, 0.6, PromptSpec.from_config(cfg.adapt.prompt))  # noqa: E731
     assert summary(np.where(offsets > 0.9, 0.2, 0.0)).terrain_class == "flat"  # beyond the front tip
     rise = summary(np.where(offsets > 0.5, 0.2, 0.0))
     assert rise.terrain_class == "ascend" and rise.step_height_m == pytest.approx(0.2)
@@ -157,7 +160,7 @@ def test_guidance_needs_every_class(tmp_path) -> None:
 
 def test_the_freeze_holds_the_last_command_and_keeps_the_shifted_plan() -> None:
     cfg = config("controller=nmpc_fixed", "terrain=flat")
-    mpc = NeuralMpc(cfg.controller, cfg.robot, cfg.sim, analytic_model(32, 4, 0.1))
+    mpc = NeuralMpc(NmpcSpec.from_config(cfg), analytic_model(32, 4, 0.1))
     from tests.test_nmpc import run_closed_loop
 
     run_closed_loop(cfg, mpc, steps=20)

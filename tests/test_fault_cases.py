@@ -275,12 +275,12 @@ def request_of(text: str) -> LlmRequest:
     ("verify.row_timeout_s=0", "verify.row_timeout_s=0: must be > 0"),
 ])
 def test_a_bad_value_is_named_by_the_config_checks(override, message) -> None:
-    from pipeline.checks import check
     from pipeline.errors import ConfigError
+    from pipeline.stages import check_job
     from tests.test_sim import config
 
     with pytest.raises(ConfigError) as err:
-        check(config(*override.split()))
+        check_job(config(*override.split()))
     assert str(err.value) == message
 
 

@@ -75,13 +75,13 @@ BAD_VALUES = [
 
 @pytest.mark.parametrize(("override", "message"), BAD_VALUES)
 def test_a_bad_value_is_one_message_naming_its_key(override, message) -> None:
-    """The family in-process (``checks.check`` on the composed config, as the job runner calls it first)."""
-    from pipeline.checks import check
+    """The family in-process (``stages.check_job`` on the composed config, as the job runner calls it first)."""
     from pipeline.errors import ConfigError, one_line
+    from pipeline.stages import check_job
     from tests.test_sim import config
 
     with pytest.raises(ConfigError) as err:
-        check(config("stage=control", "controller=nmpc_fixed", override))
+        check_job(config("stage=control", "controller=nmpc_fixed", override))
     assert one_line(err.value).startswith(message)
 
 
@@ -247,15 +247,15 @@ def _corrupt_weights(good: Path, how: str, out: Path) -> Path:
                                            ("zero_std", "'in_std' holds 1 value(s) ≤ 0")])
 def test_a_corrupt_model_file_is_one_message_naming_it(tmp_path, trained_weights, backend, how, says) -> None:
     """The family in-process: the NMPC as a job builds it, from a damaged weights.npz."""
-    from pipeline.control.nmpc import neural_mpc
     from pipeline.errors import InputError
+    from pipeline.stages.episode import nmpc
     from tests.test_sim import config
 
     bad = _corrupt_weights(trained_weights, how, tmp_path / "weights.npz")
     cfg = config("controller=nmpc_fixed", "terrain=flat", f"model.weights={bad}", f"controller.solver.model={backend}",
                  f"controller.solver.build_dir={tmp_path / 'build'}")
     with pytest.raises(InputError) as err:
-        neural_mpc(cfg)
+        nmpc(cfg)
     assert str(err.value).startswith(f"{bad}: ") and says in str(err.value)
 
 

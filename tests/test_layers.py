@@ -40,6 +40,35 @@ def test_no_module_imports_one_that_imports_it_back() -> None:
     assert circles == []
 
 
+# Modules below stages/ whose functions still take a DictConfig (besides from_config constructors), #29's
+# remaining work: the list may only shrink. Hydra's callbacks, the config checks and the tracking of the config
+# itself take it by their nature.
+STILL_READ_THE_CONFIG = {
+    "adapt/clients.py", "adapt/regulator.py", "adapt/server.py", "baselines/ppo.py", "kinematics/dataset.py",
+    "kinematics/training.py", "kinematics/weights.py", "report/sections.py", "sim/episode.py", "sim/gym_env.py",
+    "sim/robot.py", "sim/sensors.py", "sim/terrain.py"}
+TAKE_THE_CONFIG = {"checks.py", "tracking/callbacks.py", "tracking/content.py", "tracking/mlflow.py"}
+
+
+def test_below_the_stages_only_from_config_reads_the_config() -> None:
+    """The NMPC and the adaptive controller are built from typed specs (``control/specs.py``,
+    ``adapt/specs.py``): a DictConfig reaches them only through a ``from_config``."""
+    import ast
+
+    root, readers = REPO / "pipeline", set()
+    for path in sorted(root.rglob("*.py")):
+        rel = path.relative_to(root).as_posix()
+        if rel.startswith(("stages/", "bench/")) or rel in ("__main__.py", "app.py"):
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef) and node.name != "from_config":
+                args = [*node.args.posonlyargs, *node.args.args, *node.args.kwonlyargs]
+                if any(a.annotation is not None and "DictConfig" in ast.unparse(a.annotation) for a in args):
+                    readers.add(rel)
+    assert readers - TAKE_THE_CONFIG == STILL_READ_THE_CONFIG
+    assert not {p for p in readers if p.startswith("control/")} and "adapt/adaptive.py" not in readers
+
+
 def test_the_episode_loop_is_written_once() -> None:
     loops = [str(p.relative_to(REPO)) for p in [*(REPO / "pipeline").rglob("*.py"), *(REPO / "tests").glob("*.py")]
              if re.search(r"while not (\w+\.)?done\b", p.read_text())]

@@ -16,6 +16,7 @@ from pipeline.adapt.completion import Completion, LlmError, LlmRequest
 from pipeline.adapt.gate import EditableSet, has_json_object
 from pipeline.adapt.prompt import TEMPLATE_VERSION, build_messages, context_of, system_message, terrain_summary
 from pipeline.adapt.regulator import LanguageRegulator, make_client
+from pipeline.adapt.specs import PromptSpec
 from pipeline.errors import ConfigError, InputError
 from pipeline.params import NmpcParams
 from tests.fake_llm import FakeLlm
@@ -24,6 +25,7 @@ from tests.test_sim import config
 KEY = "sk-fake-test-0123456789abcdef"
 CFG = config("controller=nmpc_adaptive")
 S = EditableSet.from_config(CFG.adapt)
+PROMPT = PromptSpec.from_config(CFG.adapt.prompt)
 SYSTEM = system_message(float(CFG.sim.control_dt), float(CFG.controller.terminal_scale))
 PAPER = NmpcParams.from_config(CFG.controller.params)
 STAIRS_DOWN = np.concatenate([np.zeros(40), np.full(25, -0.17)])  # a drop 0.5 m ahead (d_m = 0.0625)
@@ -125,8 +127,8 @@ def _update(fake: FakeLlm, provider: str, tmp_path: Path, content: str, instruct
 
 def regulate(llm, instruction: str = "Descend gently."):
     """One pass of a regulator of config ``llm`` on the descent context above: (λ, the logged pass)."""
-    reg = LanguageRegulator(llm, CFG.adapt, 0.1, 1.0)
-    terrain = terrain_summary(STAIRS_DOWN, 0.0625, 0.5, 0.6, CFG.adapt.prompt)
+    reg = LanguageRegulator(llm, S, 0.1, 1.0)
+    terrain = terrain_summary(STAIRS_DOWN, 0.0625, 0.5, 0.6, PROMPT)
     try:
         return reg.update(instruction, 0.0, 0, np.array([0.0, 0.2, 0.0, 0.1, 0.1]), np.array([0.12, 0, 0]),
                           HISTORY, terrain, PAPER)
@@ -197,7 +199,7 @@ def _answer(text: str = '{"v_ref": 0.2}') -> Completion:
 def test_replay_miss_names_the_key_and_the_prompt(tmp_path, no_network) -> None:
     req = LlmRequest("dashscope", "qwen-plus", TEMPLATE_VERSION,
                      build_messages(SYSTEM, "Descend the stairs gently.", np.zeros(5), np.zeros(3), HISTORY,
-                                    terrain_summary(STAIRS_DOWN, 0.0625, 0.5, 0.6, CFG.adapt.prompt), PAPER, S), {})
+                                    terrain_summary(STAIRS_DOWN, 0.0625, 0.5, 0.6, PROMPT), PAPER, S), {})
     with LlmCache(tmp_path, "replay") as c, pytest.raises(CacheMiss) as err:
         c.complete(req, _never, has_json_object)
     message = str(err.value)
@@ -289,7 +291,7 @@ def test_rules_is_labelled_and_keyed_by_its_table() -> None:
     changed = OmegaConf.merge(CFG.llm, {"rules": [{"name": "x", "terrain": ["flat"], "edits": {"v_ref": 0.1}}]})
     assert rules.model != RulesClient(changed).model
     messages = build_messages(SYSTEM, "Descend the stairs gently, avoid impacts.", np.zeros(5), np.zeros(3), HISTORY,
-                              terrain_summary(STAIRS_DOWN, 0.0625, 0.5, 0.6, CFG.adapt.prompt), PAPER, S)
+                              terrain_summary(STAIRS_DOWN, 0.0625, 0.5, 0.6, PROMPT), PAPER, S)
     text = rules(LlmRequest("rules", rules.model, TEMPLATE_VERSION, messages), 1.0).text
     assert "not an LLM" in text and "descend-gently" in text and has_json_object(text)
 

@@ -23,6 +23,7 @@ from pipeline.adapt.gate import EditableSet, extract_edits
 from pipeline.adapt.prompt import TEMPLATES, build_messages, system_message, terrain_summary
 from pipeline.adapt.regulator import LanguageRegulator
 from pipeline.adapt.server import ManagedClient, port_in_use
+from pipeline.adapt.specs import PromptSpec
 from pipeline.errors import ConfigError
 from pipeline.params import NmpcParams
 from tests.conftest import REPO
@@ -94,11 +95,11 @@ def test_a_recorded_answer_carries_the_model_file_and_runtime_and_replays_withou
         stand_in, model, tmp_path) -> None:
     s = EditableSet.from_config(CFG.adapt)
     terrain = terrain_summary(np.concatenate([np.zeros(40), np.full(25, 0.15)]), 0.0625, 0.5, 0.612,
-                              CFG.adapt.prompt)
+                              PromptSpec.from_config(CFG.adapt.prompt))
     args = ("Climb the step steadily.", np.array([0.5, 0.12, 0.0, 0.5, 0.0]), np.array([0.2, 0.0, 0.0]),
             np.tile([0.0, 0.12, 0.0, 0.5, 0.0, 0.2, 0.0, 0.0], (4, 1)), terrain,
             NmpcParams.from_config(CFG.controller.params))
-    recorder = LanguageRegulator(llm(tmp_path, model), CFG.adapt, 0.1, 1.0, tmp_path / "job")
+    recorder = LanguageRegulator(llm(tmp_path, model), s, 0.1, 1.0, tmp_path / "job")
     params, update = recorder.update(args[0], 1.0, 10, *args[1:])
     recorder.cache.export()
     recorder.close()
@@ -109,7 +110,7 @@ def test_a_recorded_answer_carries_the_model_file_and_runtime_and_replays_withou
     assert "model_sha256" in record and "llama-cpp-python 0.0.0-stand-in" in record and '"prompt_tokens"' in record
     os.remove(stand_in)
     (tmp_path / "cache" / ".diskcache").rename(tmp_path / "old")  # only the committed record is left
-    replayer = LanguageRegulator(llm(tmp_path, model, mode="replay"), CFG.adapt, 0.1, 1.0, tmp_path / "job2")
+    replayer = LanguageRegulator(llm(tmp_path, model, mode="replay"), s, 0.1, 1.0, tmp_path / "job2")
     again, update2 = replayer.update(args[0], 1.0, 10, *args[1:])
     replayer.close()
     assert update2.cached and again == params and not stand_in.exists() and not (tmp_path / "job2").exists()
@@ -118,7 +119,7 @@ def test_a_recorded_answer_carries_the_model_file_and_runtime_and_replays_withou
 def test_the_compact_prompt_is_shorter_and_the_full_one_is_unchanged() -> None:
     s = EditableSet.from_config(CFG.adapt)
     terrain = terrain_summary(np.concatenate([np.zeros(40), np.full(25, -0.17)]), 0.0625, 0.5, 0.612,
-                              CFG.adapt.prompt)
+                              PromptSpec.from_config(CFG.adapt.prompt))
     state, u = np.array([0.5, 0.12, 0.0, 0.5, 0.0]), np.array([0.2, 0.0, 0.0])
     history = np.tile([0.0, 0.12, 0.0, 0.5, 0.0, 0.2, 0.0, 0.0], (4, 1))
     p = NmpcParams.from_config(CFG.controller.params)

@@ -13,6 +13,7 @@ from pipeline.control import compiled_model
 from pipeline.control.model import analytic_model, learned_model, model_functions, vm_linearisation
 from pipeline.control.nmpc import NeuralMpc
 from pipeline.control.ocp import Problem
+from pipeline.control.specs import NmpcSpec
 from pipeline.control.sqp import l1_merit, sqp_iteration
 from pipeline.errors import ConfigError, InputError
 from pipeline.kinematics.features import absolute_history, make_inputs, n_inputs, plan_columns, push_history
@@ -33,7 +34,7 @@ def run_closed_loop(cfg, mpc: NeuralMpc, steps: int | None = None):
 
 def test_tracks_the_speed_reference_within_every_bound() -> None:
     cfg = config("controller=nmpc_fixed", "terrain=flat")
-    mpc = NeuralMpc(cfg.controller, cfg.robot, cfg.sim, analytic_model(32, 4, 0.1))
+    mpc = NeuralMpc(NmpcSpec.from_config(cfg), analytic_model(32, 4, 0.1))
     ep, u, _ = run_closed_loop(cfg, mpc)
     assert ep.success and mpc.stats.failures == 0
     p = mpc.params
@@ -50,7 +51,7 @@ def test_the_ramp_starts_at_the_measured_speed_and_du_max_limits_the_speed_alone
     from dataclasses import replace
 
     cfg = config("controller=nmpc_fixed", "terrain=flat", "controller.params.du_max=0.05")
-    mpc = NeuralMpc(cfg.controller, cfg.robot, cfg.sim, analytic_model(32, 4, 0.1))
+    mpc = NeuralMpc(NmpcSpec.from_config(cfg), analytic_model(32, 4, 0.1))
     with Episode(cfg.sim, cfg.robot, build_terrain(cfg.terrain, D_M), 0) as ep:
         obs = ep.reset()
     dt, v_ref, H = mpc.dt, mpc.params.v_ref, mpc.H
@@ -66,7 +67,7 @@ def test_the_ramp_starts_at_the_measured_speed_and_du_max_limits_the_speed_alone
 
 def test_a_lambda_change_takes_effect_without_a_rebuild() -> None:
     cfg = config("controller=nmpc_fixed", "terrain=flat")
-    mpc = NeuralMpc(cfg.controller, cfg.robot, cfg.sim, analytic_model(32, 4, 0.1))
+    mpc = NeuralMpc(NmpcSpec.from_config(cfg), analytic_model(32, 4, 0.1))
     built = (mpc.problem, mpc.iteration)
     run_closed_loop(cfg, mpc, steps=30)
     fast = mpc.plan[-1, 0]
@@ -208,21 +209,21 @@ def test_the_line_search_takes_the_first_step_that_lowers_the_merit() -> None:
 
 def test_the_l4casadi_backend_without_the_package_is_a_clear_error(random_model, tmp_path, monkeypatch) -> None:
     _, weights = random_model
-    ctrl = config("controller=nmpc_fixed", "controller.solver.model=l4casadi",
-                  f"controller.solver.build_dir={tmp_path}").controller
+    spec = NmpcSpec.from_config(config("controller=nmpc_fixed", "controller.solver.model=l4casadi",
+                                       f"controller.solver.build_dir={tmp_path}"))
     monkeypatch.setitem(sys.modules, "l4casadi", None)  # import l4casadi raises ImportError
     with pytest.raises(ConfigError, match="l4casadi package is not installed"):
-        model_functions(ctrl, weights, 32, 4)
+        model_functions(spec.model(weights))
 
 
 def test_the_l4casadi_backend_matches_casadi(random_model, tmp_path) -> None:
     """The optional paper path (skipped where the optional package is not installed, as in CI)."""
     pytest.importorskip("l4casadi")
     _, weights = random_model
-    ctrl = config("controller=nmpc_fixed", "controller.solver.model=l4casadi",
-                  f"controller.solver.build_dir={tmp_path}").controller
+    spec = NmpcSpec.from_config(config("controller=nmpc_fixed", "controller.solver.model=l4casadi",
+                                       f"controller.solver.build_dir={tmp_path}"))
     f, jac, _ = learned_model(weights)
-    (lin, forward), reference = model_functions(ctrl, weights, 32, 4), vm_linearisation(f, jac, 12, plan_columns(32, 4))
+    (lin, forward), reference = model_functions(spec.model(weights)), vm_linearisation(f, jac, 12, plan_columns(32, 4))
     X = np.random.default_rng(4).normal(size=(n_inputs(32, 4), 12))
     np.testing.assert_allclose(np.asarray(forward(X)), np.asarray(reference(X)[0]), atol=1e-6)
     np.testing.assert_allclose(np.asarray(ca.densify(lin(X)[1])), np.asarray(ca.densify(reference(X)[1])), atol=1e-6)
@@ -230,7 +231,7 @@ def test_the_l4casadi_backend_matches_casadi(random_model, tmp_path) -> None:
 
 def test_an_injected_solver_failure_takes_the_fallback_path() -> None:
     cfg = config("controller=nmpc_fixed", "terrain=flat")
-    mpc = NeuralMpc(cfg.controller, cfg.robot, cfg.sim, analytic_model(32, 4, 0.1))
+    mpc = NeuralMpc(NmpcSpec.from_config(cfg), analytic_model(32, 4, 0.1))
     run_closed_loop(cfg, mpc, steps=20)
     plan = mpc.plan.copy()
 
@@ -251,7 +252,7 @@ def test_an_infeasible_qp_is_a_failure_and_a_safe_stop() -> None:
     a pitch floor of 1.1 rad no input can move (the analytic model never pitches)."""
     for lower in ("[-1e6,-1e6,-1.2,1.0,-1.0472]", "[-1e6,-1e6,1.1,-1.0472,-1.0472]"):
         cfg = config("controller=nmpc_fixed", "terrain=flat", f"controller.state_bounds.lower={lower}")
-        mpc = NeuralMpc(cfg.controller, cfg.robot, cfg.sim, analytic_model(32, 4, 0.1))
+        mpc = NeuralMpc(NmpcSpec.from_config(cfg), analytic_model(32, 4, 0.1))
         _, u, _ = run_closed_loop(cfg, mpc, steps=3)
         assert mpc.stats.status == ["qp_failed"] * 3 and mpc.stats.safe_stops == 3, lower
         np.testing.assert_allclose(u, 0.0)
@@ -289,7 +290,8 @@ def test_a_closed_loop_is_the_same_bits_for_every_target(trained_weights) -> Non
     for march in TARGETS:
         cfg = config("controller=nmpc_fixed", "terrain=block", f"controller.solver.march={march}")
         f, _, _ = learned_model(trained_weights)
-        mpc = NeuralMpc(cfg.controller, cfg.robot, cfg.sim, f, model_functions(cfg.controller, trained_weights, 32, 4))
+        spec = NmpcSpec.from_config(cfg)
+        mpc = NeuralMpc(spec, f, model_functions(spec.model(trained_weights)))
         _, commands, log = run_closed_loop(cfg, mpc, steps=60)
         logs.append((commands, log["state"]))
     for commands, states in logs[1:]:
@@ -302,7 +304,8 @@ def test_closed_loop_on_a_block_with_the_learned_model(trained_weights) -> None:
     # model does not: every comparison run reaches the goal), so the ramp's floor is v_ref here
     cfg = config("controller=nmpc_fixed", "terrain=block", "controller.v0=0.3")
     f, _, _ = learned_model(trained_weights)
-    mpc = NeuralMpc(cfg.controller, cfg.robot, cfg.sim, f, model_functions(cfg.controller, trained_weights, 32, 4))
+    spec = NmpcSpec.from_config(cfg)
+    mpc = NeuralMpc(spec, f, model_functions(spec.model(trained_weights)))
     ep, _, log = run_closed_loop(cfg, mpc)
     assert ep.success, f"x={log['state'][-1, 0]:.2f}, failures={mpc.stats.failures}"
     climbed = log["state"][:, 1].max() - log["state"][0, 1]
@@ -312,22 +315,19 @@ def test_closed_loop_on_a_block_with_the_learned_model(trained_weights) -> None:
 def test_bad_construction_is_a_clear_error() -> None:
     cfg = config("controller=nmpc_fixed")
     with pytest.raises(InputError, match="n_m=32, k=4"):
-        NeuralMpc(cfg.controller, cfg.robot, cfg.sim, analytic_model(16, 4, 0.1))
+        NeuralMpc(NmpcSpec.from_config(cfg), analytic_model(16, 4, 0.1))
     with pytest.raises(ConfigError, match="W_pitch"):
         NmpcParams.from_config(config("controller=nmpc_fixed", "controller.params.W_pitch=0").controller.params)
     with pytest.raises(ConfigError, match="v_min"):
         NmpcParams.from_config(config("controller=nmpc_fixed", "controller.params.v_min=0.6").controller.params)
     for bad in ("halvings=-1", "rti_iterations=0"):
         with pytest.raises(ConfigError, match=bad):
-            NeuralMpc(config("controller=nmpc_fixed", f"controller.solver.{bad}").controller, cfg.robot, cfg.sim,
-                      analytic_model(32, 4, 0.1))
+            NmpcSpec.from_config(config("controller=nmpc_fixed", f"controller.solver.{bad}"))
     for bad in ("lower=[-1,-1,1.2,-1,-1]", "upper=[1,1,1]"):  # a pitch floor above its ceiling; 3 values
         with pytest.raises(ConfigError, match=r"controller\.state_bounds"):
-            NeuralMpc(config("controller=nmpc_fixed", f"controller.state_bounds.{bad}").controller, cfg.robot,
-                      cfg.sim, analytic_model(32, 4, 0.1))
+            NmpcSpec.from_config(config("controller=nmpc_fixed", f"controller.state_bounds.{bad}"))
     with pytest.raises(ConfigError, match="model='tensorrt'"):
-        model_functions(config("controller=nmpc_fixed", "controller.solver.model=tensorrt").controller,
-                        Path("weights.npz"), 32, 4)
+        NmpcSpec.from_config(config("controller=nmpc_fixed", "controller.solver.model=tensorrt"))
     with pytest.raises(ConfigError, match="R_v"):
         NmpcParams.from_config(config("controller=nmpc_fixed", "controller.params.R_v=-1").controller.params)
 

@@ -15,37 +15,29 @@ import logging
 from pathlib import Path
 
 import numpy as np
-from omegaconf import DictConfig
 
 from pipeline.adapt.prompt import terrain_summary
 from pipeline.adapt.regulator import LanguageRegulator
-from pipeline.errors import ConfigError
+from pipeline.adapt.specs import AdaptationSpec
 from pipeline.results import Scalar, Update, answer_counts, write_updates
 from pipeline.sim.episode import Observation
 from pipeline.sim.loop import Controller, TunableController
 from pipeline.tracking.mlflow import MlflowRun
 from pipeline.tracking.rerun import Columns
 
-CLASSES = ("flat", "ascend", "descend")
 log = logging.getLogger(__name__)
 
 
 class AdaptiveNmpc(Controller):
-    """``mpc``: the fixed NMPC (``pipeline.control.nmpc.NeuralMpc``), whose λ the regulator edits; ``d_m``: the
-    height sequence's spacing; ``track_length``, ``reach``: the footprint the terrain class is read under."""
+    """``mpc``: the fixed NMPC (``pipeline.control.nmpc.NeuralMpc``), whose λ the regulator edits; ``spec``:
+    the guidance, the prompt's terrain summary and the footprint it is read under."""
 
-    def __init__(self, mpc: TunableController, regulator: LanguageRegulator, guidance: DictConfig,
-                 adapt: DictConfig, d_m: float, track_length: float, reach: float):
-        missing = set(CLASSES) - set(guidance.on_class)
-        if missing:
-            raise ConfigError(f"controller.guidance.on_class: no instruction for {sorted(missing)}")
+    def __init__(self, mpc: TunableController, regulator: LanguageRegulator, spec: AdaptationSpec):
         regulator.editable.check(mpc.params)
-        self.mpc, self.regulator = mpc, regulator
-        self.on_class = {c: str(guidance.on_class[c]) for c in CLASSES}
-        self.schedule = sorted((float(e.at_s), str(e.text)) for e in guidance.schedule)
-        self.hold_cycles, self.max_pitch = int(guidance.hold_cycles), float(guidance.max_pitch_rad)
-        self.edits = bool(guidance.edits)
-        self.prompt_cfg, self.d_m, self.track_length, self.reach = adapt.prompt, d_m, track_length, reach
+        self.mpc, self.regulator, self.spec = mpc, regulator, spec
+        guidance = spec.guidance
+        self.on_class, self.schedule = guidance.on_class, list(guidance.schedule)
+        self.hold_cycles, self.max_pitch, self.edits = guidance.hold_cycles, guidance.max_pitch_rad, guidance.edits
         self.active_class: str | None = None
         self._candidate, self._count, self.cycle = None, 0, 0
         self.updates: list[Update] = []
@@ -70,7 +62,8 @@ class AdaptiveNmpc(Controller):
         return self.on_class[terrain_class]
 
     def __call__(self, obs: Observation) -> np.ndarray:
-        terrain = terrain_summary(obs.height_sequence, self.d_m, self.track_length, self.reach, self.prompt_cfg)
+        s = self.spec
+        terrain = terrain_summary(obs.height_sequence, s.d_m, s.track_length, s.reach, s.prompt)
         instruction = self._instruction(obs, terrain.terrain_class)
         self.cycle += 1
         self.frozen = instruction is not None

@@ -17,9 +17,9 @@ import json
 from dataclasses import dataclass
 
 import numpy as np
-from omegaconf import DictConfig
 
 from pipeline.adapt.gate import EditableSet
+from pipeline.adapt.specs import PromptSpec
 from pipeline.errors import ConfigError
 from pipeline.params import INPUT_NAMES, STATE_NAMES, NmpcParams
 
@@ -81,13 +81,8 @@ class TerrainSummary:
                 "profile_footprint_m": self.profile_m}
 
 
-def footprint_reach(robot: DictConfig) -> float:
-    """How far the footprint reaches either side of the centre: half the wheel base plus a flipper."""
-    return float(robot.track.wheel_base) / 2 + float(robot.flipper.length)
-
-
 def terrain_summary(height_sequence: np.ndarray, d_m: float, track_length: float, reach: float,
-                    prompt_cfg: DictConfig) -> TerrainSummary:
+                    prompt: PromptSpec) -> TerrainSummary:
     """Classify M_t by what lies under the footprint (± ``reach``): scanning from the front tip back, the
     first height change beyond ``edge_tolerance`` between neighbouring bins is a rise (ascend) or a drop
     (descend); none anywhere under the footprint is flat. So a climb is announced when the front tip
@@ -97,10 +92,10 @@ def terrain_summary(height_sequence: np.ndarray, d_m: float, track_length: float
     rel = np.asarray(height_sequence, float) - height_sequence[n_m]
     foot = np.flatnonzero(np.abs(offsets) <= reach)
     h = rel[foot]
-    edges = np.flatnonzero(np.abs(np.diff(h)) > float(prompt_cfg.edge_tolerance))
+    edges = np.flatnonzero(np.abs(np.diff(h)) > prompt.edge_tolerance)
     half = track_length / 2
     slope = np.degrees(np.arctan2(np.interp(half, offsets, rel) - np.interp(-half, offsets, rel), 2 * half))
-    profile = [round(float(v), 3) for v in h[::int(prompt_cfg.profile_stride)]]
+    profile = [round(float(v), 3) for v in h[::prompt.profile_stride]]
     if not len(edges):
         return TerrainSummary("flat", 0.0, -1.0, round(float(slope), 1), profile)
     front = edges[-1]

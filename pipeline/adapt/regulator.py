@@ -39,9 +39,9 @@ class LanguageRegulator:
     ``llm.template`` picks the prompt (``full`` by default); ``llm.schema: true`` sends the editable set's
     JSON Schema as ``response_format``, which reaches the cache key with the other sampling settings."""
 
-    def __init__(self, llm: DictConfig, adapt: DictConfig, control_dt: float, terminal_scale: float,
+    def __init__(self, llm: DictConfig, editable: EditableSet, control_dt: float, terminal_scale: float,
                  log_dir: Path | None = None):
-        self.llm, self.editable, self.log_dir = llm, EditableSet.from_config(adapt), log_dir
+        self.llm, self.editable, self.log_dir = llm, editable, log_dir
         self.system = system_message(control_dt, terminal_scale)
         self.template = str(llm.get("template", "full"))  # an unknown one: build_messages' ConfigError at t = 0
         self.model, self.sampling = model_id(llm), sampling_of(llm)

@@ -16,8 +16,9 @@ from pipeline.adapt.cache import LlmCache, request_key
 from pipeline.adapt.clients import complete
 from pipeline.adapt.completion import LlmRequest
 from pipeline.adapt.gate import has_json_object
-from pipeline.adapt.prompt import TEMPLATE_VERSION, build_messages, footprint_reach, terrain_summary
+from pipeline.adapt.prompt import TEMPLATE_VERSION, build_messages, terrain_summary
 from pipeline.adapt.regulator import LanguageRegulator, make_client
+from pipeline.adapt.specs import AdaptationSpec
 from pipeline.errors import ConfigError
 from pipeline.params import NmpcParams
 
@@ -33,15 +34,15 @@ def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int], list[Ro
     if cfg.llm.provider != "rules":
         raise ConfigError(f"bench=cache records through llm=rules (never a network LLM), not llm={cfg.llm.provider}")
     llm = OmegaConf.merge(cfg.llm, {"cache": {"mode": "record", "dir": str(out_dir / "cache")}})
-    regulator = LanguageRegulator(llm, cfg.adapt, float(cfg.sim.control_dt), float(cfg.controller.terminal_scale))
+    spec = AdaptationSpec.from_config(cfg)
+    regulator = LanguageRegulator(llm, spec.editable, float(cfg.sim.control_dt), float(cfg.controller.terminal_scale))
     client, params = make_client(llm), NmpcParams.from_config(cfg.controller.params)
     n_m, d_m = int(cfg.sim.sensing.n_m), float(cfg.sim.sensing.d_m)
     contexts = []
     for _ in range(int(b.entries)):
         step = rng.uniform(-0.25, 0.25)
         heights = np.where(np.arange(2 * n_m + 1) > n_m + rng.integers(2, 12), step, 0.0)
-        terrain = terrain_summary(heights, d_m, float(cfg.robot.track.wheel_base), footprint_reach(cfg.robot),
-                                  cfg.adapt.prompt)
+        terrain = terrain_summary(heights, d_m, spec.track_length, spec.reach, spec.prompt)
         state, u = rng.normal(size=5) * 0.1, rng.normal(size=3) * 0.1
         history = rng.normal(size=(int(cfg.sim.sensing.history), 8)) * 0.1
         contexts.append((state, u, history, terrain))

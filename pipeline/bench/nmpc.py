@@ -27,6 +27,7 @@ Finally the fast path's cycle time for hidden widths 64/128/256 (random weights:
 import copy
 import importlib.util
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import casadi as ca
@@ -37,6 +38,7 @@ from omegaconf import DictConfig
 from pipeline.control.model import learned_model
 from pipeline.control.nmpc import NeuralMpc, neural_mpc
 from pipeline.control.ocp import stacked_references
+from pipeline.control.specs import NmpcSpec
 from pipeline.kinematics.features import absolute_history, n_inputs
 from pipeline.kinematics.model import ResidualMLP, export
 from pipeline.kinematics.weights import weights_path
@@ -51,14 +53,10 @@ Problem = tuple[Observation, tuple]
 
 
 def fast_path(cfg: DictConfig, weights: Path, backend: str = "compiled", **solver: float | bool) -> NeuralMpc:
-    """The configured NMPC (``nmpc.neural_mpc``) on ``weights``, with the model backend and
-    ``controller.solver`` entries replaced."""
-    variant = copy.deepcopy(cfg)
-    variant.model.weights = str(weights)
-    variant.controller.solver.model = backend
-    for key, value in solver.items():
-        variant.controller.solver[key] = value
-    return neural_mpc(variant)
+    """The configured NMPC (``nmpc.neural_mpc``) on ``weights``, with the model backend and solver options
+    (``SolverOptions`` fields) replaced."""
+    spec = NmpcSpec.from_config(cfg)
+    return neural_mpc(replace(spec, solver=replace(spec.solver, model=backend, **solver)), weights)
 
 
 def closed_loop(cfg: DictConfig, mpc: NeuralMpc, terrain_cfg: DictConfig, seed: int, cycles: int,

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import casadi as ca
 import numpy as np
-from omegaconf import DictConfig
 
+from pipeline.control.specs import ModelSpec
 from pipeline.errors import ConfigError
 from pipeline.kinematics.features import n_inputs, plan_columns
 from pipeline.kinematics.weights import read_weights
@@ -50,21 +50,19 @@ def vm_linearisation(f: ca.Function, jac: ca.Function, horizon: int, columns: np
     return ca.Function("f_theta_lin_vm", [X], [f.map(horizon)(X), J], ["X"], ["F", "J"])
 
 
-def model_functions(ctrl: DictConfig, weights_path: Path, n_m: int, k: int) -> tuple[ca.Function, ca.Function]:
-    """The learned model's (linearisation, forward pass) over the horizon by the backend
-    ``controller.solver.model``."""
-    horizon, columns, backend = int(ctrl.horizon), plan_columns(n_m, k), str(ctrl.solver.model)
-    if backend == "compiled":
+def model_functions(spec: ModelSpec) -> tuple[ca.Function, ca.Function]:
+    """The learned model's (linearisation, forward pass) over the horizon by the backend ``spec.backend``
+    (one of ``specs.BACKENDS``, checked where the spec is made)."""
+    columns = plan_columns(spec.n_m, spec.k)
+    if spec.backend == "compiled":
         from pipeline.control import compiled_model
 
-        return compiled_model.build(weights_path, horizon, columns, Path(ctrl.solver.build_dir), str(ctrl.solver.march))
-    if backend == "casadi":
-        f, jac, _ = learned_model(weights_path)
-        return vm_linearisation(f, jac, horizon, columns), f.map(horizon)
-    if backend == "l4casadi":
-        f, jac = l4casadi_model(Path(weights_path), Path(ctrl.solver.build_dir) / "l4casadi")
-        return vm_linearisation(f, jac, horizon, columns), f.map(horizon)
-    raise ConfigError(f"controller.solver.model={backend!r}: expected compiled, casadi or l4casadi")
+        return compiled_model.build(spec.weights, spec.horizon, columns, spec.build_dir, spec.march)
+    if spec.backend == "casadi":
+        f, jac, _ = learned_model(spec.weights)
+    else:
+        f, jac = l4casadi_model(spec.weights, spec.build_dir / "l4casadi")
+    return vm_linearisation(f, jac, spec.horizon, columns), f.map(spec.horizon)
 
 
 def l4casadi_model(weights_path: Path, build_dir: Path) -> tuple[ca.Function, ca.Function]:

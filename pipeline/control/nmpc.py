@@ -50,16 +50,14 @@ from pathlib import Path
 
 import casadi as ca
 import numpy as np
-from omegaconf import DictConfig
 
 from pipeline.control import ocp
-from pipeline.control.geometric import FlipperRules
 from pipeline.control.model import learned_model, model_functions, vm_linearisation
 from pipeline.control.ocp import Problem
+from pipeline.control.specs import NmpcSpec
 from pipeline.control.sqp import BOUND_TOLERANCE, InPlaceCall, QpFailure, sqp_iteration
-from pipeline.errors import ConfigError
 from pipeline.kinematics.features import absolute_history
-from pipeline.kinematics.weights import check_compatible, weights_path
+from pipeline.kinematics.weights import check_compatible
 from pipeline.params import COST_TERMS, LAMBDA_GROUPS, STATE_NAMES, NmpcParams
 from pipeline.results import Scalar
 from pipeline.sim.episode import Observation
@@ -95,47 +93,34 @@ class SolveStats:
 class NeuralMpc(Controller):
     """Algorithm 1's loop body: references and feedforward → SQP-RTI solve → post-processing."""
 
-    def __init__(self, ctrl: DictConfig, robot: DictConfig, sim: DictConfig, f: ca.Function,
-                 model: tuple[ca.Function, ca.Function] | None = None):
+    def __init__(self, spec: NmpcSpec, f: ca.Function, model: tuple[ca.Function, ca.Function] | None = None):
         """``model``: (linearisation X → (F, J), forward pass X → F) over this horizon (``model_functions``);
         default: CasADi's AD of ``f`` in its virtual machine."""
-        self.params = NmpcParams.from_config(ctrl.params)
-        self.H, self.dt = int(ctrl.horizon), float(sim.control_dt)
-        n_m, k = int(sim.sensing.n_m), int(sim.sensing.history)
-        self.d_m = float(sim.sensing.d_m)
-        self.problem = Problem.build(f, self.H, n_m, k)
+        self.spec, solver = spec, spec.solver
+        self.params = spec.params
+        self.H, self.dt, self.d_m = spec.horizon, spec.control_dt, spec.d_m
+        self.problem = Problem.build(f, self.H, spec.n_m, spec.k)
         if model is None:
             x = ca.MX.sym("x", f.size1_in(0))
             jac = ca.Function("f_jacobian", [x], [ca.jacobian(f(x), x)])
             model = vm_linearisation(f, jac, self.H, self.problem.columns), f.map(self.H)
-        halvings, self.merit_penalty = int(ctrl.solver.halvings), float(ctrl.solver.merit_penalty)
-        self.rti_iterations, self.step_tol = int(ctrl.solver.rti_iterations), float(ctrl.solver.step_tol)
-        if halvings < 0 or self.merit_penalty <= 0 or self.rti_iterations < 1:
-            raise ConfigError(f"controller.solver: halvings={halvings} must be ≥ 0, merit_penalty="
-                              f"{self.merit_penalty} > 0 and rti_iterations={self.rti_iterations} ≥ 1")
-        if str(ctrl.solver.model) == "compiled":  # where a C compiler is the premise
+        self.merit_penalty, self.rti_iterations, self.step_tol = solver.merit_penalty, solver.rti_iterations, \
+            solver.step_tol
+        if solver.model == "compiled":  # where a C compiler is the premise
             from pipeline.control import compiled_model
 
             plan = compiled_model.plan_functions(self.problem.T, self.problem.L, self.problem.plan_sources,
-                                                 Path(ctrl.solver.build_dir), str(ctrl.solver.march))
+                                                 solver.build_dir, solver.march)
         else:
             plan = self.problem.stage_input_function(), self.problem.condensing()
-        self.s_lb, self.s_ub = np.asarray(ctrl.state_bounds.lower, float), np.asarray(ctrl.state_bounds.upper, float)
-        if self.s_lb.shape != (5,) or self.s_ub.shape != (5,) or not np.all(self.s_lb < self.s_ub):
-            raise ConfigError(f"controller.state_bounds: lower={self.s_lb.tolist()} and upper={self.s_ub.tolist()} "
-                              "must be 5 values each (x, z, θ_p, θ_f, θ_r) with lower < upper")
-        bounded = tuple(i for i in range(5) if np.isfinite(self.s_lb[i]) or np.isfinite(self.s_ub[i]))
-        self.iteration = InPlaceCall(sqp_iteration(self.problem, *model, plan, str(ctrl.solver.qp), halvings,
-                                                   bounded))
-        self.terminal_scale = float(ctrl.terminal_scale)
-        self.rate_limit = float(robot.limits.flipper_rate)
-        self.flipper_du_max = float(ctrl.flipper_du_max)
-        if self.flipper_du_max <= 0:
-            raise ConfigError(f"controller.flipper_du_max={self.flipper_du_max} must be > 0")
-        self.flipper_reference = FlipperRules.from_config(ctrl.flipper_reference, robot, self.d_m)
-        self.track_length = float(robot.track.wheel_base)
-        self.deadline_ms, self.realtime = float(ctrl.solver.deadline_ms), bool(ctrl.solver.realtime)
-        self.v0 = float(ctrl.v0)
+        self.s_lb, self.s_ub = np.asarray(spec.state_bounds.lower), np.asarray(spec.state_bounds.upper)
+        self.iteration = InPlaceCall(sqp_iteration(self.problem, *model, plan, solver.qp, solver.halvings,
+                                                   spec.state_bounds.bounded))
+        self.terminal_scale, self.rate_limit = spec.terminal_scale, spec.flipper_rate
+        self.flipper_du_max, self.flipper_reference = spec.flipper_du_max, spec.flipper_reference
+        self.track_length = spec.track_length
+        self.deadline_ms, self.realtime = solver.deadline_ms, solver.realtime
+        self.v0 = spec.v0
         self._ramp = np.arange(1, self.H + 1) / self.H  # eq. 14's ramp, reaching v_ref at stage H
         self.u_prev = np.array([self.v0, 0.0, 0.0])
         self.plan: np.ndarray | None = None       # U of the last good solve (H × 3)
@@ -314,11 +299,8 @@ class NeuralMpc(Controller):
                 "wall_solve_ms_p99": float(np.percentile(st.solve_ms, 99))}
 
 
-def neural_mpc(cfg: DictConfig) -> NeuralMpc:
-    """The NMPC with f_θ from ``model.weights`` or the model store entry of this config, linearised by
-    the backend ``controller.solver.model`` (compiled | casadi | l4casadi)."""
-    path = weights_path(cfg)
-    f, _, meta = learned_model(path)
-    n_m, k = int(cfg.sim.sensing.n_m), int(cfg.sim.sensing.history)
-    check_compatible(meta, {"n_m": n_m, "k": k}, str(path))
-    return NeuralMpc(cfg.controller, cfg.robot, cfg.sim, f, model_functions(cfg.controller, path, n_m, k))
+def neural_mpc(spec: NmpcSpec, weights: Path) -> NeuralMpc:
+    """The NMPC with f_θ from ``weights``, linearised by the backend ``spec.solver.model``."""
+    f, _, meta = learned_model(weights)
+    check_compatible(meta, {"n_m": spec.n_m, "k": spec.k}, str(weights))
+    return NeuralMpc(spec, f, model_functions(spec.model(weights)))

@@ -12,9 +12,10 @@ from multiprocessing.pool import Pool
 from pathlib import Path
 from types import ModuleType
 
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from pipeline import timing
+from pipeline.checks import check
 from pipeline.errors import ConfigError
 from pipeline.results import Scalar, validate_metrics, write_metrics
 from pipeline.seeding import seed_everything
@@ -59,6 +60,17 @@ def record(metrics: dict[str, object], out_dir: Path, run: MlflowRun) -> dict[st
     run.log_metrics(clean)
     run.log_artifact(path)
     return clean
+
+
+def check_job(cfg: DictConfig) -> None:
+    """What a job's config must satisfy before any run is opened, or one line naming the key: the plain
+    checks (``checks.check``), then the typed spec of the NMPC the config holds (``NmpcSpec``: the solver's
+    options, the horizon, the bounds), whichever stage runs."""
+    check(cfg)
+    if OmegaConf.select(cfg, "controller.horizon", default=None) is not None:
+        from pipeline.control.specs import NmpcSpec
+
+        NmpcSpec.from_config(cfg)
 
 
 def run_stage(name: str, cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:

@@ -26,11 +26,20 @@ from pipeline.tracking.rerun import Columns
 from pipeline.tracking.rerun import recording as rerun_recording
 
 
+def nmpc(cfg: DictConfig) -> Controller:
+    """The fixed NMPC of this config: its spec, on the weights of ``model.weights`` or of the model store entry
+    this config trains (``weights_path``)."""
+    from pipeline.control.nmpc import neural_mpc
+    from pipeline.control.specs import NmpcSpec
+    from pipeline.kinematics.weights import weights_path
+
+    return neural_mpc(NmpcSpec.from_config(cfg), weights_path(cfg))
+
+
 def oracle_mpc(cfg: DictConfig) -> Controller:
     """The fixed NMPC with a class's λ from the start: λ_0 plus ``controller.oracle_edits`` (null: the edits
     the rule table gives ``oracle_class``'s instruction), or only their ``oracle_keys``."""
     from pipeline.adapt.clients import RulesClient
-    from pipeline.control.nmpc import neural_mpc
 
     c = cfg.controller
     edits = OmegaConf.to_container(c.oracle_edits, resolve=True) if c.oracle_edits is not None else None
@@ -46,7 +55,7 @@ def oracle_mpc(cfg: DictConfig) -> Controller:
         if unknown := set(c.oracle_keys) - set(edits):
             raise ConfigError(f"controller.oracle_keys: {sorted(unknown)} are not among the edits {sorted(edits)}")
         edits = {k: edits[k] for k in c.oracle_keys}
-    mpc = neural_mpc(cfg)
+    mpc = nmpc(cfg)
     mpc.set_params(replace(mpc.params, **edits))
     return mpc
 
@@ -63,21 +72,19 @@ def make_controller(cfg: DictConfig, out_dir: Path | None = None) -> Controller:
         from pipeline.baselines.ppo import PpoController
 
         return PpoController(cfg.controller, cfg)
-    from pipeline.control.nmpc import neural_mpc
-
     if kind == "nmpc_fixed":
-        return neural_mpc(cfg)
+        return nmpc(cfg)
     if kind == "nmpc_oracle":
         return oracle_mpc(cfg)
     if kind == "nmpc_adaptive":
         from pipeline.adapt.adaptive import AdaptiveNmpc
-        from pipeline.adapt.prompt import footprint_reach
         from pipeline.adapt.regulator import LanguageRegulator
+        from pipeline.adapt.specs import AdaptationSpec
 
-        regulator = LanguageRegulator(cfg.llm, cfg.adapt, float(cfg.sim.control_dt),
+        spec = AdaptationSpec.from_config(cfg)
+        regulator = LanguageRegulator(cfg.llm, spec.editable, float(cfg.sim.control_dt),
                                       float(cfg.controller.terminal_scale), out_dir)
-        return AdaptiveNmpc(neural_mpc(cfg), regulator, cfg.controller.guidance, cfg.adapt,
-                            float(cfg.sim.sensing.d_m), float(cfg.robot.track.wheel_base), footprint_reach(cfg.robot))
+        return AdaptiveNmpc(nmpc(cfg), regulator, spec)
     raise ConfigError(f"controller.kind={kind!r} is not a controller; available: geometric, nmpc_fixed, "
                       "nmpc_oracle, nmpc_adaptive, ppo")
 

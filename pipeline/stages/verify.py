@@ -26,7 +26,6 @@ from omegaconf import DictConfig
 from pipeline.adapt.cache import CacheMiss
 from pipeline.baselines.ppo import store_dir as policy_dir
 from pipeline.baselines.ppo import untrusted_checkpoint
-from pipeline.checks import check as check_config
 from pipeline.errors import ConfigError, PipelineError, first_line
 from pipeline.kinematics import dataset as ds
 from pipeline.kinematics.weights import weights_path
@@ -42,7 +41,7 @@ from pipeline.results import (
     write_metrics,
     write_table,
 )
-from pipeline.stages import run_stage
+from pipeline.stages import check_job, run_stage
 from pipeline.tracking.ledger import SECTION_STAGE, rerun_overrides
 from pipeline.tracking.mlflow import MlflowRun
 
@@ -78,7 +77,7 @@ def row_config(number: int, overrides: list[str]) -> DictConfig:
                               "user may set (re-run that row by hand to trust its file)")
     try:
         cfg = compose(config_name="config", overrides=overrides)
-        check_config(cfg)
+        check_job(cfg)
         if why := untrusted_checkpoint(cfg):  # refused before any file of the row is opened
             raise ConfigError(why)
     except (HydraException, PipelineError) as exc:
