@@ -11,7 +11,7 @@ import pytest
 
 from pipeline.adapt.adaptive import AdaptiveNmpc
 from pipeline.adapt.regulator import LanguageRegulator
-from pipeline.adapt.specs import AdaptationSpec, PromptSpec
+from pipeline.adapt.specs import AdaptationSpec, LlmSpec, PromptSpec
 from pipeline.control.model import analytic_model
 from pipeline.control.nmpc import NeuralMpc
 from pipeline.control.specs import NmpcSpec
@@ -26,7 +26,7 @@ ADAPTIVE = ("stage=control", "controller=nmpc_adaptive")
 def _adaptive(cfg) -> AdaptiveNmpc:
     mpc = NeuralMpc(NmpcSpec.from_config(cfg), analytic_model(32, 4, 0.1))
     spec = replace(AdaptationSpec.from_config(cfg), track_length=0.5, reach=0.6)
-    return AdaptiveNmpc(mpc, LanguageRegulator(cfg.llm, spec.editable, 0.1, 1.0), spec)
+    return AdaptiveNmpc(mpc, LanguageRegulator(LlmSpec.from_config(cfg.llm), spec.editable, 0.1, 1.0), spec)
 
 
 def _level(t: float, pitch: float = 0.0) -> SimpleNamespace:

@@ -11,12 +11,12 @@ from omegaconf import OmegaConf
 
 from pipeline.adapt import cache as llm_cache
 from pipeline.adapt.cache import CacheMiss, LlmCache, request_key
-from pipeline.adapt.clients import RulesClient, complete, sampling_of
+from pipeline.adapt.clients import RulesClient, complete
 from pipeline.adapt.completion import Completion, LlmError, LlmRequest
 from pipeline.adapt.gate import EditableSet, has_json_object
 from pipeline.adapt.prompt import TEMPLATE_VERSION, build_messages, context_of, system_message, terrain_summary
 from pipeline.adapt.regulator import LanguageRegulator, make_client
-from pipeline.adapt.specs import PromptSpec
+from pipeline.adapt.specs import LlmSpec, PromptSpec
 from pipeline.errors import ConfigError, InputError
 from pipeline.params import NmpcParams
 from tests.fake_llm import FakeLlm
@@ -32,12 +32,12 @@ STAIRS_DOWN = np.concatenate([np.zeros(40), np.full(25, -0.17)])  # a drop 0.5 m
 HISTORY = np.tile([0.0, 0.2, 0.0, 0.1, 0.1, 0.12, 0.0, 0.0], (4, 1))
 
 
-def llm_config(provider: str, url: str, cache_dir: Path, mode: str = "record", **extra):
+def llm_config(provider: str, url: str, cache_dir: Path, mode: str = "record", **extra) -> LlmSpec:
     name = {"dashscope": "qwen_plus", "openai": "openai_compatible"}[provider]
     base = config(f"llm={name}").llm
     over = {"base_url": url, "api_key_env": "TEST_LLM_KEY", "timeout_s": 0.5, "max_retries": 2, "backoff_s": 0.05,
             "deadline_s": 4.0, "cache": {"mode": mode, "dir": str(cache_dir)}, **extra}
-    return OmegaConf.merge(base, over)
+    return LlmSpec.from_config(OmegaConf.merge(base, over))
 
 
 def request(text: str = "hello", provider: str = "dashscope", **sampling) -> LlmRequest:
@@ -116,7 +116,8 @@ def test_a_missing_key_is_named_and_nothing_is_sent(fake, provider, tmp_path, mo
 
 def test_only_allow_listed_sampling_parameters() -> None:
     with pytest.raises(ConfigError, match="frequency_penalty"):
-        sampling_of(OmegaConf.create({"sampling": {"temperature": 0, "frequency_penalty": 1}}))
+        LlmSpec.from_config(OmegaConf.merge(OmegaConf.to_container(CFG.llm, resolve=True),
+                                            {"sampling": {"temperature": 0, "frequency_penalty": 1}}))
 
 
 # ------------------------------------------------------------------- answers → extraction → guarded update
@@ -287,9 +288,9 @@ def test_the_committed_cache_verifies(tmp_path) -> None:
 
 
 def test_rules_is_labelled_and_keyed_by_its_table() -> None:
-    rules = RulesClient(CFG.llm)
+    rules = RulesClient(LlmSpec.from_config(CFG.llm))
     changed = OmegaConf.merge(CFG.llm, {"rules": [{"name": "x", "terrain": ["flat"], "edits": {"v_ref": 0.1}}]})
-    assert rules.model != RulesClient(changed).model
+    assert rules.model != RulesClient(LlmSpec.from_config(changed)).model
     messages = build_messages(SYSTEM, "Descend the stairs gently, avoid impacts.", np.zeros(5), np.zeros(3), HISTORY,
                               terrain_summary(STAIRS_DOWN, 0.0625, 0.5, 0.6, PROMPT), PAPER, S)
     text = rules(LlmRequest("rules", rules.model, TEMPLATE_VERSION, messages), 1.0).text

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from omegaconf import OmegaConf
+from omegaconf import DictConfig, OmegaConf
 
 from pipeline.adapt.clients import complete
 from pipeline.adapt.completion import LlmRequest
@@ -23,7 +23,7 @@ from pipeline.adapt.gate import EditableSet, extract_edits
 from pipeline.adapt.prompt import TEMPLATES, build_messages, system_message, terrain_summary
 from pipeline.adapt.regulator import LanguageRegulator
 from pipeline.adapt.server import ManagedClient, port_in_use
-from pipeline.adapt.specs import PromptSpec
+from pipeline.adapt.specs import LlmSpec, PromptSpec
 from pipeline.errors import ConfigError
 from pipeline.params import NmpcParams
 from tests.conftest import REPO
@@ -57,7 +57,11 @@ def stand_in(monkeypatch, tmp_path):
     return tmp_path / "server.pid"
 
 
-def llm(tmp_path: Path, model: Path, mode: str = "record", **server) -> OmegaConf:
+def llm(tmp_path: Path, model: Path, mode: str = "record", **server) -> LlmSpec:
+    return LlmSpec.from_config(llm_node(tmp_path, model, mode, **server))
+
+
+def llm_node(tmp_path: Path, model: Path, mode: str = "record", **server) -> DictConfig:
     sha = hashlib.sha256(model.read_bytes()).hexdigest()
     return OmegaConf.merge(CFG.llm, {"cache": {"mode": mode, "dir": str(tmp_path / "cache"),
                                                "records": str(tmp_path / "cache" / "llm")},
@@ -174,7 +178,7 @@ def test_a_fixed_port_in_use_is_named(stand_in, model, tmp_path) -> None:
 
 def test_a_model_file_other_than_the_pinned_one_is_refused(stand_in, model, tmp_path) -> None:
     with pytest.raises(ConfigError, match=r"llm.server.sha256: .* not the pinned 00"):
-        ManagedClient(OmegaConf.merge(llm(tmp_path, model), {"server": {"sha256": "00" * 32}}), tmp_path)
+        ManagedClient(llm(tmp_path, model, sha256="00" * 32), tmp_path)
 
 
 def test_without_the_runtime_recording_says_how_to_install_it(model, tmp_path, monkeypatch) -> None:
@@ -193,17 +197,18 @@ def test_the_server_goes_with_its_parent(stand_in, model, tmp_path, how) -> None
         import signal, sys, time
         from omegaconf import OmegaConf
         from pipeline.adapt.server import ManagedClient
+        from pipeline.adapt.specs import LlmSpec
         from pipeline.errors import Terminated
         def stop(*_): raise Terminated()
         signal.signal(signal.SIGTERM, stop)
-        client = ManagedClient(OmegaConf.load({str(tmp_path / "llm.yaml")!r}), {str(tmp_path)!r})
+        client = ManagedClient(LlmSpec.from_config(OmegaConf.load({str(tmp_path / "llm.yaml")!r})), {str(tmp_path)!r})
         print("up", flush=True)
         try:
             time.sleep(60)
         except Terminated:
             sys.exit(143)
         """)
-    OmegaConf.save(llm(tmp_path, model), tmp_path / "llm.yaml")
+    OmegaConf.save(llm_node(tmp_path, model), tmp_path / "llm.yaml")
     parent = subprocess.Popen([sys.executable, "-c", script], cwd=REPO, stdout=subprocess.PIPE, text=True,
                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     assert parent.stdout.readline().strip() == "up"

@@ -11,10 +11,9 @@ import threading
 import time
 from typing import Any
 
-from omegaconf import DictConfig, OmegaConf
-
-from pipeline.adapt.completion import SAMPLING_KEYS, Client, Completion, LlmError, LlmRequest
+from pipeline.adapt.completion import Client, Completion, LlmError, LlmRequest
 from pipeline.adapt.prompt import context_of
+from pipeline.adapt.specs import PROVIDERS, LlmSpec
 from pipeline.errors import ConfigError, environment_secrets
 from pipeline.results import canonical_json
 
@@ -37,19 +36,11 @@ def retry_after(headers: object) -> float | None:
     return value if value is not None and 0 <= value < 3600 else None
 
 
-def sampling_of(llm: DictConfig) -> dict[str, Any]:
-    sampling = OmegaConf.to_container(llm.sampling, resolve=True) if llm.get("sampling") else {}
-    unknown = set(sampling) - set(SAMPLING_KEYS)
-    if unknown:
-        raise ConfigError(f"llm.sampling: {sorted(unknown)} not allowed (allowed: {', '.join(SAMPLING_KEYS)})")
-    return sampling
-
-
-def api_key(llm: DictConfig) -> str | None:
+def api_key(llm: LlmSpec) -> str | None:
     """The key from the environment variable ``llm.api_key_env`` (null: a local server without keys)."""
-    if not llm.get("api_key_env"):
+    if not llm.api_key_env:
         return None
-    key = os.environ.get(str(llm.api_key_env), "")
+    key = os.environ.get(llm.api_key_env, "")
     if not key:
         raise ConfigError(f"llm={llm.provider}: set the API key in the environment variable {llm.api_key_env} "
                           "(keys are never read from configs)")
@@ -65,12 +56,12 @@ class DashScopeClient:
 
     provider = "dashscope"
 
-    def __init__(self, llm: DictConfig):
+    def __init__(self, llm: LlmSpec):
         import dashscope
 
-        self.model, self._key = str(llm.model), api_key(llm)
-        if llm.get("base_url"):
-            dashscope.base_http_api_url = str(llm.base_url)
+        self.model, self._key = llm.model, api_key(llm)
+        if llm.base_url:
+            dashscope.base_http_api_url = llm.base_url
         self._sdk = f"dashscope {dashscope.__version__}"
 
     def __call__(self, request: LlmRequest, timeout_s: float) -> Completion:
@@ -107,13 +98,13 @@ class OpenAICompatibleClient:
 
     provider = "openai"
 
-    def __init__(self, llm: DictConfig):
+    def __init__(self, llm: LlmSpec):
         import openai
 
-        if not llm.get("base_url"):
+        if not llm.base_url:
             raise ConfigError("llm.base_url: an OpenAI-compatible server needs its URL (e.g. http://localhost:8000/v1)")
-        self.model = str(llm.model)
-        self._client = openai.OpenAI(api_key=api_key(llm) or "not-needed", base_url=str(llm.base_url),
+        self.model = llm.model
+        self._client = openai.OpenAI(api_key=api_key(llm) or "not-needed", base_url=llm.base_url,
                                      max_retries=0)
         self._sdk = f"openai {openai.__version__}"
 
@@ -157,12 +148,8 @@ class RulesClient:
 
     provider = "rules"
 
-    def __init__(self, llm: DictConfig):
-        self.rules = OmegaConf.to_container(llm.rules, resolve=True)
-        for i, rule in enumerate(self.rules):
-            missing = {"name", "terrain", "edits"} - set(rule)
-            if missing:
-                raise ConfigError(f"llm.rules[{i}]: missing {sorted(missing)}")
+    def __init__(self, llm: LlmSpec):
+        self.rules = list(llm.rules)  # each rule's keys checked by LlmSpec.from_config
         table = canonical_json(self.rules, normalise=False)  # the spelling the committed rule-table ids were made with
         self.model = f"{llm.model}-{hashlib.sha256(table.encode()).hexdigest()[:10]}"
 
@@ -187,11 +174,12 @@ class RulesClient:
 
 
 CLIENTS: dict[str, type] = {"dashscope": DashScopeClient, "openai": OpenAICompatibleClient, "rules": RulesClient}
+assert tuple(CLIENTS) == PROVIDERS
 
 
-def model_id(llm: DictConfig) -> str:
+def model_id(llm: LlmSpec) -> str:
     """The model name that goes into the cache key (the rule table's hash for ``rules``)."""
-    return RulesClient(llm).model if llm.provider == "rules" else str(llm.model)
+    return RulesClient(llm).model if llm.provider == "rules" else llm.model
 
 
 def _attempt(client: Client, request: LlmRequest, timeout_s: float) -> Completion:
@@ -229,11 +217,11 @@ def usable(completion: Completion, provider: str) -> Completion:
     return completion
 
 
-def complete(client: Client, request: LlmRequest, llm: DictConfig) -> Completion:
+def complete(client: Client, request: LlmRequest, llm: LlmSpec) -> Completion:
     """One answer within ``llm.deadline_s``: per-attempt timeout (the whole answer, not each read), retries
     with exponential backoff, or the server's Retry-After where it sends one; a usable answer or ``LlmError``."""
-    deadline = time.monotonic() + float(llm.deadline_s)
-    attempts, attempt = int(llm.max_retries) + 1, 0
+    deadline = time.monotonic() + llm.deadline_s
+    attempts, attempt = llm.max_retries + 1, 0
     while True:
         left = deadline - time.monotonic()
         if left <= 0:
@@ -241,9 +229,9 @@ def complete(client: Client, request: LlmRequest, llm: DictConfig) -> Completion
         try:
             if hasattr(client, "ready"):  # a managed local server: started again here if it died
                 client.ready()
-            return usable(_attempt(client, request, min(float(llm.timeout_s), left)), client.provider)
+            return usable(_attempt(client, request, min(llm.timeout_s, left)), client.provider)
         except LlmError as exc:
-            wait = float(llm.backoff_s) * 2**attempt if exc.retry_after is None else exc.retry_after
+            wait = llm.backoff_s * 2**attempt if exc.retry_after is None else exc.retry_after
             attempt += 1
             if not exc.retryable or attempt == attempts or time.monotonic() + wait >= deadline:
                 raise LlmError(f"{exc} (attempt {attempt}/{attempts})", exc.retryable) from exc

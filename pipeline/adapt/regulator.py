@@ -6,30 +6,27 @@ import logging
 from pathlib import Path
 
 import numpy as np
-from omegaconf import DictConfig
 
 from pipeline.adapt.cache import LlmCache
-from pipeline.adapt.clients import CLIENTS, complete, model_id, sampling_of
+from pipeline.adapt.clients import CLIENTS, complete, model_id
 from pipeline.adapt.completion import Client, LlmError, LlmRequest
 from pipeline.adapt.gate import EditableSet, extract_edits, guarded_update, has_json_object
 from pipeline.adapt.prompt import TEMPLATES, TerrainSummary, build_messages, system_message
-from pipeline.errors import ConfigError
+from pipeline.adapt.specs import LlmSpec
 from pipeline.params import NmpcParams
 from pipeline.results import Update
 
 log = logging.getLogger(__name__)
 
 
-def make_client(llm: DictConfig, log_dir: Path | None = None) -> Client:
+def make_client(llm: LlmSpec, log_dir: Path | None = None) -> Client:
     """The provider's client; with ``llm.server``, a managed local server first (its log in ``log_dir``,
     default the working directory)."""
-    if llm.provider not in CLIENTS:
-        raise ConfigError(f"llm.provider={llm.provider!r}: one of {', '.join(CLIENTS)}")
-    if llm.get("server"):
+    if llm.server is not None:
         from pipeline.adapt.server import ManagedClient  # only a recording run starts a server
 
         return ManagedClient(llm, log_dir or Path.cwd())
-    return CLIENTS[str(llm.provider)](llm)
+    return CLIENTS[llm.provider](llm)
 
 
 class LanguageRegulator:
@@ -39,15 +36,15 @@ class LanguageRegulator:
     ``llm.template`` picks the prompt (``full`` by default); ``llm.schema: true`` sends the editable set's
     JSON Schema as ``response_format``, which reaches the cache key with the other sampling settings."""
 
-    def __init__(self, llm: DictConfig, editable: EditableSet, control_dt: float, terminal_scale: float,
+    def __init__(self, llm: LlmSpec, editable: EditableSet, control_dt: float, terminal_scale: float,
                  log_dir: Path | None = None):
         self.llm, self.editable, self.log_dir = llm, editable, log_dir
         self.system = system_message(control_dt, terminal_scale)
-        self.template = str(llm.get("template", "full"))  # an unknown one: build_messages' ConfigError at t = 0
-        self.model, self.sampling = model_id(llm), sampling_of(llm)
-        if llm.get("schema"):
+        self.template = llm.template  # an unknown one: build_messages' ConfigError at t = 0
+        self.model, self.sampling = model_id(llm), dict(llm.sampling)
+        if llm.schema:
             self.sampling["response_format"] = {"type": "json_object", "schema": self.editable.json_schema()}
-        self.cache = LlmCache(Path(llm.cache.dir), str(llm.cache.mode), Path(llm.cache.records))
+        self.cache = LlmCache(llm.cache.dir, llm.cache.mode, llm.cache.records)
         self._client: Client | None = None  # built on the first miss: replay needs no key, no SDK, no server
 
     def close(self) -> None:
@@ -73,7 +70,7 @@ class LanguageRegulator:
         record = Update(t, cycle, instruction, terrain.as_dict(), before=before, after=before)
         messages = build_messages(self.system, instruction, state, u, history, terrain, params, self.editable,
                                   self.template)
-        request = LlmRequest(str(self.llm.provider), self.model, TEMPLATES[self.template], messages, self.sampling)
+        request = LlmRequest(self.llm.provider, self.model, TEMPLATES[self.template], messages, self.sampling)
         try:
             completion, record.key, record.cached = self.cache.complete(request, lambda: self._call(request),
                                                                         has_json_object)

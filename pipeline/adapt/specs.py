@@ -1,15 +1,22 @@
 """Language-guided adaptation declared before it runs (Sec. III-D, Algorithm 1): when instructions are
 issued (``GuidanceSpec``), how M_t is summarised for the prompt (``PromptSpec``), which λ the regulator
-may edit and how far (``EditableSet``, the gate), and the footprint the terrain class is read under.
-``stages/`` builds an ``AdaptationSpec`` from the config once; the adaptive controller reads no config.
+may edit and how far (``EditableSet``, the gate), and the footprint the terrain class is read under; the
+LLM behind eq. 15b (``LlmSpec``: provider, sampling, the call's limits, its cache and a managed local
+server). ``stages/`` builds them from the config once; the controller, the regulator, the clients and the
+server read no config.
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
 
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
+from pipeline.adapt.completion import SAMPLING_KEYS
 from pipeline.adapt.gate import EditableSet
 from pipeline.errors import ConfigError
+
+PROVIDERS = ("dashscope", "openai", "rules")  # the clients of ``clients.CLIENTS``
 
 CLASSES = ("flat", "ascend", "descend")  # the terrain classes an instruction is issued for
 
@@ -75,3 +82,95 @@ class AdaptationSpec:
         return cls(GuidanceSpec.from_config(cfg.controller.guidance), PromptSpec.from_config(cfg.adapt.prompt),
                    EditableSet.from_config(cfg.adapt), float(cfg.sim.sensing.d_m), float(robot.track.wheel_base),
                    float(robot.track.wheel_base) / 2 + float(robot.flipper.length))
+
+
+def _plain(node: Any) -> Any:
+    return OmegaConf.to_container(node, resolve=True) if OmegaConf.is_config(node) else node
+
+
+@dataclass(frozen=True)
+class ServerSpec:
+    """A managed ``llama_cpp.server`` (``server.py``): which interpreter runs which module on which model
+    file (``model_path``, or ``model_file`` inside the package ``model_package``), the model file's pinned
+    SHA-256, the port (0: a free one), how long it may take to start and to stop, and its arguments."""
+
+    python: str | None
+    module: str
+    model_package: str
+    model_file: str
+    model_path: str | None
+    sha256: str | None
+    port: int
+    startup_timeout_s: float
+    stop_timeout_s: float
+    args: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def from_config(cls, server: DictConfig) -> "ServerSpec":
+        """``server``: ``llm.server``."""
+        get = server.get
+        return cls(str(get("python")) if get("python") else None, str(server.module), str(get("model_package", "")),
+                   str(get("model_file", "")), str(get("model_path")) if get("model_path") else None,
+                   str(get("sha256")) if get("sha256") else None, int(get("port", 0)),
+                   float(server.startup_timeout_s), float(server.stop_timeout_s), dict(_plain(get("args")) or {}))
+
+
+@dataclass(frozen=True)
+class CacheSpec:
+    """Where answers are looked up and how (``cache.py``): the local store, the mode, the committed records."""
+
+    dir: Path
+    mode: str
+    records: Path
+
+    @classmethod
+    def from_config(cls, cache: DictConfig) -> "CacheSpec":
+        """``cache``: ``llm.cache``."""
+        return cls(Path(cache.dir), str(cache.mode), Path(cache.records))
+
+
+@dataclass(frozen=True)
+class LlmSpec:
+    """The regulator's LLM (eq. 15b): the provider and model, where its key lives (an environment variable's
+    name, never the key), its URL, the prompt template and whether the editable set's JSON Schema is sent,
+    the sampling settings that reach the provider and the cache key, the per-attempt timeout, retries with
+    backoff and the overall deadline, the rule table (``rules`` only), a managed local server and the cache."""
+
+    provider: str
+    model: str
+    api_key_env: str | None
+    base_url: str | None
+    template: str
+    schema: bool
+    sampling: dict[str, Any]
+    timeout_s: float
+    max_retries: int
+    backoff_s: float
+    deadline_s: float
+    cache: CacheSpec
+    rules: tuple[dict, ...] = ()
+    server: ServerSpec | None = None
+
+    @classmethod
+    def from_config(cls, llm: DictConfig) -> "LlmSpec":
+        """``llm``: the ``llm`` group."""
+        if llm.provider not in PROVIDERS:
+            raise ConfigError(f"llm.provider={llm.provider!r}: one of {', '.join(PROVIDERS)}")
+        sampling = dict(_plain(llm.get("sampling")) or {})
+        unknown = set(sampling) - set(SAMPLING_KEYS)
+        if unknown:
+            raise ConfigError(f"llm.sampling: {sorted(unknown)} not allowed (allowed: {', '.join(SAMPLING_KEYS)})")
+        rules = tuple(_plain(llm.get("rules")) or ())
+        for i, rule in enumerate(rules):
+            missing = {"name", "terrain", "edits"} - set(rule)
+            if missing:
+                raise ConfigError(f"llm.rules[{i}]: missing {sorted(missing)}")
+        return cls(str(llm.provider), str(llm.model), str(llm.api_key_env) if llm.get("api_key_env") else None,
+                   str(llm.base_url) if llm.get("base_url") else None, str(llm.get("template", "full")),
+                   bool(llm.get("schema", False)), sampling, float(llm.timeout_s), int(llm.max_retries),
+                   float(llm.backoff_s), float(llm.deadline_s), CacheSpec.from_config(llm.cache), rules,
+                   ServerSpec.from_config(llm.server) if llm.get("server") else None)
+
+    def at(self, base_url: str) -> "LlmSpec":
+        """The same LLM behind another URL (a managed server's, once it listens)."""
+        return replace(self, base_url=base_url)

@@ -18,7 +18,7 @@ from pipeline.adapt.completion import LlmRequest
 from pipeline.adapt.gate import has_json_object
 from pipeline.adapt.prompt import TEMPLATE_VERSION, build_messages, terrain_summary
 from pipeline.adapt.regulator import LanguageRegulator, make_client
-from pipeline.adapt.specs import AdaptationSpec
+from pipeline.adapt.specs import AdaptationSpec, LlmSpec
 from pipeline.errors import ConfigError
 from pipeline.params import NmpcParams
 
@@ -33,7 +33,7 @@ def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int], list[Ro
     b, rng = cfg.bench, np.random.default_rng(int(cfg.seed))
     if cfg.llm.provider != "rules":
         raise ConfigError(f"bench=cache records through llm=rules (never a network LLM), not llm={cfg.llm.provider}")
-    llm = OmegaConf.merge(cfg.llm, {"cache": {"mode": "record", "dir": str(out_dir / "cache")}})
+    llm = LlmSpec.from_config(OmegaConf.merge(cfg.llm, {"cache": {"mode": "record", "dir": str(out_dir / "cache")}}))
     spec = AdaptationSpec.from_config(cfg)
     regulator = LanguageRegulator(llm, spec.editable, float(cfg.sim.control_dt), float(cfg.controller.terminal_scale))
     client, params = make_client(llm), NmpcParams.from_config(cfg.controller.params)

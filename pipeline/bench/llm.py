@@ -24,6 +24,7 @@ from pipeline.adapt.completion import Completion, LlmRequest
 from pipeline.adapt.gate import EditableSet, extract_edits, has_json_object
 from pipeline.adapt.prompt import TEMPLATES, compact_messages, context_of, full_messages
 from pipeline.adapt.server import ManagedClient
+from pipeline.adapt.specs import LlmSpec
 from pipeline.errors import ConfigError
 
 Row = tuple[str, float | int | str, str]
@@ -102,7 +103,7 @@ def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int], list[Ro
         raise ConfigError("bench=llm times a managed local model: use llm=smollm2 (or another llm with a server)")
     contexts = real_contexts(Path(b.records), int(b.contexts))
     sampling = OmegaConf.to_container(cfg.llm.sampling, resolve=True)
-    managed = ManagedClient(cfg.llm, out_dir)
+    managed = ManagedClient(LlmSpec.from_config(cfg.llm), out_dir)
     metrics: dict[str, float | int] = {"contexts": len(contexts), **{f"runtime.{k}": v for k, v in
                                                                       managed.runtime.items()}}
     rows: list[Row] = []

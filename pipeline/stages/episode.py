@@ -40,6 +40,7 @@ def oracle_mpc(cfg: DictConfig) -> Controller:
     """The fixed NMPC with a class's λ from the start: λ_0 plus ``controller.oracle_edits`` (null: the edits
     the rule table gives ``oracle_class``'s instruction), or only their ``oracle_keys``."""
     from pipeline.adapt.clients import RulesClient
+    from pipeline.adapt.specs import LlmSpec
 
     c = cfg.controller
     edits = OmegaConf.to_container(c.oracle_edits, resolve=True) if c.oracle_edits is not None else None
@@ -50,7 +51,8 @@ def oracle_mpc(cfg: DictConfig) -> Controller:
         terrain_class, classes = str(c.oracle_class), list(c.guidance.on_class)
         if terrain_class not in classes:
             raise ConfigError(f"controller.oracle_class={terrain_class!r}: one of {', '.join(classes)}")
-        _, edits = RulesClient(cfg.llm).edits_for(terrain_class, str(c.guidance.on_class[terrain_class]))
+        rules = RulesClient(LlmSpec.from_config(cfg.llm))
+        _, edits = rules.edits_for(terrain_class, str(c.guidance.on_class[terrain_class]))
     if c.oracle_keys is not None:
         if unknown := set(c.oracle_keys) - set(edits):
             raise ConfigError(f"controller.oracle_keys: {sorted(unknown)} are not among the edits {sorted(edits)}")
@@ -79,10 +81,10 @@ def make_controller(cfg: DictConfig, out_dir: Path | None = None) -> Controller:
     if kind == "nmpc_adaptive":
         from pipeline.adapt.adaptive import AdaptiveNmpc
         from pipeline.adapt.regulator import LanguageRegulator
-        from pipeline.adapt.specs import AdaptationSpec
+        from pipeline.adapt.specs import AdaptationSpec, LlmSpec
 
         spec = AdaptationSpec.from_config(cfg)
-        regulator = LanguageRegulator(cfg.llm, spec.editable, float(cfg.sim.control_dt),
+        regulator = LanguageRegulator(LlmSpec.from_config(cfg.llm), spec.editable, float(cfg.sim.control_dt),
                                       float(cfg.controller.terminal_scale), out_dir)
         return AdaptiveNmpc(nmpc(cfg), regulator, spec)
     raise ConfigError(f"controller.kind={kind!r} is not a controller; available: geometric, nmpc_fixed, "
