@@ -51,7 +51,7 @@ smoke:
 	$(MAKE) run EXP=smoke
 
 # The one-at-a-time sensitivity of the rule table's edits (the evidence behind conf/llm/rules.yaml), on
-# seeds apart from the comparison's, into reports/sensitivity/ (~15 min; not part of `make run`).
+# seeds apart from the comparison's, into reports/sensitivity/ (4.4 min here; not part of `make run`).
 sensitivity: $(STAMP)
 	mkdir -p reports/sensitivity
 	for c in ascend descend; do \
