@@ -18,7 +18,7 @@ rules:
     edits: {W_pitch: 20.0, W_front: 8.0, W_rear: 8.0, Kp_front: 2.5, Kp_rear: 2.5}
   - name: descend-gently    # stairs_down: v_ref 0.15 / v_max 0.25 +19.4 % [+11.1, +26.0], du_max 0.10 +1.8 %
     terrain: [descend]      # [−8.0, +11.1]; dropped (each made it worse): W_pitch 25 −3.2 %, W_z 1.0 −1.0 %,
-    keywords: [gentl, impact, careful, slow, smooth]   # R_v 0.01 −0.5 %, α_sm 0.6 −4.9 %, Kp 2.5 −0.7 %
+    keywords: [gentl, impact, careful, slow, smooth]   # R_v 0.01 −0.5 %, α_sm 0.6 −4.9 %, Kp 2.5 −3.0 %
     edits: {v_ref: 0.15, v_max: 0.25, du_max: 0.10}
   - name: hurry
     terrain: [flat, ascend, descend]
