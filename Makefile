@@ -43,6 +43,7 @@ verify: $(STAMP)
 
 # The CI golden (tests/golden/): the smoke chain's ledger and its LLM records, replayed by `make test`.
 golden: $(STAMP)
+	$(PY) -m pipeline.adapt.cache --records tests/golden/llm import   # its SmolLM2 answers replay; none is asked again
 	$(MAKE) run EXP=smoke
 	rm -rf tests/golden && mkdir -p tests/golden
 	cp outputs/report_smoke/runs.csv tests/golden/ && cp -r outputs/report_smoke/llm tests/golden/llm

@@ -335,6 +335,7 @@ def main(argv: list[str] | None = None) -> int:
 
     parser = argparse.ArgumentParser(prog="python -m pipeline.adapt.cache", description=__doc__.splitlines()[0])
     parser.add_argument("--dir", type=Path, default=WORK_ROOT / "cache", help="llm.cache.dir (default: %(default)s)")
+    parser.add_argument("--records", type=Path, help="llm.cache.records, the committed records (default: DIR/llm)")
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("list", help="one line per entry: key, provider, model, created, instruction")
     show = sub.add_parser("show", help="one entry as JSON (a unique key prefix is enough)")
@@ -342,7 +343,7 @@ def main(argv: list[str] | None = None) -> int:
     sub.add_parser("verify", help="check every entry: key = hash(request), parseable answer, no credentials")
     export = sub.add_parser("export", help="write diskcache entries to llm/<key>.json for committing")
     export.add_argument("--provider")
-    sub.add_parser("import", help="load llm/<key>.json into diskcache, overwriting")
+    sub.add_parser("import", help="load the records (llm/<key>.json) into diskcache, overwriting")
     prune_cmd = sub.add_parser("prune", help="delete the committed records that no ledger names")
     prune_cmd.add_argument("--keep", type=Path, action="append", required=True, metavar="LEDGER",
                            help="a ledger (reports/runs.csv) whose llm_keys stay; repeatable")
@@ -353,11 +354,11 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "prune":
             from pipeline.results import ledger_keys
 
-            gone = prune(args.dir / "llm", set(ledger_keys(args.keep)), args.force)
-            print(f"pruned {len(gone)} record(s) from {args.dir / 'llm'}; "
-                  f"{len(record_paths(args.dir / 'llm'))} kept")
+            records = args.records or args.dir / "llm"
+            gone = prune(records, set(ledger_keys(args.keep)), args.force)
+            print(f"pruned {len(gone)} record(s) from {records}; {len(record_paths(records))} kept")
             return 0
-        with LlmCache(args.dir, "off" if args.command in ("verify", "import") else "record") as cache:
+        with LlmCache(args.dir, "off" if args.command in ("verify", "import") else "record", args.records) as cache:
             if args.command == "list":
                 for key in cache.stored_keys():
                     e = cache.get(key)
