@@ -1,8 +1,11 @@
-"""The results contract: every stage returns a flat mapping of headline values.
+"""The results contract, and the one home of every format a job folder holds: each is written and read here.
 
-Values are numbers, booleans or strings. Anything that depends on wall-clock time is named with
-the prefix ``wall_`` (in the last dot-separated segment, so ``imu.wall_analysis_s`` counts too), so
-determinism checks can drop those keys and compare the rest exactly.
+Every stage returns a flat mapping of headline values (``metrics.json``). Values are numbers, booleans or
+strings. Anything that depends on wall-clock time is named with the prefix ``wall_`` (in the last
+dot-separated segment, so ``imu.wall_analysis_s`` counts too), so determinism checks can drop those keys
+and compare the rest exactly. Beside it: ``timing.json``, the adaptation log (``Update``), overrides in a
+table cell, the per-episode ledger with its row numbers, and the canonical JSON that cache keys and
+content hashes are taken of.
 """
 
 import json
@@ -160,8 +163,14 @@ def join_overrides(overrides: Iterable[str]) -> str:
 
 
 def split_overrides(cell: object) -> list[str]:
-    """A table cell's overrides (``join_overrides``); an empty cell (NaN from pandas included) is none."""
-    return shlex.split(cell) if isinstance(cell, str) else []
+    """A table cell's overrides (``join_overrides``); an empty cell (NaN from pandas included) is none. A cell
+    with an unbalanced quote, as a table joined by plain spaces may hold, splits on the spaces."""
+    if not isinstance(cell, str):
+        return []
+    try:
+        return shlex.split(cell)
+    except ValueError:
+        return cell.split()
 
 
 def override_values(overrides: Iterable[str]) -> dict[str, str]:

@@ -74,6 +74,7 @@ def test_overrides_survive_a_table_cell(overrides) -> None:
 def test_a_cell_of_plain_overrides_stays_readable_and_empty_cells_are_none() -> None:
     assert join_overrides(["a=1", "b=[x,y]"]) == "a=1 b=[x,y]"
     assert split_overrides(float("nan")) == [] and split_overrides("") == []
+    assert split_overrides("a=1 name='unbalanced") == ["a=1", "name='unbalanced"]  # a plain-joined table's cell
     assert override_values(["a=1", "+b=x=y", "~c"]) == {"a": "1", "+b": "x=y", "~c": ""}
 
 
