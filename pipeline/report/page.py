@@ -8,6 +8,7 @@ import html
 import json
 import re
 import shutil
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -53,24 +54,35 @@ def _cell(text: str) -> str:
     return text.replace("|", "\\|")
 
 
-def markdown(title: str, sections: list[Section], figures: dict[Path, str]) -> str:
-    out = [f"# {title}\n"]
+def _md_code(value: str) -> str:
+    fence = "````" if "```" in value else "```"
+    return f"\n{fence}text\n{value}\n{fence}\n"
+
+
+def _md_table(value: tuple[list[str], list[list[Any]]]) -> str:
+    header, rows = value
+    lines = ["\n| " + " | ".join(_cell(h) for h in header) + " |\n|" + "---|" * len(header) + "\n"]
+    return "".join(lines + ["| " + " | ".join(_cell(fmt(c)) for c in row) + " |\n" for row in rows])
+
+
+def _blocks(sections: list[Section], heading: Callable[[str], str],
+            render: dict[str, Callable[[Any], str]]) -> list[str]:
+    """Every section's heading, then each of its blocks by the renderer of its kind: the one walk both
+    pages take, so they never disagree."""
+    out = []
     for s in sections:
-        out.append(f"\n## {s.title}\n")
-        for kind, value in s.blocks:
-            if kind == "text":
-                out.append(f"\n{value}\n")
-            elif kind == "code":
-                fence = "````" if "```" in value else "```"
-                out.append(f"\n{fence}text\n{value}\n{fence}\n")
-            elif kind == "table":
-                header, rows = value
-                out.append("\n| " + " | ".join(_cell(h) for h in header) + " |\n|" + "---|" * len(header) + "\n")
-                out += ["| " + " | ".join(_cell(fmt(c)) for c in row) + " |\n" for row in rows]
-            else:
-                path, caption = value
-                out.append(f"\n![{caption}]({figures[path]})\n\n*{caption}*\n")
-    return "".join(out)
+        out.append(heading(s.title))
+        out += [render[kind](value) for kind, value in s.blocks]
+    return out
+
+
+def markdown(title: str, sections: list[Section], figures: dict[Path, str]) -> str:
+    def figure(value: tuple[Path, str]) -> str:
+        path, caption = value
+        return f"\n![{caption}]({figures[path]})\n\n*{caption}*\n"
+
+    render = {"text": lambda value: f"\n{value}\n", "code": _md_code, "table": _md_table, "figure": figure}
+    return "".join([f"# {title}\n", *_blocks(sections, lambda t: f"\n## {t}\n", render)])
 
 
 def _emphasis(text: str) -> str:
@@ -84,24 +96,22 @@ def _inline(text: str) -> str:
     return "".join(f"<code>{p}</code>" if i % 2 else _emphasis(p) for i, p in enumerate(parts))
 
 
+def _html_table(value: tuple[list[str], list[list[Any]]]) -> str:
+    header, rows = value
+    head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
+    cells = "".join("<tr>" + "".join(f"<td>{_inline(fmt(c))}</td>" for c in row) + "</tr>" for row in rows)
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{cells}</tbody></table>"
+
+
 def to_html(title: str, sections: list[Section], figures: dict[Path, str]) -> str:
-    body = [f"<h1>{html.escape(title)}</h1>"]
-    for s in sections:
-        body.append(f"<h2>{html.escape(s.title)}</h2>")
-        for kind, value in s.blocks:
-            if kind == "text":
-                body.append(f"<p>{_inline(value)}</p>")
-            elif kind == "code":
-                body.append(f"<pre>{html.escape(value)}</pre>")
-            elif kind == "table":
-                header, rows = value
-                head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
-                cells = "".join("<tr>" + "".join(f"<td>{_inline(fmt(c))}</td>" for c in row) + "</tr>" for row in rows)
-                body.append(f"<table><thead><tr>{head}</tr></thead><tbody>{cells}</tbody></table>")
-            else:
-                path, caption = value
-                body.append(f'<figure><img src="{html.escape(figures[path])}" alt="{html.escape(caption)}">'
-                            f"<figcaption>{html.escape(caption)}</figcaption></figure>")
+    def figure(value: tuple[Path, str]) -> str:
+        path, caption = value
+        return (f'<figure><img src="{html.escape(figures[path])}" alt="{html.escape(caption)}">'
+                f"<figcaption>{html.escape(caption)}</figcaption></figure>")
+
+    render = {"text": lambda value: f"<p>{_inline(value)}</p>",
+              "code": lambda value: f"<pre>{html.escape(value)}</pre>", "table": _html_table, "figure": figure}
+    body = [f"<h1>{html.escape(title)}</h1>", *_blocks(sections, lambda t: f"<h2>{html.escape(t)}</h2>", render)]
     style = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}"
              "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:3px 8px;"
              "font-size:90%}th{background:#f3f3f3}img{max-width:100%}figcaption{font-style:italic;"
