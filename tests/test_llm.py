@@ -114,6 +114,13 @@ def test_a_missing_key_is_named_and_nothing_is_sent(fake, provider, tmp_path, mo
     assert not fake.requests
 
 
+def test_every_provider_a_spec_accepts_has_a_client() -> None:
+    from pipeline.adapt.clients import CLIENTS
+    from pipeline.adapt.specs import PROVIDERS
+
+    assert tuple(CLIENTS) == PROVIDERS
+
+
 def test_only_allow_listed_sampling_parameters() -> None:
     with pytest.raises(ConfigError, match="frequency_penalty"):
         LlmSpec.from_config(OmegaConf.merge(OmegaConf.to_container(CFG.llm, resolve=True),

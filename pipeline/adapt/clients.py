@@ -13,7 +13,7 @@ from typing import Any
 
 from pipeline.adapt.completion import Client, Completion, LlmError, LlmRequest
 from pipeline.adapt.prompt import context_of
-from pipeline.adapt.specs import PROVIDERS, LlmSpec
+from pipeline.adapt.specs import LlmSpec
 from pipeline.errors import ConfigError, environment_secrets
 from pipeline.results import canonical_json
 
@@ -174,7 +174,6 @@ class RulesClient:
 
 
 CLIENTS: dict[str, type] = {"dashscope": DashScopeClient, "openai": OpenAICompatibleClient, "rules": RulesClient}
-assert tuple(CLIENTS) == PROVIDERS
 
 
 def model_id(llm: LlmSpec) -> str:

@@ -131,22 +131,22 @@ def evaluate(job: tuple[DictConfig, str, DictConfig, int, EnvPolicy]) -> dict[st
     env = TrackedRobotEnv(env_cfg)
     rng = np.random.default_rng(seed)
     env.reset(seed=seed)
-    steps: list[float] = []  # each step's reward
+    rewards: list[float] = []  # one a step
 
     def act(obs: Observation) -> np.ndarray:
         return env.policy.command(policy(obs, env.policy.observe(obs), rng))
 
     def score(before: Observation, u: np.ndarray, obs: Observation) -> None:
-        steps.append(env.outcome(before, obs)[0])
+        rewards.append(env.outcome(before, obs)[0])
 
     drive(env.episode, act, env.last, score)
     success, tipped = bool(env.episode.success), bool(env.episode.tipped)
     env.close()
     total = 0.0
-    for reward in steps:  # left to right: sum() compensates its rounding from Python 3.12 on
+    for reward in rewards:  # left to right: sum() compensates its rounding from Python 3.12 on
         total += reward
     return {"terrain": name, "seed": seed, "return": total, "success": success, "tipped": tipped,
-            "steps": len(steps)}
+            "steps": len(rewards)}
 
 
 def untrusted_checkpoint(cfg: DictConfig) -> str | None:
