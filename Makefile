@@ -69,7 +69,7 @@ report: run
 # is set, as here, each would compile the package again)
 test: $(STAMP)
 	$(PY) -m compileall -q pipeline tests
-	$(PY) -m ruff check pipeline tests
+	$(PY) -m ruff check pipeline hydra_plugins tests
 	$(VENV)/bin/lint-imports
 	$(PY) -m pytest -m "not slow and not serial" -q --durations=25 -n 2 --maxschedchunk 1
 	$(PY) -m pytest -m "serial and not slow" -q

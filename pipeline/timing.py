@@ -4,7 +4,8 @@ written into the job folder as ``timing.json`` when the job ends (``bench=episod
 Wall-clock numbers, so they never enter ``metrics.json``: two runs of one config differ in them. A phase
 inside another is named below it (``loop.controller`` within ``loop``). ``before_job`` is what a job
 waited for before its first line ran: in a fresh process its interpreter and imports; in a multirun
-worker's later job, the dispatch and composition since its previous job ended.
+worker's later job, the dispatch since its previous job ended (and the composition, under a launcher that
+composes in the worker: Hydra's joblib, not ``local_parallel``).
 """
 
 import os

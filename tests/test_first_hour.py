@@ -50,8 +50,9 @@ def test_tab_completion_of_the_console_script() -> None:
 
 
 def test_a_wheel_install_runs_a_stage_outside_the_checkout(tmp_path) -> None:
-    """The wheel carries the configs (pipeline/conf): installed into a fresh venv (dependencies from this
-    one, the checkout not on the path), it runs a stage from another folder, writing there."""
+    """The wheel carries the configs (pipeline/conf) and the launcher plugin (hydra_plugins/): installed into a
+    fresh venv (dependencies from this one, the checkout not on the path), it runs a stage from another folder
+    under ``hydra/launcher=local_parallel``, writing there."""
     src = tmp_path / "src"
     files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard"], cwd=REPO, capture_output=True,
                            text=True, check=True).stdout.split()
@@ -76,10 +77,10 @@ def test_a_wheel_install_runs_a_stage_outside_the_checkout(tmp_path) -> None:
     where = subprocess.run([venv / "bin" / "python", "-c", "import pipeline; print(pipeline.__file__)"],
                            capture_output=True, text=True, cwd=work, env=env)
     assert where.stdout.strip().startswith(str(site)), where
-    proc = subprocess.run([venv / "bin" / "lgnmpc", *EPISODE, "terrain=block"], capture_output=True, text=True,
-                          cwd=work, env=env, timeout=300)
+    proc = subprocess.run([venv / "bin" / "lgnmpc", "-m", *EPISODE, "terrain=block", "hydra/launcher=local_parallel"],
+                          capture_output=True, text=True, cwd=work, env=env, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    out = next((work / "outputs" / "control").iterdir())
+    out = next((work / "multirun" / "control").iterdir()) / "0"  # the wheel's launcher plugin (hydra_plugins/) ran it
     assert json.loads((out / "metrics.json").read_text())["controller"] == "geometric"
     assert (out / "episode.rrd").exists() and (work / ".mlflow" / "mlflow.db").exists()
 

@@ -2,9 +2,10 @@
 
 The same job (``bench.controller`` on ``bench.terrain``) runs twice as a user runs it: once alone, in a
 fresh process (after one job that creates the MLflow database, so schema creation is not counted), and
-``bench.multirun_jobs`` times as repeats of a 2-worker joblib multirun. The split: before the job
-(interpreter and imports, or dispatch and composition in a worker), compose, imports, tracking set-up,
-build (terrain and controller), the episode loop (physics, controller, recording), artifacts and finish.
+``bench.multirun_jobs`` times as repeats of a 2-worker ``local_parallel`` multirun. The split: before the job
+(interpreter and imports, or in a worker the dispatch: the launcher sends the sweeper's composition),
+compose, imports, tracking set-up, build (terrain and controller), the episode loop (physics, controller,
+recording), artifacts and finish.
 Targets, for a later job of the multirun (one whose worker ran a job before): overhead (everything but
 the loop) ≤ ``bench.target_overhead`` × the loop, recording ≤ ``bench.target_recording`` of the loop.
 """
