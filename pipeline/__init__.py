@@ -34,7 +34,10 @@ os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
 
 from omegaconf import OmegaConf  # noqa: E402 — after the pins
 
-CONF_DIR = Path(__file__).resolve().parent / "conf"
+# The configs: conf/ and experiments/ at the checkout's top level (conf/experiment links to experiments/); a wheel
+# carries them inside the package as pipeline/conf and pipeline/conf/experiment (pyproject's package-dir).
+_INSTALLED_CONF = Path(__file__).resolve().parent / "conf"
+CONF_DIR = _INSTALLED_CONF if _INSTALLED_CONF.is_dir() else Path(__file__).resolve().parents[1] / "conf"
 
 
 def _work_root() -> Path:

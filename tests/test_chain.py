@@ -140,7 +140,7 @@ def test_the_committed_comparison_can_resolve_the_effect() -> None:
 def test_the_committed_report_compares_the_regulators_with_real_smollm2_answers() -> None:
     """≥ 20 SmolLM2 records with real token usage from the pinned model file, named by the ledger's regulators
     rows (every terrain × 10 repeats) and its course row; the report's section names the model."""
-    sha = yaml.safe_load((REPO / "pipeline" / "conf" / "llm" / "smollm2.yaml").read_text())["server"]["sha256"]
+    sha = yaml.safe_load((REPO / "conf" / "llm" / "smollm2.yaml").read_text())["server"]["sha256"]
     records = [json.loads(p.read_text()) for p in (REPO / "cache" / "llm").glob("*.json")]
     smol = [r for r in records if r["request"]["model"] == "SmolLM2-135M-Instruct-Q4_1"]
     assert len(smol) >= 20

@@ -9,6 +9,7 @@ import socket
 import subprocess
 import sys
 import time
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -49,8 +50,17 @@ def test_tab_completion_of_the_console_script() -> None:
     assert proc.stdout.split() == [f"controller=nmpc_{c}" for c in nmpc], proc.stderr
 
 
+def test_pyproject_lists_every_package_of_the_tree() -> None:
+    """pyproject lists its packages (the configs' mapping to pipeline/conf rules out setuptools' find): a new
+    package folder missing from the list would be missing from the wheel."""
+    listed = set(tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    tree = {".".join(p.parent.relative_to(REPO).parts) for top in ("pipeline", "hydra_plugins")
+            for p in (REPO / top).rglob("__init__.py")}
+    assert listed == tree | {"pipeline.conf", "pipeline.conf.experiment"}
+
+
 def test_a_wheel_install_runs_a_stage_outside_the_checkout(tmp_path) -> None:
-    """The wheel carries the configs (pipeline/conf) and the launcher plugin (hydra_plugins/): installed into a
+    """The wheel carries the configs (conf/, experiments/) and the launcher plugin (hydra_plugins/): installed into a
     fresh venv (dependencies from this one, the checkout not on the path), it runs a stage from another folder
     under ``hydra/launcher=local_parallel``, writing there."""
     src = tmp_path / "src"

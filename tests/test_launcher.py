@@ -12,6 +12,15 @@ from hydra_plugins.lgnmpc_launcher.launcher import ComposedOnceLauncher
 from pipeline import CONF_DIR
 
 
+@pytest.fixture(autouse=True)
+def _hydra_defaults_without_a_version_base(hydra_restore_singletons) -> None:
+    """The suites assume Hydra's defaults with no version_base (a job changes into its folder); a test before
+    them in this process may have set this package's 1.3. The singletons are restored afterwards."""
+    from hydra.version import VersionBase, _UNSPECIFIED_
+
+    VersionBase.instance().version_base = _UNSPECIFIED_
+
+
 @pytest.mark.parametrize(("launcher_name", "overrides"), [("local_parallel", [])])
 class TestLocalParallelLauncher(LauncherTestSuite):
     """Hydra's suite for a launcher, as the joblib plugin runs it: sweeps of one and two jobs, strict mode and

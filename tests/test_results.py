@@ -108,7 +108,7 @@ def test_the_control_stage_headline_names_metrics_an_episode_writes() -> None:
 
     from tests.conftest import REPO
 
-    patterns = yaml.safe_load((REPO / "pipeline/conf/stage/control.yaml").read_text())["headline"]
+    patterns = yaml.safe_load((REPO / "conf/stage/control.yaml").read_text())["headline"]
     keys = list(read_ledger(REPO / "tests/golden/runs.csv")[0])
     assert [p for p in patterns if not headline_keys(keys, [p])] == []
 

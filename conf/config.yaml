@@ -1,4 +1,4 @@
-# Primary config. Groups mirror pipeline/ modules; paper presets are `+experiment=<name>` (experiment/).
+# Primary config. Groups mirror pipeline/ modules; paper presets are `+experiment=<name>` (experiments/).
 defaults:
   - sim: default
   - robot: nubot
