@@ -10,6 +10,7 @@ import pytest
 import yaml
 
 from pipeline.results import read_ledger
+from pipeline.sim.specs import TerrainSpec
 from pipeline.sim.terrain import build_terrain
 from pipeline.stages.generalize import segments
 from tests.conftest import REPO, SHORT_EPISODE, mlflow_runs, run_cli
@@ -160,7 +161,7 @@ def test_the_committed_report_compares_the_regulators_with_real_smollm2_answers(
 
 def test_course_segments_split_at_the_gaps() -> None:
     cfg = config()
-    terrain = build_terrain(cfg.generalize.course, 0.0625)
+    terrain = build_terrain(TerrainSpec.from_config(cfg.generalize.course), 0.0625)
     segs = segments(terrain)
     assert [round(h, 2) for h, *_ in segs] == [0.10, 0.15, 0.20, 0.25]
     assert segs[0][2] == -np.inf and segs[-1][3] == np.inf

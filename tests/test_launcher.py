@@ -16,7 +16,7 @@ from pipeline import CONF_DIR
 def _hydra_defaults_without_a_version_base(hydra_restore_singletons) -> None:
     """The suites assume Hydra's defaults with no version_base (a job changes into its folder); a test before
     them in this process may have set this package's 1.3. The singletons are restored afterwards."""
-    from hydra.version import VersionBase, _UNSPECIFIED_
+    from hydra.version import _UNSPECIFIED_, VersionBase
 
     VersionBase.instance().version_base = _UNSPECIFIED_
 

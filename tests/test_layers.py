@@ -45,13 +45,14 @@ def test_no_module_imports_one_that_imports_it_back() -> None:
 # itself take it by their nature.
 STILL_READ_THE_CONFIG = {
     "baselines/ppo.py", "kinematics/dataset.py", "kinematics/training.py", "kinematics/weights.py",
-    "report/sections.py", "sim/episode.py", "sim/gym_env.py", "sim/robot.py", "sim/sensors.py", "sim/terrain.py"}
+    "report/sections.py"}
 TAKE_THE_CONFIG = {"checks.py", "tracking/callbacks.py", "tracking/content.py", "tracking/mlflow.py"}
 
 
 def test_below_the_stages_only_from_config_reads_the_config() -> None:
-    """The NMPC, the adaptive controller and its LLM are built from typed specs (``control/specs.py``,
-    ``adapt/specs.py``): a DictConfig reaches them only through a ``from_config``."""
+    """The NMPC, the adaptive controller and its LLM, the simulator, the robot, the terrains and the gym env
+    are built from typed specs (``control/specs.py``, ``adapt/specs.py``, ``sim/specs.py``): a DictConfig
+    reaches them only through a ``from_config``."""
     import ast
 
     root, readers = REPO / "pipeline", set()
@@ -65,7 +66,7 @@ def test_below_the_stages_only_from_config_reads_the_config() -> None:
                 if any(a.annotation is not None and "DictConfig" in ast.unparse(a.annotation) for a in args):
                     readers.add(rel)
     assert readers - TAKE_THE_CONFIG == STILL_READ_THE_CONFIG
-    assert not {p for p in readers if p.startswith(("control/", "adapt/"))}
+    assert not {p for p in readers if p.startswith(("control/", "adapt/", "sim/"))}
 
 
 def test_the_episode_loop_is_written_once() -> None:

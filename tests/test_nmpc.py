@@ -21,13 +21,14 @@ from pipeline.kinematics.model import ResidualMLP, export
 from pipeline.params import NmpcParams
 from pipeline.sim.episode import Episode
 from pipeline.sim.loop import drive
+from pipeline.sim.specs import TerrainSpec
 from pipeline.sim.terrain import build_terrain
 from tests.test_sim import D_M, config
 
 
 def run_closed_loop(cfg, mpc: NeuralMpc, steps: int | None = None):
     commands = []
-    with Episode(cfg.sim, cfg.robot, build_terrain(cfg.terrain, D_M), 0) as ep:
+    with Episode.from_config(cfg, build_terrain(TerrainSpec.from_config(cfg.terrain), D_M), 0) as ep:
         drive(ep, mpc, ep.reset(), lambda _, u, __: commands.append(u), max_steps=steps)
         return ep, np.array(commands), ep.log.arrays()
 
@@ -52,7 +53,7 @@ def test_the_ramp_starts_at_the_measured_speed_and_du_max_limits_the_speed_alone
 
     cfg = config("controller=nmpc_fixed", "terrain=flat", "controller.params.du_max=0.05")
     mpc = NeuralMpc(NmpcSpec.from_config(cfg), analytic_model(32, 4, 0.1))
-    with Episode(cfg.sim, cfg.robot, build_terrain(cfg.terrain, D_M), 0) as ep:
+    with Episode.from_config(cfg, build_terrain(TerrainSpec.from_config(cfg.terrain), D_M), 0) as ep:
         obs = ep.reset()
     dt, v_ref, H = mpc.dt, mpc.params.v_ref, mpc.H
     for measured, start in ((0.42, 0.42), (0.0, cfg.controller.v0)):

@@ -13,6 +13,7 @@ from pipeline.imu.readers import read_log
 from pipeline.sim import loop
 from pipeline.sim.episode import Episode
 from pipeline.sim.sensors import HistoryBuffer, build_height_map, height_sequence
+from pipeline.sim.specs import TerrainSpec
 from pipeline.sim.terrain import build_terrain
 from pipeline.tracking.rerun import entity_paths
 from tests.conftest import error_lines, rerun_cli, run_cli
@@ -27,9 +28,9 @@ def config(*overrides: str):
 
 def drive(cfg, steps: int | None = None, seed: int = 0):
     """Run the geometric controller; return the finished episode (closed) and its log arrays."""
-    terrain = build_terrain(cfg.terrain, D_M)
+    terrain = build_terrain(TerrainSpec.from_config(cfg.terrain), D_M)
     ctrl = GeometricController.from_config(cfg.controller, cfg.robot, D_M)
-    with Episode(cfg.sim, cfg.robot, terrain, seed) as ep:
+    with Episode.from_config(cfg, terrain, seed) as ep:
         loop.drive(ep, ctrl, ep.reset(), max_steps=steps)
         return ep, ep.log.arrays()
 
@@ -77,8 +78,8 @@ def test_same_seed_same_trajectory_bit_for_bit() -> None:
 @pytest.mark.parametrize("source", ["prior", "scan"])
 def test_height_sequence_matches_the_terrain_within_one_cell(source) -> None:
     cfg = config("terrain=stairs_up", f"sim.heightmap.source={source}")
-    terrain = build_terrain(cfg.terrain, D_M)
-    with Episode(cfg.sim, cfg.robot, terrain, 0) as ep:
+    terrain = build_terrain(TerrainSpec.from_config(cfg.terrain), D_M)
+    with Episode.from_config(cfg, terrain, 0) as ep:
         obs = ep.reset()
         x = obs.state[0]
         offsets = np.arange(-32, 33) * D_M
@@ -113,7 +114,7 @@ def test_history_buffer_is_map_attached() -> None:
 
 def test_imu_at_rest_reads_gravity() -> None:
     cfg = config("terrain=flat", "sim.imu.accel_noise_std=0.0", "sim.imu.gyro_noise_std=0.0")
-    with Episode(cfg.sim, cfg.robot, build_terrain(cfg.terrain, D_M), 0) as ep:
+    with Episode.from_config(cfg, build_terrain(TerrainSpec.from_config(cfg.terrain), D_M), 0) as ep:
         obs = loop.drive(ep, lambda _: np.zeros(3), ep.reset(), max_steps=10)
         f = obs.imu[:, :3].mean(0)
         np.testing.assert_allclose(f, [0.0, 0.0, 9.81], atol=0.05)
@@ -153,9 +154,9 @@ def test_ftr_reward_charges_a_stall_and_a_roll_over() -> None:
 
     env = gym_env.TrackedRobotEnv(overrides=["terrain=flat", "ppo.gym.action=full"])
     env.reset(seed=0)
-    stall = float(env.cfg.ppo.gym.reward.stall)
+    stall = env.env_spec.gym.reward.stall
     rewards = [env.step(np.zeros(3, np.float32))[1] for _ in range(8)]  # v = 0: standing still
-    assert all(r <= -stall for r in rewards[int(env.cfg.ppo.gym.reward.stall_steps):]), rewards
+    assert all(r <= -stall for r in rewards[env.env_spec.gym.reward.stall_steps:]), rewards
     assert rewards[0] > -stall
     env.close()
     env = gym_env.TrackedRobotEnv(overrides=["terrain=flat", "sim.start_rpy_deg=[95,0,0]", "sim.start_z_clearance=0.3"])
@@ -164,7 +165,7 @@ def test_ftr_reward_charges_a_stall_and_a_roll_over() -> None:
         _, reward, terminated, _, info = env.step(np.zeros(2, np.float32))
         if terminated:
             break
-    assert terminated and info["tipped"] and reward <= -float(env.cfg.ppo.gym.reward.rollover)
+    assert terminated and info["tipped"] and reward <= -env.env_spec.gym.reward.rollover
     env.close()
 
 
@@ -179,7 +180,7 @@ def test_ftr_reward_charges_a_stall_and_a_roll_over() -> None:
 )
 def test_terrain_that_cannot_be_built(overrides, names) -> None:
     with pytest.raises(ConfigError, match=names.replace(".", r"\.")):
-        build_terrain(config(*overrides).terrain, D_M)
+        build_terrain(TerrainSpec.from_config(config(*overrides).terrain), D_M)
 
 
 def test_bad_terrain_is_a_one_line_error_before_simulating(tmp_path, mlflow_db) -> None:

@@ -22,6 +22,7 @@ from pipeline.results import atomic_path
 from pipeline.sim.episode import Observation
 from pipeline.sim.gym_env import PolicyInterface, TrackedRobotEnv
 from pipeline.sim.loop import Controller, drive
+from pipeline.sim.specs import GymEnvSpec
 from pipeline.tracking.content import content_hash
 from pipeline.tracking.mlflow import MlflowRun
 
@@ -50,16 +51,14 @@ def make_envs(cfg: DictConfig):
 
     in_processes = len(cfg.ppo.terrains) > 1  # a single env gains nothing from a process of its own
 
-    def env_for(terrain: DictConfig):
+    def env_for(spec: GymEnvSpec):
         def make() -> TrackedRobotEnv:
             if in_processes:  # this is the env's own process: Ctrl-C is the trainer's to handle (it closes its envs)
                 signal.signal(signal.SIGINT, signal.SIG_IGN)
-            env_cfg = cfg.copy()
-            env_cfg.terrain = terrain
-            return TrackedRobotEnv(env_cfg)
+            return TrackedRobotEnv(spec)
         return make
 
-    makers = [env_for(t) for t in cfg.ppo.terrains.values()]
+    makers = [env_for(GymEnvSpec.from_config(cfg, t, f"ppo.terrains.{name}")) for name, t in cfg.ppo.terrains.items()]
     envs = SubprocVecEnv(makers, start_method="spawn") if in_processes else DummyVecEnv(makers)
     envs.seed(int(cfg.seed))
     return VecMonitor(Float32Rewards(envs), info_keywords=("success",))
@@ -123,12 +122,11 @@ EnvPolicy = Callable[[Observation, np.ndarray, np.random.Generator], np.ndarray]
 """(the env's last ``Observation``, its observation vector, a seeded RNG) → action."""
 
 
-def evaluate(job: tuple[DictConfig, str, DictConfig, int, EnvPolicy]) -> dict[str, float | bool]:
-    """One episode of ``policy`` on ``terrain`` with env seed ``seed``: return, success, tipped, length."""
-    cfg, name, terrain, seed, policy = job
-    env_cfg = cfg.copy()
-    env_cfg.terrain = terrain
-    env = TrackedRobotEnv(env_cfg)
+def evaluate(job: tuple[GymEnvSpec, str, int, EnvPolicy]) -> dict[str, float | bool]:
+    """One episode of ``policy`` on the env ``spec`` (terrain ``name``) with env seed ``seed``: return, success,
+    tipped, length."""
+    spec, name, seed, policy = job
+    env = TrackedRobotEnv(spec)
     rng = np.random.default_rng(seed)
     env.reset(seed=seed)
     rewards: list[float] = []  # one a step
@@ -201,7 +199,8 @@ class PpoController(Controller):
             raise InputError(f"controller.checkpoint: {path} does not exist (run stage=train_ppo first)")
         if why := untrusted_checkpoint(cfg):
             raise InputError(why)
-        self.policy = PolicyInterface(cfg)
+        spec = GymEnvSpec.from_config(cfg)
+        self.policy = PolicyInterface(spec.gym, spec.robot.limits, spec.sim.sensing.n_m)
         try:
             self.model = PPO.load(path, device="cpu")
         except Exception as exc:

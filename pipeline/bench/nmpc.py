@@ -46,6 +46,7 @@ from pipeline.metrics.statistics import interval, resample_indices
 from pipeline.progress import Progress, progress_iter
 from pipeline.sim.episode import Episode, Observation
 from pipeline.sim.loop import drive
+from pipeline.sim.specs import TerrainSpec
 from pipeline.sim.terrain import build_terrain
 
 Row = tuple[str, float | int | str, str]
@@ -75,7 +76,8 @@ def closed_loop(cfg: DictConfig, mpc: NeuralMpc, terrain_cfg: DictConfig, seed: 
         costs.append(float(np.sum(p.W * (nxt.state - s_ref[1]) ** 2) + np.sum(p.R * (u - u_ff[0]) ** 2)))
         bar.update()
 
-    with Episode(cfg.sim, cfg.robot, build_terrain(terrain_cfg, float(cfg.sim.sensing.d_m)), seed) as ep, \
+    terrain = build_terrain(TerrainSpec.from_config(terrain_cfg), float(cfg.sim.sensing.d_m))
+    with Episode.from_config(cfg, terrain, seed) as ep, \
             Progress(cycles, desc, "cycle") as bar:
         drive(ep, recorded, ep.reset(), stage_cost, max_steps=cycles)
         return problems, np.array(costs), ep.success

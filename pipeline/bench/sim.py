@@ -15,6 +15,7 @@ from pipeline.progress import progress_iter
 from pipeline.sim.bullet import p
 from pipeline.sim.episode import Episode
 from pipeline.sim.loop import drive
+from pipeline.sim.specs import TerrainSpec
 from pipeline.sim.terrain import build_terrain
 
 Row = tuple[str, float | int | str, str]
@@ -26,9 +27,9 @@ def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int | bool], 
     sim_s = cpu_s = physics_s = 0.0
     successes = steps = 0
     for k in progress_iter(range(int(b.episodes)), "episodes", "episode"):
-        terrain = build_terrain(cfg.terrain, d_m, np.random.default_rng(int(cfg.seed) + k))
+        terrain = build_terrain(TerrainSpec.from_config(cfg.terrain), d_m, np.random.default_rng(int(cfg.seed) + k))
         controller = GeometricController.from_config(cfg.controller, cfg.robot, d_m)
-        with Episode(cfg.sim, cfg.robot, terrain, int(cfg.seed) + k) as ep:
+        with Episode.from_config(cfg, terrain, int(cfg.seed) + k) as ep:
             obs = ep.reset()
             t0 = time.process_time()
             drive(ep, controller, obs)

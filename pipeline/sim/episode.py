@@ -6,12 +6,12 @@ IMU samples of the step and the chassis–terrain contact impulse. Success is th
 reached within ``sim.timeout_s`` without tipping (|roll| or |pitch| ≥ ``sim.tipover_deg``).
 """
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
-from omegaconf import DictConfig
 
-from pipeline.errors import ConfigError
 from pipeline.sim.bullet import p
 from pipeline.sim.robot import Robot, build_model
 from pipeline.sim.sensors import (
@@ -25,6 +25,7 @@ from pipeline.sim.sensors import (
     rotation,
     survey_cloud,
 )
+from pipeline.sim.specs import RobotSpec, SimSpec
 from pipeline.sim.terrain import Terrain, load_into
 
 SETTLE_S = 0.5  # zero-command settling before the clock starts
@@ -75,20 +76,23 @@ class EpisodeLog:
 
 
 class Episode:
-    def __init__(self, sim: DictConfig, robot: DictConfig, terrain: Terrain, seed: int):
-        self.sim, self.robot_cfg, self.terrain, self.seed = sim, robot, terrain, seed
-        self.dt = 1.0 / float(sim.physics_hz)
-        self.control_dt = float(sim.control_dt)
+    def __init__(self, sim: SimSpec, robot: RobotSpec, terrain: Terrain, seed: int):
+        self.sim, self.robot_spec, self.terrain, self.seed = sim, robot, terrain, seed
+        self.dt = 1.0 / sim.physics_hz
+        self.control_dt = sim.control_dt
         self.substeps = round(self.control_dt / self.dt)
-        self.timeout = float(sim.timeout_s)
-        self.tip_limit = np.radians(float(sim.tipover_deg))
+        self.timeout = sim.timeout_s
+        self.tip_limit = np.radians(sim.tipover_deg)
         lim = robot.limits
-        self.u_max = np.array([float(lim.speed), float(lim.flipper_rate), float(lim.flipper_rate)])
-        if sim.heightmap.source not in ("prior", "scan"):
-            raise ConfigError(f"sim.heightmap.source={sim.heightmap.source!r}; use prior or scan")
+        self.u_max = np.array([lim.speed, lim.flipper_rate, lim.flipper_rate])
         self.scan_map = sim.heightmap.source == "scan"
         self.model = build_model(robot)
         self.client: int | None = None
+
+    @classmethod
+    def from_config(cls, cfg: Mapping[str, Any], terrain: Terrain, seed: int) -> "Episode":
+        """The episode of a job's config (its ``sim`` and ``robot``) on ``terrain``."""
+        return cls(SimSpec.from_config(cfg["sim"]), RobotSpec.from_config(cfg["robot"]), terrain, seed)
 
     # ----------------------------------------------------------------------------------- lifecycle
     def reset(self) -> Observation:
@@ -97,29 +101,29 @@ class Episode:
         c = self.client = p.connect(p.DIRECT)
         p.setGravity(0, 0, -9.81, physicsClientId=c)
         p.setTimeStep(self.dt, physicsClientId=c)
-        p.setPhysicsEngineParameter(numSolverIterations=int(self.sim.solver_iterations), enableConeFriction=0,
+        p.setPhysicsEngineParameter(numSolverIterations=self.sim.solver_iterations, enableConeFriction=0,
                                     deterministicOverlappingPairs=1,
-                                    solverResidualThreshold=float(self.sim.solver_residual_threshold),
+                                    solverResidualThreshold=self.sim.solver_residual_threshold,
                                     physicsClientId=c)
         load_into(c, self.terrain, Robot.TERRAIN_GROUP, Robot.TERRAIN_GROUP | Robot.ROBOT_GROUP, 1.0)
         jitter = self.sim.start_jitter
         x0 = self.terrain.start_x + float(self.rng.uniform(-1, 1) * jitter.x)
         yaw0 = np.radians(float(self.rng.uniform(-1, 1) * jitter.yaw_deg))
-        r = float(self.robot_cfg.track.wheel_radius)
-        z0 = float(self.terrain.height(x0)) + r + float(self.sim.start_z_clearance)
+        r = self.robot_spec.track.wheel_radius
+        z0 = float(self.terrain.height(x0)) + r + self.sim.start_z_clearance
         roll0, pitch0, yaw_extra = np.radians(np.asarray(self.sim.start_rpy_deg, float))
         quat = p.getQuaternionFromEuler([roll0, -pitch0, yaw0 + yaw_extra])
-        self.robot = Robot(c, self.model, self.robot_cfg, (x0, 0.0, z0))
+        self.robot = Robot(c, self.model, self.robot_spec, (x0, 0.0, z0))
         p.resetBasePositionAndOrientation(self.robot.body, (x0, 0.0, z0), quat, physicsClientId=c)
-        self.lidar = Lidar.from_config(self.sim.lidar, Robot.TERRAIN_GROUP)
+        self.lidar = Lidar.from_spec(self.sim.lidar, Robot.TERRAIN_GROUP)
         self.imu_model = ImuModel(self.sim.imu, self.dt, self.rng)
-        self.buffer = HistoryBuffer(int(self.sim.sensing.history))
+        self.buffer = HistoryBuffer(self.sim.sensing.history)
         hm = self.sim.heightmap
         x_range = (float(self.terrain.edges[0]), float(self.terrain.edges[-1]))
-        y_range = (-float(hm.half_width), float(hm.half_width))
-        self.height_map = HeightMap.empty(x_range, y_range, float(hm.resolution))
+        y_range = (-hm.half_width, hm.half_width)
+        self.height_map = HeightMap.empty(x_range, y_range, hm.resolution)
         if not self.scan_map:
-            self.height_map.insert(survey_cloud(c, x_range, y_range, float(hm.resolution) / 2, Robot.TERRAIN_GROUP))
+            self.height_map.insert(survey_cloud(c, x_range, y_range, hm.resolution / 2, Robot.TERRAIN_GROUP))
         self.log = EpisodeLog()
         self.t, self.steps = 0.0, 0
         self.tipped = self.success = False
@@ -199,7 +203,7 @@ class Episode:
         if self.scan_map:
             self.height_map.insert(points)
         sen = self.sim.sensing
-        m_t = height_sequence(self.height_map, pos[0], pos[1], yaw, int(sen.n_m), float(sen.d_m))
+        m_t = height_sequence(self.height_map, pos[0], pos[1], yaw, sen.n_m, sen.d_m)
         self.buffer.push(state, u)
         history = self.buffer.map_attached(pos[0])
         obs = Observation(self.t, state, m_t, history, rates, imu, impulse, points)

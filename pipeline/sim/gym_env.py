@@ -5,7 +5,7 @@ Registered as ``lgnmpc/TrackedRobot-v0`` when this module is imported::
     env = gym.make("lgnmpc/TrackedRobot-v0", overrides=["terrain=block", "seed=3"], render_mode="rgb_array")
 
 ``overrides`` are the CLI's Hydra overrides (``conf/``: terrain, sim, robot, ppo.gym, …), composed
-into the env's config; ``cfg=`` passes a composed config instead. ``render_mode="rgb_array"``: a side
+into the env's config; ``spec=`` passes a ``GymEnvSpec`` instead. ``render_mode="rgb_array"``: a side
 view following the robot through PyBullet's software renderer (works headless). Action: the two flipper-pair
 rates in [-1, 1] × the rate limit at a fixed forward speed (``ppo.gym.action=flippers``, as
 FTR-Bench), or the full u = [v, ω_f, ω_r] (``full``). Observation (float32): the height sequence
@@ -28,36 +28,35 @@ from typing import ClassVar
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
-from omegaconf import DictConfig
 
 from pipeline.sim.episode import Episode, Observation
+from pipeline.sim.specs import GymEnvSpec, GymSpec, Limits
 from pipeline.sim.terrain import build_terrain
 
 ENV_ID = "lgnmpc/TrackedRobot-v0"
 
 
-def compose_config(overrides: list[str]) -> DictConfig:
+def composed_spec(overrides: list[str]) -> GymEnvSpec:
+    """The env of the config the CLI would compose with ``overrides`` (``gym.make``'s entry)."""
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
     from pipeline import CONF_DIR
 
     if GlobalHydra.instance().is_initialized():
-        return compose("config", overrides=list(overrides))
+        return GymEnvSpec.from_config(compose("config", overrides=list(overrides)))
     with initialize_config_dir(version_base="1.3", config_dir=str(CONF_DIR)):
-        return compose("config", overrides=list(overrides))
+        return GymEnvSpec.from_config(compose("config", overrides=list(overrides)))
 
 
 class PolicyInterface:
     """What a policy sees and how its action becomes u — shared by the env and ``controller=ppo``."""
 
-    def __init__(self, cfg: DictConfig):
-        g = cfg.ppo.gym
-        self.full = g.action == "full"
-        self.speed = float(g.speed)
-        lim = cfg.robot.limits
-        self.scale = np.array([float(lim.speed), float(lim.flipper_rate), float(lim.flipper_rate)])
-        n = 2 * int(cfg.sim.sensing.n_m) + 1
+    def __init__(self, gym_spec: GymSpec, limits: Limits, n_m: int):
+        self.full = gym_spec.action == "full"
+        self.speed = gym_spec.speed
+        self.scale = np.array([limits.speed, limits.flipper_rate, limits.flipper_rate])
+        n = 2 * n_m + 1
         self.action_space = spaces.Box(-1.0, 1.0, (3 if self.full else 2,), np.float32)
         high = np.array([5.0] * n + [np.pi, np.pi, 50.0, 50.0, np.pi, np.pi, 5.0], np.float32)
         self.observation_space = spaces.Box(-high, high, dtype=np.float32)
@@ -76,29 +75,30 @@ class TrackedRobotEnv(gym.Env):
     metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": 10}
     RENDER_SIZE = (320, 240)  # width, height of a rendered frame (pixels)
 
-    def __init__(self, cfg: DictConfig | None = None, overrides: list[str] = (), render_mode: str | None = None):
+    def __init__(self, spec: GymEnvSpec | None = None, overrides: list[str] = (), render_mode: str | None = None):
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise ValueError(f"render_mode={render_mode!r}; available: {self.metadata['render_modes']}")
         self.render_mode = render_mode
-        self.cfg = cfg if cfg is not None else compose_config(list(overrides))
-        self.policy = PolicyInterface(self.cfg)
+        self.env_spec = spec = spec if spec is not None else composed_spec(list(overrides))
+        self.policy = PolicyInterface(spec.gym, spec.robot.limits, spec.sim.sensing.n_m)
         self.action_space, self.observation_space = self.policy.action_space, self.policy.observation_space
-        r = self.cfg.ppo.gym.reward
-        self.reward_weights = {k: float(r[k]) for k in ("stall", "stall_dx", "height", "pitch", "roll", "goal",
-                                                        "rollover")}
+        r = spec.gym.reward
+        self.reward_weights = {k: getattr(r, k) for k in ("stall", "stall_dx", "height", "pitch", "roll", "goal",
+                                                          "rollover")}
         self.rate_weights = np.array(r.rates, float)
-        self.pitch_limit = np.radians(float(r.pitch_deg.get(self.cfg.terrain.name, r.pitch_deg.default)))
-        self.stall_steps = int(r.stall_steps)
-        self.z_rest = float(self.cfg.robot.track.wheel_radius) + float(self.cfg.robot.chassis.z_offset)
+        self.pitch_limit = np.radians(r.pitch_deg.get(spec.terrain.name, r.pitch_deg["default"]))
+        self.stall_steps = r.stall_steps
+        self.z_rest = spec.robot.track.wheel_radius + spec.robot.chassis.z_offset
         self.episode: Episode | None = None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         episode_seed = int(self.np_random.integers(2**31 - 1))
-        terrain = build_terrain(self.cfg.terrain, float(self.cfg.sim.sensing.d_m), np.random.default_rng(episode_seed))
+        spec = self.env_spec
+        terrain = build_terrain(spec.terrain, spec.sim.sensing.d_m, np.random.default_rng(episode_seed))
         if self.episode is not None:
             self.episode.close()
-        self.episode = Episode(self.cfg.sim, self.cfg.robot, terrain, episode_seed)
+        self.episode = Episode(spec.sim, spec.robot, terrain, episode_seed)
         self.last = self.episode.reset()
         self.recent_x = deque([self.last.state[0]], maxlen=self.stall_steps + 1)
         return self.policy.observe(self.last), {}

@@ -60,19 +60,19 @@ def log_scene(rec: rr.RecordingStream, episode: Episode) -> None:
                                              colors=[(150, 150, 150)]), static=True)
     gx, gz = terrain.goal_x, float(terrain.height(terrain.goal_x))
     rec.log("world/goal", rr.LineStrips3D([[(gx, -1, gz), (gx, 1, gz)]], colors=[(0, 200, 0)]), static=True)
-    cfg = episode.robot_cfg
-    ch = cfg.chassis
+    robot = episode.robot_spec
+    ch = robot.chassis
     rec.log("world/robot/chassis/body", rr.Boxes3D(centers=[(0, 0, 0)], half_sizes=[(ch.length / 2, ch.width / 2,
                                                    ch.height / 2)], colors=[(230, 120, 30)]), static=True)
     for w in episode.model.wheels:
-        width = cfg.track.width if w.link.startswith("track") else cfg.flipper.width
+        width = robot.track.width if w.link.startswith("track") else robot.flipper.width
         rec.log(f"world/robot/{w.link}/shape", rr.Cylinders3D(lengths=[width], radii=[w.radius],
                                                                quaternions=[_WHEEL_AXIS], colors=[(40, 40, 40)]),
                 static=True)
     for name, sign in episode.model.flippers.items():
-        length = cfg.flipper.length
+        length = robot.flipper.length
         rec.log(f"world/robot/{name}/shape", rr.Boxes3D(centers=[(sign * length / 2, 0, 0)],
-                                                         half_sizes=[(length / 2, cfg.flipper.width / 2, 0.02)],
+                                                         half_sizes=[(length / 2, robot.flipper.width / 2, 0.02)],
                                                          colors=[(200, 60, 60)]), static=True)
 
 

@@ -12,10 +12,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from omegaconf import DictConfig
 
-from pipeline.errors import ConfigError
 from pipeline.sim.bullet import p
+from pipeline.sim.specs import RobotSpec
 
 _COUNTER = itertools.count()
 
@@ -51,12 +50,10 @@ def _link(name: str, mass: float, inertia: tuple[float, float, float], visual: s
             f"<visual>{at}<geometry>{visual}</geometry></visual>{col}</link>")
 
 
-def build_model(cfg: DictConfig) -> RobotModel:
+def build_model(robot: RobotSpec) -> RobotModel:
     """URDF of chassis + 2 tracks + 4 flippers with the NuBot dimensions of ``conf/robot``."""
-    tr, fl, ms, ch = cfg.track, cfg.flipper, cfg.mass, cfg.chassis
-    if tr.wheels_per_side < 2 or fl.wheels < 2:
-        raise ConfigError("robot.track.wheels_per_side and robot.flipper.wheels must be ≥ 2")
-    wheel_mass = float(cfg.wheel_mass)
+    tr, fl, ms, ch = robot.track, robot.flipper, robot.mass, robot.chassis
+    wheel_mass = robot.wheel_mass
     n_track = 2 * tr.wheels_per_side
     chassis_mass = ms.chassis + 2 * ms.track - n_track * wheel_mass
     half = tr.wheel_base / 2
@@ -69,7 +66,7 @@ def build_model(cfg: DictConfig) -> RobotModel:
 
     def add_wheel(name: str, parent: str, xyz: tuple[float, float, float], r: float, width: float) -> None:
         inertia = (0.4 * wheel_mass * r**2,) * 3
-        if cfg.wheel_shape == "sphere":
+        if robot.wheel_shape == "sphere":
             geom, rpy = f"<sphere radius='{r}'/>", "0 0 0"
         else:  # cylinder, axis along the wheel's y axle
             geom, rpy = f"<cylinder radius='{r}' length='{width}'/>", "1.5708 0 0"
@@ -83,7 +80,7 @@ def build_model(cfg: DictConfig) -> RobotModel:
             add_wheel(f"track_{side}_{i}", "chassis", (float(x), y, 0.0), float(tr.wheel_radius), float(tr.width))
 
     flippers: dict[str, int] = {}
-    limit = float(cfg.limits.flipper_angle)
+    limit = robot.limits.flipper_angle
     fl_mass = ms.flipper - fl.wheels * wheel_mass
     for end, sign in (("front", 1), ("rear", -1)):
         for side, y in (("left", fl.lateral_offset), ("right", -fl.lateral_offset)):
@@ -96,8 +93,8 @@ def build_model(cfg: DictConfig) -> RobotModel:
             # positive joint angle raises the tip: about -y for the front pair, +y for the rear pair
             joints.append(f"<joint name='{name}_joint' type='revolute'><parent link='chassis'/><child link='{name}'/>"
                           f"<origin xyz='{sign * fl.pivot_x} {y} 0'/><axis xyz='0 {-sign} 0'/>"
-                          f"<limit lower='{-limit}' upper='{limit}' effort='{cfg.limits.flipper_torque}' "
-                          f"velocity='{cfg.limits.flipper_rate}'/></joint>")
+                          f"<limit lower='{-limit}' upper='{limit}' effort='{robot.limits.flipper_torque}' "
+                          f"velocity='{robot.limits.flipper_rate}'/></joint>")
             flippers[name] = sign
             for i, (d, r) in enumerate(zip(np.linspace(0.0, fl.length, fl.wheels),
                                            np.linspace(fl.root_radius, fl.tip_radius, fl.wheels), strict=True)):
@@ -112,7 +109,7 @@ class Robot:
 
     TERRAIN_GROUP, ROBOT_GROUP = 1, 2
 
-    def __init__(self, client: int, model: RobotModel, cfg: DictConfig, start_xyz: tuple[float, float, float]):
+    def __init__(self, client: int, model: RobotModel, robot: RobotSpec, start_xyz: tuple[float, float, float]):
         self.client, self.model = client, model
         # PyBullet caches URDFs by file name within a process: every load gets a fresh name.
         with tempfile.NamedTemporaryFile("w", suffix=f"_{next(_COUNTER)}.urdf", delete=False) as f:
@@ -129,21 +126,21 @@ class Robot:
         self.wheel_radii = np.array([w.radius for w in model.wheels])
         self.front = [self.joint_index[f"flipper_front_{s}_joint"] for s in ("left", "right")]
         self.rear = [self.joint_index[f"flipper_rear_{s}_joint"] for s in ("left", "right")]
-        fr = cfg.friction
-        friction = {self.link_index[w.link]: float(fr.wheel) for w in model.wheels}
-        friction.update({self.link_index[name]: float(fr.flipper_plate) for name in model.flippers})
+        fr = robot.friction
+        friction = {self.link_index[w.link]: fr.wheel for w in model.wheels}
+        friction.update({self.link_index[name]: fr.flipper_plate for name in model.flippers})
         for link in [-1, *self.link_index.values()]:
-            p.changeDynamics(self.body, link, lateralFriction=friction.get(link, float(fr.chassis)),
+            p.changeDynamics(self.body, link, lateralFriction=friction.get(link, fr.chassis),
                              rollingFriction=0.0, spinningFriction=0.0, restitution=0.0,
                              physicsClientId=client)
             p.setCollisionFilterGroupMask(self.body, link, self.ROBOT_GROUP, self.TERRAIN_GROUP,
                                           physicsClientId=client)
         # Flippers are position-controlled along targets integrated from the commanded rates.
         self.flipper_target = np.zeros(2)
-        lim = cfg.limits
-        self.wheel_torques = [float(lim.wheel_torque)] * len(self.wheel_joints)
-        self.angle_limit, self.flipper_torque = float(lim.flipper_angle), float(lim.flipper_torque)
-        self.flipper_rate = float(lim.flipper_rate)
+        lim = robot.limits
+        self.wheel_torques = [lim.wheel_torque] * len(self.wheel_joints)
+        self.angle_limit, self.flipper_torque = lim.flipper_angle, lim.flipper_torque
+        self.flipper_rate = lim.flipper_rate
         for j in self.wheel_joints + self.front + self.rear:
             p.setJointMotorControl2(self.body, j, p.VELOCITY_CONTROL, force=0, physicsClientId=client)
 

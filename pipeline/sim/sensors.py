@@ -7,10 +7,10 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
-from omegaconf import DictConfig
 
 from pipeline.errors import InputError
 from pipeline.sim.bullet import p
+from pipeline.sim.specs import ImuSpec, LidarSpec
 
 GRAVITY = 9.81
 
@@ -45,15 +45,15 @@ class Lidar:
     mask: int
 
     @classmethod
-    def from_config(cls, cfg: DictConfig, mask: int) -> "Lidar":
-        az = np.radians(np.asarray(cfg.azimuths_deg, float))
-        ground = np.linspace(float(cfg.ground_range[0]), float(cfg.ground_range[1]), int(cfg.rays_per_fan))
-        el = -np.arctan2(float(cfg.nominal_height), ground)
+    def from_spec(cls, spec: LidarSpec, mask: int) -> "Lidar":
+        az = np.radians(np.asarray(spec.azimuths_deg, float))
+        ground = np.linspace(spec.ground_range[0], spec.ground_range[1], spec.rays_per_fan)
+        el = -np.arctan2(spec.nominal_height, ground)
         dirs = []
         for heading in (0.0, np.pi):
             a, e = np.meshgrid(az + heading, el)
             dirs.append(np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], -1).reshape(-1, 3))
-        return cls(np.concatenate(dirs), np.asarray(cfg.mount, float), float(cfg.range), float(cfg.noise_std), mask)
+        return cls(np.concatenate(dirs), np.asarray(spec.mount, float), spec.range, spec.noise_std, mask)
 
     def scan(self, client: int, pos: np.ndarray, quat, rng: np.random.Generator) -> np.ndarray:
         """World-frame N×3 points where rays hit the terrain (misses dropped)."""
@@ -199,10 +199,10 @@ class ImuModel:
     tens of m/s², unlike a real, band-limited MEMS sensor).
     """
 
-    def __init__(self, cfg: DictConfig, dt: float, rng: np.random.Generator):
+    def __init__(self, spec: ImuSpec, dt: float, rng: np.random.Generator):
         self.dt, self.rng = dt, rng
-        self.noise_std = np.array([float(cfg.accel_noise_std)] * 3 + [float(cfg.gyro_noise_std)] * 3)
-        tau = 1.0 / (2 * np.pi * float(cfg.lowpass_hz))
+        self.noise_std = np.array([spec.accel_noise_std] * 3 + [spec.gyro_noise_std] * 3)
+        tau = 1.0 / (2 * np.pi * spec.lowpass_hz)
         self.alpha = dt / (dt + tau)
         self.prev_v: np.ndarray | None = None
         self.filtered: np.ndarray | None = None

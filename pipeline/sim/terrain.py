@@ -8,12 +8,10 @@ static boxes: true vertical risers, and about twice as fast as a heightfield.
 from dataclasses import dataclass
 
 import numpy as np
-from omegaconf import DictConfig
 
 from pipeline.errors import ConfigError
 from pipeline.sim.bullet import p
-
-KINDS = ("flat", "block", "stairs_up", "stairs_down", "multi_height")
+from pipeline.sim.specs import TerrainSpec
 
 
 @dataclass(frozen=True)
@@ -51,55 +49,57 @@ class Terrain:
         return runs
 
 
-def _positive(cfg: DictConfig, *keys: str) -> None:
+GEOMETRY = ("height", "length", "riser", "tread", "steps")  # the parameters ``randomize`` may draw
+
+
+def _positive(spec: TerrainSpec, *keys: str) -> None:
     for k in keys:
-        if cfg[k] is None or float(cfg[k]) <= 0:
-            raise ConfigError(f"terrain.{k}={cfg[k]} must be > 0 (terrain '{cfg.name}')")
+        value = getattr(spec, k)
+        if value is None or float(value) <= 0:
+            raise ConfigError(f"terrain.{k}={value} must be > 0 (terrain '{spec.name}')")
 
 
-def sample_parameters(cfg: DictConfig, rng: np.random.Generator) -> dict[str, float]:
+def sample_parameters(spec: TerrainSpec, rng: np.random.Generator) -> dict[str, float]:
     """The terrain's geometric parameters, drawn from ``terrain.randomize`` ranges when given."""
-    params = {k: float(cfg[k]) for k in ("height", "length", "riser", "tread", "steps") if cfg.get(k) is not None}
-    for key, (lo, hi) in (cfg.get("randomize") or {}).items():
+    params = {k: float(getattr(spec, k)) for k in GEOMETRY if getattr(spec, k) is not None}
+    for key, (lo, hi) in spec.randomize.items():
         if key not in params:
-            raise ConfigError(f"terrain.randomize.{key}: terrain '{cfg.name}' has no parameter '{key}'")
+            raise ConfigError(f"terrain.randomize.{key}: terrain '{spec.name}' has no parameter '{key}'")
         params[key] = float(rng.uniform(lo, hi)) if key != "steps" else float(rng.integers(int(lo), int(hi) + 1))
     return params
 
 
-def build_terrain(cfg: DictConfig, d_m: float, rng: np.random.Generator | None = None) -> Terrain:
-    """Validate ``conf/terrain`` and make the profile; every error names the offending key."""
-    kind = cfg.kind
-    if kind not in KINDS:
-        raise ConfigError(f"terrain.kind={kind!r}; use one of {', '.join(KINDS)}")
-    res = float(cfg.map_resolution)
+def build_terrain(spec: TerrainSpec, d_m: float, rng: np.random.Generator | None = None) -> Terrain:
+    """The profile of ``spec``, its geometry drawn with ``rng``; every error names the offending key."""
+    kind = spec.kind
+    res = spec.map_resolution
     if res <= 0 or res > d_m + 1e-12:
         raise ConfigError(f"terrain.map_resolution={res} must be in (0, d_m={d_m}]: a coarser map cannot "
                           "resolve the height sequence")
-    params = sample_parameters(cfg, rng or np.random.default_rng(0))
-    x0 = float(cfg.feature_x)
-    edges: list[float] = [float(cfg.start_x) - 1.5, x0]
+    params = sample_parameters(spec, rng or np.random.default_rng(0))
+    x0 = spec.feature_x
+    edges: list[float] = [spec.start_x - 1.5, x0]
     heights: list[float] = [0.0]
     if kind == "flat":
         end = x0
     elif kind in ("block", "multi_height"):
-        blocks = [params["height"]] if kind == "block" else [float(h) for h in cfg.heights]
+        blocks = [params["height"]] if kind == "block" else list(spec.heights or ())
         if kind == "block":
-            _positive(cfg, "height", "length")
+            _positive(spec, "height", "length")
         if any(h <= 0 for h in blocks):
             raise ConfigError(f"terrain.heights={blocks}: block heights must be > 0")
-        length = params.get("length", float(cfg.get("length", 0.6)))
+        length = params.get("length", spec.length if spec.length is not None else 0.6)
         x = x0
         for i, h in enumerate(blocks):
             heights += [h, 0.0]
             x += length
             edges.append(x)
             if i < len(blocks) - 1:
-                x += float(cfg.gap)
+                x += spec.gap
                 edges.append(x)
         end = x
     else:
-        _positive(cfg, "riser", "tread", "steps")
+        _positive(spec, "riser", "tread", "steps")
         n, riser, tread = int(params["steps"]), params["riser"], params["tread"]
         levels = [riser * (i + 1) for i in range(n)]
         if kind == "stairs_down":  # start on the top platform, descend to 0
@@ -108,18 +108,17 @@ def build_terrain(cfg: DictConfig, d_m: float, rng: np.random.Generator | None =
         x = x0
         for i, h in enumerate(levels):
             heights.append(h)
-            x += tread if i < n - 1 else float(cfg.landing)
+            x += tread if i < n - 1 else spec.landing
             edges.append(x)
-        end = edges[-1] - float(cfg.landing)  # the last edge (top for ascent, bottom for descent)
-    goal_x = float(cfg.goal_x) if cfg.get("goal_x") is not None else end + float(cfg.goal_margin)
-    if goal_x <= float(cfg.start_x):
-        raise ConfigError(f"terrain.goal_x={goal_x} lies behind the start x={cfg.start_x}")
+        end = edges[-1] - spec.landing  # the last edge (top for ascent, bottom for descent)
+    goal_x = spec.goal_x if spec.goal_x is not None else end + spec.goal_margin
+    if goal_x <= spec.start_x:
+        raise ConfigError(f"terrain.goal_x={goal_x} lies behind the start x={spec.start_x}")
     course_end = max(edges[-1], goal_x + 1.5)
     if edges[-1] < course_end:
         edges.append(course_end)
         heights.append(heights[-1] if kind == "stairs_up" else 0.0)
-    return Terrain(cfg.name, np.array(edges), np.array(heights), float(cfg.start_x), goal_x, float(cfg.width),
-                   res, params)
+    return Terrain(spec.name, np.array(edges), np.array(heights), spec.start_x, goal_x, spec.width, res, params)
 
 
 def load_into(client: int, terrain: Terrain, group: int, mask: int, friction: float) -> list[int]:

@@ -27,6 +27,7 @@ from pipeline.progress import Progress
 from pipeline.results import Scalar
 from pipeline.sim.episode import Episode, Observation
 from pipeline.sim.loop import drive
+from pipeline.sim.specs import TerrainSpec
 from pipeline.sim.terrain import build_terrain
 from pipeline.stages import spawn_pool
 from pipeline.tracking.mlflow import MlflowRun
@@ -49,14 +50,14 @@ def perturbed_episode(job: tuple[DictConfig, int, str, int]) -> dict[str, np.nda
     rng = np.random.default_rng(seed)
     tcfg = cfg.data.terrains[terrain_name]
     d_m = float(cfg.sim.sensing.d_m)
-    terrain = build_terrain(tcfg, d_m, rng)
+    terrain = build_terrain(TerrainSpec.from_config(tcfg, f"data.terrains.{terrain_name}"), d_m, rng)
     driver = GeometricController.from_config(cfg.data.driver, cfg.robot, d_m)
     pert = cfg.data.perturbation
     dt = float(cfg.sim.control_dt)
     steps = round(float(cfg.data.max_episode_s) / dt)
     noise = _ou(rng, steps, np.array(pert.sigma, float), float(pert.tau_s), dt)
     records: dict[str, list] = {k: [] for k in ds.COLUMNS}
-    with Episode(cfg.sim, cfg.robot, terrain, seed) as ep:
+    with Episode.from_config(cfg, terrain, seed) as ep:
 
         def perturbed(obs: Observation) -> np.ndarray:
             u = np.clip(driver(obs) + noise[len(records["u"])], -ep.u_max, ep.u_max)

@@ -20,6 +20,7 @@ from pipeline.results import INDICATORS_FILE, Scalar
 from pipeline.sim import recording
 from pipeline.sim.episode import Episode, Observation
 from pipeline.sim.loop import Controller, drive
+from pipeline.sim.specs import TerrainSpec
 from pipeline.sim.terrain import Terrain, build_terrain
 from pipeline.tracking.mlflow import MlflowRun, config_hash
 from pipeline.tracking.rerun import Columns
@@ -104,10 +105,11 @@ def run_episode(cfg: DictConfig, out_dir: Path, run: MlflowRun, terrain_cfg: Dic
     what the controller writes (the adaptive one: adaptation.jsonl)."""
     episode_seed = int(cfg.seed) + int(cfg.repeat)  # a repeat varies sensor noise and start pose, not the model
     build = time.perf_counter()
-    terrain = build_terrain(terrain_cfg if terrain_cfg is not None else cfg.terrain, float(cfg.sim.sensing.d_m),
+    terrain = build_terrain(TerrainSpec.from_config(terrain_cfg if terrain_cfg is not None else cfg.terrain),
+                            float(cfg.sim.sensing.d_m),
                             np.random.default_rng(episode_seed))
     controller = make_controller(cfg, out_dir)
-    with Episode(cfg.sim, cfg.robot, terrain, episode_seed) as episode, \
+    with Episode.from_config(cfg, terrain, episode_seed) as episode, \
             rerun_recording(out_dir, "episode", str(cfg.tracking.rerun.app_id), run, views=recording.views(),
                             recording_id=f"episode-{config_hash(cfg)}") as rec:
         obs = episode.reset()

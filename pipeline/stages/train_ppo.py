@@ -28,6 +28,7 @@ from pipeline.progress import Progress
 from pipeline.results import Scalar
 from pipeline.sim.episode import Observation
 from pipeline.sim.gym_env import PolicyInterface
+from pipeline.sim.specs import GymEnvSpec
 from pipeline.stages import spawn_pool
 from pipeline.tracking.mlflow import MlflowRun
 
@@ -47,14 +48,18 @@ def evaluation(cfg: DictConfig) -> list[dict]:
     """Every (policy, geometry set, terrain, seed) episode; the same seeds for every policy (paired)."""
     e = cfg.ppo.evaluation
     seeds = [derived_seed(int(cfg.seed), f"ppo_evaluation_{i}") for i in range(int(e.episodes))]
+    env = GymEnvSpec.from_config(cfg)
     policies = {"ppo": LoadedPolicy(store_dir(cfg) / "ppo.zip"),
-                "random": RandomPolicy(PolicyInterface(cfg).action_space), "geometric": GeometricPolicy(cfg)}
+                "random": RandomPolicy(PolicyInterface(env.gym, env.robot.limits, env.sim.sensing.n_m).action_space),
+                "geometric": GeometricPolicy(cfg)}
     jobs, keys = [], []
-    for geometry, terrains in (("training", cfg.ppo.terrains), ("held_out", cfg.ppo.held_out)):
-        for name, terrain in terrains.items():
+    for geometry in ("training", "held_out"):
+        group = "terrains" if geometry == "training" else geometry
+        for name, terrain in cfg.ppo[group].items():
+            spec = GymEnvSpec.from_config(cfg, terrain, f"ppo.{group}.{name}")
             for seed in seeds:
                 for policy, fn in policies.items():
-                    jobs.append((cfg, name, terrain, seed, fn))
+                    jobs.append((spec, name, seed, fn))
                     keys.append({"policy": policy, "geometry": geometry})
     rows = []
     with Progress(len(jobs), "train_ppo: evaluation", "episode") as bar, \
