@@ -17,12 +17,13 @@ from pipeline.errors import ConfigError
 S = TypeVar("S")
 
 
-def build_spec(cls: type[S], values: Any, where: str) -> S:
-    """``cls`` from ``values`` (a mapping with exactly its fields, those with defaults optional)."""
+def build_spec(cls: type[S], values: Any, where: str, ignore: tuple[str, ...] = ()) -> S:
+    """``cls`` from ``values``: a mapping with exactly its fields (those with defaults optional), besides the
+    keys in ``ignore`` (another spec's: ``model.store`` belongs to the model store, not the network)."""
     if not isinstance(values, Mapping):
         raise ConfigError(f"{where}: expected a mapping of {cls.__name__}'s keys, got {values!r}")
     fields = {f.name: f for f in dataclasses.fields(cls)}
-    if unknown := sorted(set(values) - set(fields)):
+    if unknown := sorted(set(values) - set(fields) - set(ignore)):
         raise ConfigError(f"{where}: unknown key(s) {', '.join(map(str, unknown))}; expected {', '.join(fields)}")
     required = [n for n, f in fields.items()
                 if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]

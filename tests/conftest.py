@@ -151,15 +151,15 @@ def trained_weights(tmp_path_factory, worker_id) -> Path:
 
 def _train_small_model(out: Path) -> None:
     from pipeline.kinematics.model import export
-    from pipeline.kinematics.training import train
+    from pipeline.kinematics.training import NetworkSpec, train
     from pipeline.results import replace_dir
     from pipeline.stages.datagen import generate
     from tests.test_sim import config
 
     cfg = config("controller=nmpc_fixed", "terrain=block", "data.samples=600", "data.max_episode_s=15")
     tr, te = generate(cfg).train_validation()
-    model, result = train(config("model.train.max_epochs=300", "model.train.lr=1e-3").model, tr, te, seed=0,
-                          loss_type=3)
+    network = NetworkSpec.from_config(config("model.train.max_epochs=300", "model.train.lr=1e-3").model)
+    model, result = train(network, tr, te, seed=0, loss_type=3)
     staging = out.with_name(out.name + ".staging")
     export(model, result["meta"], staging)
     replace_dir(staging, out)  # whole or not at all: a worker never reads a half-exported model

@@ -14,7 +14,7 @@ from pipeline.kinematics.evaluation import per_step_rmse, windows
 from pipeline.kinematics.features import n_inputs
 from pipeline.kinematics.losses import LossWeights, clip, loss_terms, total_loss
 from pipeline.kinematics.model import export, load_checkpoint
-from pipeline.kinematics.training import train
+from pipeline.kinematics.training import NetworkSpec, train
 from pipeline.kinematics.weights import check_compatible
 from pipeline.stages.datagen import generate
 from tests.conftest import mlflow_runs, run_cli
@@ -142,7 +142,8 @@ def test_generation_is_deterministic_and_split_by_episode(small_dataset) -> None
 def test_training_reduces_the_loss_and_is_seeded(small_dataset, tmp_path) -> None:
     _, data, _ = small_dataset
     tr, te = data.train_validation()
-    mcfg = config("model.train.max_epochs=120", "model.train.patience=1000", "model.train.lr=1e-3").model
+    mcfg = NetworkSpec.from_config(config("model.train.max_epochs=120", "model.train.patience=1000",
+                                          "model.train.lr=1e-3").model)
     m1, r1 = train(mcfg, tr, te, seed=5, loss_type=3)
     m2, r2 = train(mcfg, tr, te, seed=5, loss_type=3)
     assert r1["history"][-1]["train_total"] < 0.5 * r1["history"][0]["train_total"]

@@ -9,12 +9,25 @@ import sys
 
 import pytest
 
-from pipeline.baselines.ppo import policy_hash
-from pipeline.kinematics.dataset import dataset_hash
-from pipeline.kinematics.weights import model_hash
+from pipeline.baselines.ppo import PolicyStore
+from pipeline.kinematics.dataset import DataSpec
+from pipeline.kinematics.weights import ModelStore
 from pipeline.tracking.mlflow import config_hash
 from tests.conftest import REPO
 from tests.test_sim import config
+
+
+def dataset_hash(cfg) -> str:
+    return DataSpec.from_config(cfg).hash
+
+
+def model_hash(cfg) -> str:
+    return ModelStore.from_config(cfg).hash
+
+
+def policy_hash(cfg) -> str:
+    return PolicyStore.from_config(cfg).hash
+
 
 HASHES = (dataset_hash, model_hash, policy_hash, config_hash)
 
@@ -40,19 +53,16 @@ def test_no_module_imports_one_that_imports_it_back() -> None:
     assert circles == []
 
 
-# Modules below stages/ whose functions still take a DictConfig (besides from_config constructors), #29's
-# remaining work: the list may only shrink. Hydra's callbacks, the config checks and the tracking of the config
-# itself take it by their nature.
-STILL_READ_THE_CONFIG = {
-    "baselines/ppo.py", "kinematics/dataset.py", "kinematics/training.py", "kinematics/weights.py",
-    "report/sections.py"}
+# Modules below stages/ whose functions take a DictConfig besides from_config constructors: Hydra's callbacks,
+# the config checks and the tracking of the config itself (its params, tags and content hashes), by their nature.
 TAKE_THE_CONFIG = {"checks.py", "tracking/callbacks.py", "tracking/content.py", "tracking/mlflow.py"}
 
 
 def test_below_the_stages_only_from_config_reads_the_config() -> None:
-    """The NMPC, the adaptive controller and its LLM, the simulator, the robot, the terrains and the gym env
-    are built from typed specs (``control/specs.py``, ``adapt/specs.py``, ``sim/specs.py``): a DictConfig
-    reaches them only through a ``from_config``."""
+    """The NMPC, the adaptive controller and its LLM, the simulator, the robot, the terrains, the gym env, the
+    kinematics' data, network and store, and PPO are built from typed specs (``control/specs.py``,
+    ``adapt/specs.py``, ``sim/specs.py``, ``DataSpec``, ``NetworkSpec``, ``ModelStore``, ``PpoSpec``): a
+    DictConfig reaches them only through a ``from_config``."""
     import ast
 
     root, readers = REPO / "pipeline", set()
@@ -65,8 +75,7 @@ def test_below_the_stages_only_from_config_reads_the_config() -> None:
                 args = [*node.args.posonlyargs, *node.args.args, *node.args.kwonlyargs]
                 if any(a.annotation is not None and "DictConfig" in ast.unparse(a.annotation) for a in args):
                     readers.add(rel)
-    assert readers - TAKE_THE_CONFIG == STILL_READ_THE_CONFIG
-    assert not {p for p in readers if p.startswith(("control/", "adapt/", "sim/"))}
+    assert readers == TAKE_THE_CONFIG
 
 
 def test_the_episode_loop_is_written_once() -> None:

@@ -13,7 +13,7 @@ from pipeline.imu.readers import read_log
 from pipeline.sim import loop
 from pipeline.sim.episode import Episode
 from pipeline.sim.sensors import HistoryBuffer, build_height_map, height_sequence
-from pipeline.sim.specs import TerrainSpec
+from pipeline.sim.specs import RobotSpec, SimSpec, TerrainSpec
 from pipeline.sim.terrain import build_terrain
 from pipeline.tracking.rerun import entity_paths
 from tests.conftest import error_lines, rerun_cli, run_cli
@@ -214,3 +214,29 @@ def test_control_stage_end_to_end(tmp_path, mlflow_db) -> None:
     imu = read_log(out / "imu.npz", "auto", {"reference": "auto"})  # the IMU stage reads the sim's log
     assert imu.format == "sim" and imu.reference is not None
     assert np.median(np.linalg.norm(imu.accel, axis=1)) == pytest.approx(9.81, abs=0.3)
+
+
+@pytest.mark.parametrize(("overrides", "says"), [
+    (["sim.lidar.rays_per_fan=many"], "sim.lidar.rays_per_fan='many': expected int"),
+    (["sim.timeout_s=true"], "sim.timeout_s=True: expected float"),
+    (["+sim.lidar.colour=red"], "sim.lidar: unknown key(s) colour; expected mount, azimuths_deg"),
+    (["~sim.imu.lowpass_hz"], "sim.imu: missing key(s) lowpass_hz"),
+    (["sim.start_rpy_deg=[0,0]"], "sim.start_rpy_deg=[0, 0]: expected 3 values"),
+    (["sim.heightmap.source=lidar"], "sim.heightmap.source='lidar'; use prior or scan"),
+])
+def test_a_sim_spec_names_the_key_that_is_wrong(overrides, says) -> None:
+    with pytest.raises(ConfigError) as err:
+        SimSpec.from_config(config(*overrides).sim)
+    assert str(err.value).startswith(says) and "\n" not in str(err.value)
+
+
+def test_the_specs_hold_the_config_values_typed() -> None:
+    """Counts stay ints, lengths floats (an int in YAML too), lists tuples; a robot check has its one home."""
+    cfg = config("terrain=stairs_up", "sim.physics_hz=100", "robot.limits.speed=1")
+    sim, robot = SimSpec.from_config(cfg.sim), RobotSpec.from_config(cfg.robot)
+    terrain = TerrainSpec.from_config(cfg.terrain)
+    assert (sim.physics_hz, sim.lidar.rays_per_fan, sim.lidar.mount) == (100, 40, (0.0, 0.0, 0.3))
+    assert robot.limits.speed == 1.0 and type(robot.limits.speed) is float and robot.track.wheels_per_side == 9
+    assert (terrain.steps, terrain.riser, terrain.height, terrain.randomize) == (5, 0.17, None, {})
+    with pytest.raises(ConfigError, match=r"^robot.track.wheels_per_side and robot.flipper.wheels must be ≥ 2"):
+        RobotSpec.from_config(config("robot.flipper.wheels=1").robot)

@@ -10,11 +10,12 @@ same env and seeds, so a learned policy is read against chance and against the g
 
 import json
 import signal
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
-from omegaconf import DictConfig, OmegaConf
 
 from pipeline.errors import InputError, first_line
 from pipeline.progress import Progress
@@ -23,20 +24,67 @@ from pipeline.sim.episode import Observation
 from pipeline.sim.gym_env import PolicyInterface, TrackedRobotEnv
 from pipeline.sim.loop import Controller, drive
 from pipeline.sim.specs import GymEnvSpec
+from pipeline.specs import build_spec
 from pipeline.tracking.content import content_hash
 from pipeline.tracking.mlflow import MlflowRun
 
 
-def policy_hash(cfg: DictConfig) -> str:
-    """What determines the policy: ppo (its env included, not its evaluation), sim, robot and the seed."""
-    return content_hash(cfg, ("ppo", "sim", "robot", "seed"), exclude=("ppo.held_out", "ppo.evaluation"))
+@dataclass(frozen=True)
+class PolicyStore:
+    """Where ``stage=train_ppo`` puts the policy a config describes: ``ppo.store/<hash>``, the hash of what
+    determines it (ppo with its env, not its evaluation; sim, robot and the seed)."""
+
+    hash: str
+    directory: Path
+
+    @classmethod
+    def from_config(cls, cfg: Mapping[str, Any]) -> "PolicyStore":
+        digest = content_hash(cfg, ("ppo", "sim", "robot", "seed"), exclude=("ppo.held_out", "ppo.evaluation"))
+        return cls(digest, Path(cfg["ppo"]["store"]) / digest)
+
+    @property
+    def policy(self) -> Path:
+        return self.directory / "ppo.zip"
 
 
-def store_dir(cfg: DictConfig) -> Path:
-    return Path(cfg.ppo.store) / policy_hash(cfg)
+@dataclass(frozen=True)
+class Hyperparameters:
+    """``ppo``'s own keys: stable-baselines3's PPO hyper-parameters, the network, the step budget and the
+    checkpoint period."""
+
+    total_steps: int
+    n_steps: int
+    batch_size: int
+    n_epochs: int
+    learning_rate: float
+    gamma: float
+    gae_lambda: float
+    clip_range: float
+    target_kl: float
+    ent_coef: float
+    net_arch: tuple[int, ...]
+    checkpoint_every: int
 
 
-def make_envs(cfg: DictConfig):
+@dataclass(frozen=True)
+class PpoSpec:
+    """``ppo``: PPO's hyper-parameters, one training env per terrain of ``ppo.terrains``, the seed and the store
+    the policy goes to."""
+
+    hyper: Hyperparameters
+    seed: int
+    envs: tuple[GymEnvSpec, ...]
+    store: PolicyStore
+
+    @classmethod
+    def from_config(cls, cfg: Mapping[str, Any]) -> "PpoSpec":
+        ppo = cfg["ppo"]
+        hyper = build_spec(Hyperparameters, ppo, "ppo", ignore=("store", "terrains", "held_out", "evaluation", "gym"))
+        envs = tuple(GymEnvSpec.from_config(cfg, t, f"ppo.terrains.{name}") for name, t in ppo["terrains"].items())
+        return cls(hyper, int(cfg["seed"]), envs, PolicyStore.from_config(cfg))
+
+
+def make_envs(specs: tuple[GymEnvSpec, ...], seed: int):
     """Several envs run in a process each (each has its own simulator and RNG, so the steps are those of one
     process), their rewards as float32 as one process keeps them: the same policy and returns, on every core."""
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnvWrapper, VecMonitor
@@ -49,7 +97,7 @@ def make_envs(cfg: DictConfig):
             obs, rewards, dones, infos = self.venv.step_wait()
             return obs, rewards.astype(np.float32), dones, infos
 
-    in_processes = len(cfg.ppo.terrains) > 1  # a single env gains nothing from a process of its own
+    in_processes = len(specs) > 1  # a single env gains nothing from a process of its own
 
     def env_for(spec: GymEnvSpec):
         def make() -> TrackedRobotEnv:
@@ -58,17 +106,16 @@ def make_envs(cfg: DictConfig):
             return TrackedRobotEnv(spec)
         return make
 
-    makers = [env_for(GymEnvSpec.from_config(cfg, t, f"ppo.terrains.{name}")) for name, t in cfg.ppo.terrains.items()]
+    makers = [env_for(spec) for spec in specs]
     envs = SubprocVecEnv(makers, start_method="spawn") if in_processes else DummyVecEnv(makers)
-    envs.seed(int(cfg.seed))
+    envs.seed(seed)
     return VecMonitor(Float32Rewards(envs), info_keywords=("success",))
 
 
-def train(cfg: DictConfig, run: MlflowRun) -> dict[str, float | int]:
+def train(spec: PpoSpec, run: MlflowRun) -> dict[str, float | int]:
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback
 
-    p = cfg.ppo
     curve: list[dict[str, float]] = []
 
     class LearningCurve(BaseCallback):
@@ -93,24 +140,24 @@ def train(cfg: DictConfig, run: MlflowRun) -> dict[str, float | int]:
                 curve.append({"timesteps": self.num_timesteps, **point})
                 run.log_metrics(point, step=self.num_timesteps)
 
-    envs = make_envs(cfg)
-    model = PPO("MlpPolicy", envs, learning_rate=float(p.learning_rate), n_steps=int(p.n_steps),
-                batch_size=int(p.batch_size), n_epochs=int(p.n_epochs), gamma=float(p.gamma),
-                gae_lambda=float(p.gae_lambda), clip_range=float(p.clip_range), target_kl=float(p.target_kl),
-                ent_coef=float(p.ent_coef), policy_kwargs={"net_arch": list(p.net_arch)}, seed=int(cfg.seed),
-                device="cpu", verbose=0)
-    store = store_dir(cfg)
-    checkpoints = CheckpointCallback(max(int(p.checkpoint_every) // envs.num_envs, 1), str(store / "checkpoints"),
+    p = spec.hyper
+    envs = make_envs(spec.envs, spec.seed)
+    model = PPO("MlpPolicy", envs, learning_rate=p.learning_rate, n_steps=p.n_steps, batch_size=p.batch_size,
+                n_epochs=p.n_epochs, gamma=p.gamma, gae_lambda=p.gae_lambda, clip_range=p.clip_range,
+                target_kl=p.target_kl, ent_coef=p.ent_coef, policy_kwargs={"net_arch": list(p.net_arch)},
+                seed=spec.seed, device="cpu", verbose=0)
+    store = spec.store.directory
+    checkpoints = CheckpointCallback(max(p.checkpoint_every // envs.num_envs, 1), str(store / "checkpoints"),
                                      name_prefix="ppo")
-    rollout = int(p.n_steps) * envs.num_envs  # PPO stops at the first whole rollout past total_steps
+    rollout = p.n_steps * envs.num_envs  # PPO stops at the first whole rollout past total_steps
     try:
-        with Progress(-(-int(p.total_steps) // rollout) * rollout, "train_ppo", "step") as bar:
-            model.learn(total_timesteps=int(p.total_steps), callback=CallbackList([LearningCurve(), checkpoints]))
+        with Progress(-(-p.total_steps // rollout) * rollout, "train_ppo", "step") as bar:
+            model.learn(total_timesteps=p.total_steps, callback=CallbackList([LearningCurve(), checkpoints]))
             bar.close(f"{len(curve)} rollouts, success {curve[-1]['ppo.success_rate']:.2f} (last 20 episodes)"
                       if curve else "no episode finished")
     finally:
         envs.close()
-    with atomic_path(store / "ppo.zip") as tmp:  # the policy controller=ppo loads: whole or absent
+    with atomic_path(spec.store.policy) as tmp:  # the policy controller=ppo loads: whole or absent
         model.save(tmp)
     (store / "curve.json").write_text(json.dumps(curve, indent=1))
     return {"timesteps": int(model.num_timesteps), "rollouts": len(curve),
@@ -147,14 +194,13 @@ def evaluate(job: tuple[GymEnvSpec, str, int, EnvPolicy]) -> dict[str, float | b
             "steps": len(rewards)}
 
 
-def untrusted_checkpoint(cfg: DictConfig) -> str | None:
+def untrusted_checkpoint(checkpoint: str | None, trusted: bool, store_root: Path) -> str | None:
     """Why ``controller.checkpoint`` may not be loaded (None: it may): loading a ppo.zip unpickles the code
-    inside it, so only the project's own store, or a file the user vouches for with
-    ``controller.trust_checkpoint=true``, is loaded."""
-    checkpoint = OmegaConf.select(cfg, "controller.checkpoint", default=None)
-    if not checkpoint or OmegaConf.select(cfg, "controller.trust_checkpoint", default=False):
+    inside it, so only the project's own store (``store_root``: ``ppo.store``), or a file the user vouches for
+    with ``controller.trust_checkpoint=true``, is loaded."""
+    if not checkpoint or trusted:
         return None
-    store = Path(cfg.ppo.store).resolve()
+    store = Path(store_root).resolve()
     if Path(checkpoint).resolve().is_relative_to(store):
         return None
     return (f"controller.checkpoint={checkpoint}: not in the policy store {store}, and loading a ppo.zip runs the "
@@ -191,16 +237,10 @@ class LoadedPolicy:
 class PpoController(Controller):
     """A trained policy as a controller: observation → action → u (``PolicyInterface``)."""
 
-    def __init__(self, ctrl: DictConfig, cfg: DictConfig):
+    def __init__(self, path: Path, policy: PolicyInterface, deterministic: bool):
         from stable_baselines3 import PPO
 
-        path = Path(ctrl.checkpoint) if ctrl.checkpoint else store_dir(cfg) / "ppo.zip"
-        if not path.exists():
-            raise InputError(f"controller.checkpoint: {path} does not exist (run stage=train_ppo first)")
-        if why := untrusted_checkpoint(cfg):
-            raise InputError(why)
-        spec = GymEnvSpec.from_config(cfg)
-        self.policy = PolicyInterface(spec.gym, spec.robot.limits, spec.sim.sensing.n_m)
+        self.policy = policy
         try:
             self.model = PPO.load(path, device="cpu")
         except Exception as exc:
@@ -209,7 +249,19 @@ class PpoController(Controller):
         if self.model.observation_space.shape != self.policy.observation_space.shape:
             raise InputError(f"{path}: a policy for observations of shape {self.model.observation_space.shape}, "
                              f"this config gives {self.policy.observation_space.shape}")
-        self.deterministic = bool(ctrl.deterministic)
+        self.deterministic = deterministic
+
+    @classmethod
+    def from_config(cls, cfg: Mapping[str, Any]) -> "PpoController":
+        """``controller=ppo``: ``controller.checkpoint``, else this config's policy store entry."""
+        ctrl = cfg["controller"]
+        path = Path(ctrl["checkpoint"]) if ctrl["checkpoint"] else PolicyStore.from_config(cfg).policy
+        if not path.exists():
+            raise InputError(f"controller.checkpoint: {path} does not exist (run stage=train_ppo first)")
+        if why := untrusted_checkpoint(ctrl["checkpoint"], bool(ctrl["trust_checkpoint"]), Path(cfg["ppo"]["store"])):
+            raise InputError(why)
+        env = GymEnvSpec.from_config(cfg)
+        return cls(path, PolicyInterface(env.gym, env.robot.limits, env.sim.sensing.n_m), bool(ctrl["deterministic"]))
 
     def __call__(self, obs: Observation) -> np.ndarray:
         action, _ = self.model.predict(self.policy.observe(obs), deterministic=self.deterministic)

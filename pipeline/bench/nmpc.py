@@ -41,7 +41,7 @@ from pipeline.control.ocp import stacked_references
 from pipeline.control.specs import NmpcSpec
 from pipeline.kinematics.features import absolute_history, n_inputs
 from pipeline.kinematics.model import ResidualMLP, export
-from pipeline.kinematics.weights import weights_path
+from pipeline.kinematics.weights import ModelStore
 from pipeline.metrics.statistics import interval, resample_indices
 from pipeline.progress import Progress, progress_iter
 from pipeline.sim.episode import Episode, Observation
@@ -213,7 +213,7 @@ def timing(metrics: dict, rows: list[Row], name: str, label: str, times: np.ndar
 def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int | bool], list[Row]]:
     torch.set_num_threads(1)
     b = cfg.bench
-    weights = weights_path(cfg)
+    weights = ModelStore.from_config(cfg).weights
     _, _, meta = learned_model(weights)
     mpc = fast_path(cfg, weights)
     problems, _, _ = closed_loop(cfg, mpc, cfg.terrain, int(cfg.seed), int(b.cycles), "record problems")

@@ -12,7 +12,7 @@ from omegaconf import DictConfig
 
 from pipeline.errors import InputError
 from pipeline.kinematics import dataset as ds
-from pipeline.kinematics.training import train
+from pipeline.kinematics.training import NetworkSpec, train
 from pipeline.stages.datagen import generate
 
 Row = tuple[str, float | int | str, str]
@@ -21,14 +21,15 @@ Row = tuple[str, float | int | str, str]
 def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int | bool], list[Row]]:
     torch.set_num_threads(int(cfg.model.train.threads))
     try:
-        data = ds.for_config(cfg)
+        data = ds.DataSpec.from_config(cfg).load()
     except InputError:
-        path = ds.store_path(cfg)
+        path = ds.DataSpec.from_config(cfg).store_path
         path.parent.mkdir(parents=True, exist_ok=True)
         data = ds.load(ds.save(generate(cfg), path))
     tr, te = data.train_validation()
     t0 = time.perf_counter()
-    _, result = train(cfg.model, tr, te, int(cfg.seed), int(cfg.model.loss_type))
+    spec = NetworkSpec.from_config(cfg.model)
+    _, result = train(spec, tr, te, int(cfg.seed), spec.loss_type)
     wall = time.perf_counter() - t0
     s = result["summary"]
     converged = s["epochs"] < int(cfg.model.train.max_epochs)

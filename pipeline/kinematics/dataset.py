@@ -13,11 +13,12 @@ geometry the episodes were drawn from and the value ranges.
 """
 
 import json
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
-from omegaconf import DictConfig
 
 from pipeline.errors import InputError
 from pipeline.params import STATE_NAMES
@@ -58,49 +59,64 @@ def split_by_episode(episode: np.ndarray, fraction: float, rng: np.random.Genera
     return np.isin(episode, rng.choice(episodes, n_held, replace=False))
 
 
-def dataset_hash(cfg: DictConfig) -> str:
-    """What determines the data: the data (terrains, driver, perturbation), sim, robot config and the seed."""
-    return content_hash(cfg, ("data", "sim", "robot", "seed"))
+@dataclass(frozen=True)
+class DataSpec:
+    """A dataset as a config names it: the hash of what determines it (data, sim, robot, seed), its store
+    entry (``data.store``), the file a stage reads (``data.path`` when set, else the entry), and what its
+    card states (M_t's n_m and d_m, the history's k, the control period, the terrains and the geometry they
+    were drawn from)."""
+
+    hash: str
+    store_path: Path
+    path: Path
+    seed: int
+    n_m: int
+    d_m: float
+    k: int
+    control_dt: float
+    terrain_ranges: dict[str, dict[str, list[float]]]  # (low, high) per terrain and dimension (m)
+
+    @classmethod
+    def from_config(cls, cfg: Mapping[str, Any]) -> "DataSpec":
+        data = cfg["data"]
+        digest = content_hash(cfg, ("data", "sim", "robot", "seed"))
+        store_path = Path(data["store"]) / f"dataset_s{SCHEMA}_{digest}.npz"
+        sim, sensing = cfg["sim"], cfg["sim"]["sensing"]
+        return cls(digest, store_path, Path(data["path"]) if data.get("path") else store_path, int(cfg["seed"]),
+                   int(sensing["n_m"]), float(sensing["d_m"]), int(sensing["history"]), float(sim["control_dt"]),
+                   _terrain_ranges(data["terrains"]))
+
+    def load(self) -> "Dataset":
+        """The dataset a stage reads (``stage=datagen`` writes the store entry)."""
+        if not self.path.exists():
+            raise InputError(f"no dataset at {self.path}: run stage=datagen with this config first, or set data.path")
+        return load(self.path)
+
+    def card(self, arrays: dict[str, np.ndarray]) -> dict:
+        """The card of a dataset of ``arrays`` generated from this spec."""
+        names = list(self.terrain_ranges)
+        counts = np.bincount(arrays["terrain_id"], minlength=len(names))
+        ranges = {f"{name}": [float(lo), float(hi)] for name, lo, hi in zip(
+            STATE_NAMES, arrays["state"].min(0), arrays["state"].max(0), strict=True)}
+        ranges |= {f"u_{i}": [float(arrays["u"][:, i].min()), float(arrays["u"][:, i].max())] for i in range(3)}
+        return {"schema": SCHEMA, "n_m": self.n_m, "d_m": self.d_m, "k": self.k,
+                "control_dt": self.control_dt, "dataset_hash": self.hash, "seed": self.seed,
+                "samples": len(arrays["u"]), "episodes": len(np.unique(arrays["episode"])),
+                "validation_episodes": sorted(int(e) for e in np.unique(arrays["episode"][arrays["is_validation"]])),
+                "samples_per_terrain": {n: int(c) for n, c in zip(names, counts, strict=True)},
+                "terrain_ranges": self.terrain_ranges,
+                "episode_seeds": sorted({int(s) for s in np.unique(arrays["seed"])}), "ranges": ranges}
 
 
-def store_path(cfg: DictConfig) -> Path:
-    """Where the dataset this config describes lives in the store (``data.store``)."""
-    return Path(cfg.data.store) / f"dataset_s{SCHEMA}_{dataset_hash(cfg)}.npz"
-
-
-def for_config(cfg: DictConfig) -> Dataset:
-    """``data.path`` when set, else the store entry of this config (``stage=datagen`` writes it)."""
-    path = Path(cfg.data.path) if cfg.data.get("path") else store_path(cfg)
-    if not path.exists():
-        raise InputError(f"no dataset at {path}: run stage=datagen with this config first, or set data.path")
-    return load(path)
-
-
-def terrain_ranges(data: DictConfig) -> dict[str, dict[str, list[float]]]:
+def _terrain_ranges(terrains: Mapping[str, Any]) -> dict[str, dict[str, list[float]]]:
     """The geometry the episodes were drawn from, (low, high) per terrain and dimension (m): a drawn range,
     else the fixed value twice. What "inside / outside the training range" is measured against."""
     out = {}
-    for name, terrain in data.terrains.items():
+    for name, terrain in terrains.items():
         drawn = terrain.get("randomize") or {}
         out[name] = {key: [float(v) for v in drawn[key]] if key in drawn else [float(terrain[key])] * 2
                      for key in ("height", "riser", "tread") if key in terrain}
     return out
-
-
-def make_card(cfg: DictConfig, arrays: dict[str, np.ndarray]) -> dict:
-    names = list(cfg.data.terrains)
-    counts = np.bincount(arrays["terrain_id"], minlength=len(names))
-    ranges = {f"{name}": [float(lo), float(hi)] for name, lo, hi in zip(
-        STATE_NAMES, arrays["state"].min(0), arrays["state"].max(0), strict=True)}
-    ranges |= {f"u_{i}": [float(arrays["u"][:, i].min()), float(arrays["u"][:, i].max())] for i in range(3)}
-    return {"schema": SCHEMA, "n_m": int(cfg.sim.sensing.n_m), "d_m": float(cfg.sim.sensing.d_m),
-            "k": int(cfg.sim.sensing.history), "control_dt": float(cfg.sim.control_dt),
-            "dataset_hash": dataset_hash(cfg), "seed": int(cfg.seed), "samples": len(arrays["u"]),
-            "episodes": len(np.unique(arrays["episode"])),
-            "validation_episodes": sorted(int(e) for e in np.unique(arrays["episode"][arrays["is_validation"]])),
-            "samples_per_terrain": {n: int(c) for n, c in zip(names, counts, strict=True)},
-            "terrain_ranges": terrain_ranges(cfg.data),
-            "episode_seeds": sorted({int(s) for s in np.unique(arrays["seed"])}), "ranges": ranges}
 
 
 # ---------------------------------------------------------------------------------------------- files

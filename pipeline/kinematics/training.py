@@ -6,17 +6,18 @@ model meets at stage j of an MPC horizon where M_t is frozen (eq. 5b). The trend
 the two previous ground-truth x increments in B_t.
 """
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
-from omegaconf import DictConfig
 
 from pipeline.kinematics.dataset import Dataset
 from pipeline.kinematics.features import absolute_history, make_inputs, n_inputs
 from pipeline.kinematics.losses import LossWeights, loss_terms, total_loss
 from pipeline.kinematics.model import ResidualMLP
+from pipeline.specs import build_spec
 
 
 @dataclass
@@ -52,13 +53,40 @@ class Samples:
         return make_inputs(self.heights[idx], self.anchor_xz[idx], self.history_abs, self.u)
 
 
-def loss_weights(cfg: DictConfig) -> LossWeights:
-    lw = cfg.loss
-    return LossWeights(tuple(float(w) for w in lw.w_fit), float(lw.over), float(lw.sm), float(lw.mag),
-                       float(lw.delta), float(lw.reg))
+@dataclass(frozen=True)
+class Schedule:
+    """``model.train``: Adam at ``lr`` on batches of ``batch_size`` for at most ``max_epochs``, stopped after
+    ``patience`` epochs without a ``min_delta`` gain in the validation fit; each sample's M_t anchored up to
+    ``anchor_lags`` steps back; ``threads`` torch threads."""
+
+    lr: float
+    batch_size: int
+    max_epochs: int
+    patience: int
+    min_delta: float
+    anchor_lags: int
+    threads: int
 
 
-def train(model_cfg: DictConfig, train_data: Dataset, val_data: Dataset, seed: int, loss_type: int | str,
+@dataclass(frozen=True)
+class NetworkSpec:
+    """``conf/model``: f_θ (a residual MLP, ``blocks`` blocks of width ``hidden``), its control-aware loss
+    (Type ``loss_type``, Table I; the weights of eq. 9–13) and its training schedule."""
+
+    name: str
+    hidden: int
+    blocks: int
+    loss_type: int
+    loss: LossWeights
+    train: Schedule
+
+    @classmethod
+    def from_config(cls, model: Mapping[str, Any]) -> "NetworkSpec":
+        """``model``: ``cfg.model`` (its ``store`` and ``weights`` are the model store's, ``ModelStore``)."""
+        return build_spec(cls, model, "model", ignore=("store", "weights"))
+
+
+def train(spec: NetworkSpec, train_data: Dataset, val_data: Dataset, seed: int, loss_type: int | str,
           on_epoch: Callable[[int, dict[str, float]], None] | None = None) -> tuple[ResidualMLP, dict]:
     """Returns the best model (by validation fit) and a summary; ``on_epoch`` sees every epoch's metrics."""
     torch.manual_seed(seed)
@@ -66,12 +94,12 @@ def train(model_cfg: DictConfig, train_data: Dataset, val_data: Dataset, seed: i
     tr, va = Samples.from_dataset(train_data), Samples.from_dataset(val_data)
     card = train_data.card
     n_in = n_inputs(card["n_m"], card["k"])
-    model = ResidualMLP(n_in, int(model_cfg.hidden), int(model_cfg.blocks))
-    t = model_cfg.train
-    lags = int(t.anchor_lags)
+    model = ResidualMLP(n_in, spec.hidden, spec.blocks)
+    t = spec.train
+    lags = t.anchor_lags
     model.set_normalisation(tr.inputs(rng.integers(0, lags, len(tr.u))), tr.delta)
-    opt = torch.optim.Adam(model.parameters(), lr=float(t.lr))
-    weights = loss_weights(model_cfg)
+    opt = torch.optim.Adam(model.parameters(), lr=t.lr)
+    weights = spec.loss
     matrices = [p for n, p in model.named_parameters() if n.endswith("weight")]
     as_t = lambda v: torch.as_tensor(v, dtype=torch.float32)  # noqa: E731
     xv = as_t(va.inputs(np.random.default_rng(seed + 1).integers(0, lags, len(va.u))))
@@ -83,13 +111,13 @@ def train(model_cfg: DictConfig, train_data: Dataset, val_data: Dataset, seed: i
     rows = torch.arange(len(tr.u))
     best, best_state, since = np.inf, None, 0
     history: list[dict[str, float]] = []
-    for epoch in range(int(t.max_epochs)):
+    for epoch in range(t.max_epochs):
         model.train()
         x_all = x_lags[torch.as_tensor(rng.integers(0, lags, len(tr.u))), rows]
         perm = torch.as_tensor(rng.permutation(len(tr.u)))
         sums: dict[str, float] = {}
-        for i in range(0, len(perm), int(t.batch_size)):
-            b = perm[i: i + int(t.batch_size)]
+        for i in range(0, len(perm), t.batch_size):
+            b = perm[i: i + t.batch_size]
             terms = loss_terms(model.normalised(x_all[b]), y_all[b], model.out_mean, model.out_std, trend_all[b],
                                weights, matrices)
             loss = total_loss(terms, loss_type)
@@ -105,17 +133,17 @@ def train(model_cfg: DictConfig, train_data: Dataset, val_data: Dataset, seed: i
         history.append(metrics)
         if on_epoch is not None:
             on_epoch(epoch, metrics)
-        if val_fit < best - float(t.min_delta):
+        if val_fit < best - t.min_delta:
             best, since = val_fit, 0
             best_state = {k: v.clone() for k, v in model.state_dict().items()}
         else:
             since += 1
-            if since >= int(t.patience):
+            if since >= t.patience:
                 break
     model.load_state_dict(best_state)
     model.eval()
-    meta = {"n_in": n_in, "n_m": card["n_m"], "k": card["k"], "d_m": card["d_m"], "hidden": int(model_cfg.hidden),
-            "blocks": int(model_cfg.blocks), "loss_type": loss_type, "seed": seed,
+    meta = {"n_in": n_in, "n_m": card["n_m"], "k": card["k"], "d_m": card["d_m"], "hidden": spec.hidden,
+            "blocks": spec.blocks, "loss_type": loss_type, "seed": seed,
             "dataset_hash": card["dataset_hash"]}
     summary = {"epochs": len(history), "best_val_fit": best, "final_train_total": history[-1]["train_total"],
                "first_train_total": history[0]["train_total"]}

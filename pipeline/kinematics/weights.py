@@ -2,10 +2,12 @@
 store keeps this config's f_θ, and reading it, which is what the NMPC's model backends need."""
 
 import json
+from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
-from omegaconf import DictConfig
 
 from pipeline.errors import InputError, first_line
 from pipeline.tracking.content import content_hash
@@ -43,19 +45,22 @@ def read_weights(path: Path) -> tuple[dict[str, np.ndarray], dict]:
     return arrays, meta
 
 
-def model_hash(cfg: DictConfig) -> str:
-    """What determines a trained model: the model config, the dataset it was trained on, the seed."""
-    return content_hash(cfg, ("model", "data", "sim", "robot", "seed"), exclude=("model.weights",))
+@dataclass(frozen=True)
+class ModelStore:
+    """Where ``stage=train`` puts the f_θ a config describes (``model.store/<hash>``, the hash of what
+    determines a trained model: the model config, the dataset it was trained on, the seed), and the weights
+    the controllers use (``model.weights`` when set, else that entry's ``weights.npz``)."""
 
+    hash: str
+    directory: Path
+    weights: Path
 
-def store_dir(cfg: DictConfig) -> Path:
-    """Where ``stage=train`` puts the model this config describes (``model.store/<hash>``)."""
-    return Path(cfg.model.store) / model_hash(cfg)
-
-
-def weights_path(cfg: DictConfig) -> Path:
-    """The f_θ the controllers use: ``model.weights`` when set, else this config's store entry."""
-    return Path(cfg.model.weights) if cfg.model.get("weights") else store_dir(cfg) / "weights.npz"
+    @classmethod
+    def from_config(cls, cfg: Mapping[str, Any]) -> "ModelStore":
+        model = cfg["model"]
+        digest = content_hash(cfg, ("model", "data", "sim", "robot", "seed"), exclude=("model.weights",))
+        directory = Path(model["store"]) / digest
+        return cls(digest, directory, Path(model["weights"]) if model.get("weights") else directory / "weights.npz")
 
 
 def check_compatible(meta: dict, card: dict, where: str) -> None:

@@ -5,11 +5,12 @@ that produces it) and the paper's numbers to stand beside ours.
 """
 
 import json
+from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from omegaconf import DictConfig
 
 from pipeline.metrics.penalties import TERMS, physical_terms
 from pipeline.metrics.statistics import verdict
@@ -24,7 +25,33 @@ from pipeline.results import (
     read_updates,
     split_overrides,
 )
+from pipeline.specs import build_spec
 from pipeline.tracking.discovery import Source
+
+
+@dataclass(frozen=True)
+class FtrBench:
+    """The PPO baseline's source as the paper names it (FTR-Bench, Isaac Sim)."""
+
+    steps: str
+    network: str
+    simulator: str
+
+
+@dataclass(frozen=True)
+class PaperClaims:
+    """``report.paper``: the paper's own numbers and statements, shown beside ours where it gives them."""
+
+    table_ii: dict[str, dict[str, tuple[float, float, float]]]  # terrain → method → [Stability, Swing, Shock]
+    improvement_pct: dict[str, float]  # Sec. V-D: the adaptive NMPC's aggregate improvement over a method
+    ablation: str
+    generalize: str
+    ftr_bench: FtrBench
+
+    @classmethod
+    def from_config(cls, paper: Mapping[str, Any]) -> "PaperClaims":
+        """``paper``: ``cfg.report.paper``."""
+        return build_spec(cls, paper, "report.paper")
 
 
 def _missing(section: Section, command: str) -> Section:
@@ -47,7 +74,7 @@ def _interval(stat: dict | None, unit: str = "") -> str:
         f"{stat['mean']:.3f} [{lo:.3f}, {hi:.3f}]"
 
 
-def comparison(src: Source | None, paper: DictConfig, regulator: str, rows: str) -> tuple[Section, dict]:
+def comparison(src: Source | None, paper: PaperClaims, regulator: str, rows: str) -> tuple[Section, dict]:
     """``regulator``: who answered the adaptive NMPC's prompts, in words; ``rows``: the ledger rows of its
     episodes."""
     s = Section("Comparison across terrains (Sec. V-D, Table II, eq. 20)")
@@ -90,7 +117,7 @@ def comparison(src: Source | None, paper: DictConfig, regulator: str, rows: str)
             continue
         where = verdict(float(claim), got["ci90"])
         s.text(f"Paper claim, adaptive vs {m}: the physical aggregate is {_interval(got, ' %')} lower here "
-               f"({got['n_pairs']} pairs; positive: adaptive better). The paper's +{claim} % is **{where} the "
+               f"({got['n_pairs']} pairs; positive: adaptive better). The paper's +{claim:g} % is **{where} the "
                "interval**: "
                + ("reproduced." if where == "inside" else "not reproduced." if where == "above" else
                   "the effect here is larger than the paper's.")
@@ -192,7 +219,7 @@ def sweep(found: list[Source], compare_src: Source | None, numbers: list[int], r
     return s
 
 
-def generalization(src: Source | None, paper: DictConfig, row: int, regulator: str, trained: dict) -> Section:
+def generalization(src: Source | None, paper: PaperClaims, row: int, regulator: str, trained: dict) -> Section:
     """``row``: its ledger row; ``trained``: the training data's step-height ranges by terrain (m)."""
     s = Section("Generalisation: one course, several heights (Sec. V-E, Fig. 7)")
     if src is None:
@@ -269,7 +296,7 @@ def loss_search_lines(path: Path, used: dict) -> list[str]:
     return lines
 
 
-def ablation(src: Source | None, paper: DictConfig, loss_search: Path) -> tuple[Section, dict]:
+def ablation(src: Source | None, paper: PaperClaims, loss_search: Path) -> tuple[Section, dict]:
     """The section and ``ablation.json`` (the stage's, copied into the report)."""
     s = Section("Neural kinematics: loss ablation (Sec. V-C, Table I, Figs. 4–5)")
     if src is None or not (src.directory / "ablation.json").exists():
@@ -311,8 +338,9 @@ def ablation(src: Source | None, paper: DictConfig, loss_search: Path) -> tuple[
     return s, a
 
 
-def ppo(src: Source | None, ppo_cfg: DictConfig, paper: DictConfig) -> Section:
-    """``ppo_cfg``: the config the report runs with (its held-out geometry, stated beside the results)."""
+def ppo(src: Source | None, terrains: int, held_out: dict[str, dict[str, float]], paper: PaperClaims) -> Section:
+    """``terrains``: how many training terrains; ``held_out``: the geometry the report's config holds out,
+    {terrain: {dimension: m}}, stated beside the results."""
     s = Section("PPO baseline (stable-baselines3, FTR-Bench's task): budget, learning curve, chance, held-out "
                 "geometry")
     if src is None or not (src.directory / "evaluation.json").exists():
@@ -329,10 +357,8 @@ def ppo(src: Source | None, ppo_cfg: DictConfig, paper: DictConfig) -> Section:
               "one CPU core"], ["FTR-Bench", ftr.steps, ftr.network, ftr.simulator],
              ["`ppo=ftr` (opt-in)", "1 000 000", "512x512x512", "README: measured rate and wall time"]])
     n = next(iter(ev["training"].values()))["episodes"]
-    per_terrain = n // len(ppo_cfg.terrains)
-    held = "; ".join(f"{t} " + ", ".join(f"{k} {float(v):.2f} m" for k, v in g.items() if k in ("height", "riser",
-                                                                                                   "tread"))
-                     for t, g in ppo_cfg.held_out.items())
+    per_terrain = n // terrains
+    held = "; ".join(f"{t} " + ", ".join(f"{k} {v:.2f} m" for k, v in g.items()) for t, g in held_out.items())
     s.text(f"Evaluation: the trained policy (deterministic), a uniform random policy and the geometric controller "
            f"(its flipper rates, the env's speed) on the same env seeds: {per_terrain} per terrain, {n} per policy "
            f"and geometry set; held-out geometry, outside every training draw: {held}.")

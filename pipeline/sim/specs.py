@@ -65,7 +65,8 @@ class StartJitter:
 @dataclass(frozen=True)
 class SimSpec:
     """``conf/sim``: physics at ``physics_hz``, a command held for ``control_dt``; an episode succeeds at the
-    goal within ``timeout_s`` without tipping (|roll| or |pitch| ≥ ``tipover_deg``)."""
+    goal within ``timeout_s`` without tipping (|roll| or |pitch| ≥ ``tipover_deg``). Key by key, the ranges
+    are ``checks.RULES``'; this spec owns the structure and the types."""
 
     physics_hz: int
     control_dt: float
@@ -88,9 +89,6 @@ class SimSpec:
         spec = build_spec(cls, sim, "sim")
         if spec.heightmap.source not in HEIGHT_MAP_SOURCES:
             raise ConfigError(f"sim.heightmap.source={spec.heightmap.source!r}; use prior or scan")
-        if spec.physics_hz <= 0 or spec.control_dt <= 0 or spec.timeout_s <= 0:
-            raise ConfigError(f"sim: physics_hz={spec.physics_hz}, control_dt={spec.control_dt} and "
-                              f"timeout_s={spec.timeout_s} must be > 0")
         return spec
 
 

@@ -19,6 +19,7 @@ from pipeline.checks import check
 from pipeline.errors import ConfigError
 from pipeline.results import Scalar, validate_metrics, write_metrics
 from pipeline.seeding import seed_everything
+from pipeline.sim.specs import RobotSpec, SimSpec, TerrainSpec
 from pipeline.tracking.mlflow import MlflowRun
 
 log = logging.getLogger(__name__)
@@ -64,9 +65,12 @@ def record(metrics: dict[str, object], out_dir: Path, run: MlflowRun) -> dict[st
 
 def check_job(cfg: DictConfig) -> None:
     """What a job's config must satisfy before any run is opened, or one line naming the key: the plain
-    checks (``checks.check``), then the typed spec of the NMPC the config holds (``NmpcSpec``: the solver's
-    options, the horizon, the bounds), whichever stage runs."""
+    checks (``checks.check``), then the typed specs of the simulator, the robot and the terrain, and of the
+    NMPC the config holds (``NmpcSpec``: the solver's options, the horizon, the bounds), whichever stage runs."""
     check(cfg)
+    SimSpec.from_config(cfg.sim)
+    RobotSpec.from_config(cfg.robot)
+    TerrainSpec.from_config(cfg.terrain)
     if OmegaConf.select(cfg, "controller.horizon", default=None) is not None:
         from pipeline.control.specs import NmpcSpec
 

@@ -24,7 +24,7 @@ from pipeline.kinematics import dataset as ds
 from pipeline.kinematics.dataset import Dataset
 from pipeline.kinematics.evaluation import rollout, windows
 from pipeline.kinematics.figures import plot_rmse, plot_trajectories
-from pipeline.kinematics.training import train
+from pipeline.kinematics.training import NetworkSpec, train
 from pipeline.metrics.statistics import bounds, interval, resample_indices
 from pipeline.params import STATE_NAMES
 from pipeline.progress import Progress
@@ -46,7 +46,7 @@ def test_config(cfg: DictConfig) -> DictConfig:
 def test_dataset(cfg: DictConfig) -> Dataset:
     """Every episode of the test dataset (generated into the store when absent)."""
     tcfg = test_config(cfg)
-    path = ds.store_path(tcfg)
+    path = ds.DataSpec.from_config(tcfg).store_path
     if path.exists():
         return ds.load(path)
     with Progress(int(tcfg.data.samples), "ablation: test episodes", "sample") as bar:
@@ -59,9 +59,9 @@ def test_dataset(cfg: DictConfig) -> Dataset:
 
 def _fit(job: tuple) -> tuple[str, int, object, dict, np.ndarray]:
     """One variant × seed in a worker: (variant, seed, model, summary, squared test errors (W, H, 5))."""
-    model_cfg, train_data, val_data, test_data, rows, seed, variant = job
+    network, train_data, val_data, test_data, rows, seed, variant = job
     torch.set_num_threads(1)
-    model, result = train(OmegaConf.create(model_cfg), train_data, val_data, seed, variant)
+    model, result = train(network, train_data, val_data, seed, variant)
     pred, truth = rollout(test_data, rows, model.predict, float(test_data.card["control_dt"]))
     return variant, seed, model, result["summary"], (pred - truth) ** 2
 
@@ -74,15 +74,15 @@ def bootstrap_rmse(sq: dict[str, list[np.ndarray]], resamples: int, seed: int) -
 
 def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     a = cfg.ablation
-    data = ds.for_config(cfg)
+    data = ds.DataSpec.from_config(cfg).load()
     train_data, val_data = data.train_validation()
     test_data = test_dataset(cfg)
     dt, horizon = float(test_data.card["control_dt"]), int(a.horizon)
     rows = np.stack(windows(test_data, horizon))
     variants = [str(t) for t in a.types] + [f"3-{term}" for term in a.leave_one_out]
     seeds = [int(s) for s in a.seeds]
-    model_cfg = OmegaConf.to_container(cfg.model, resolve=True)
-    jobs = [(model_cfg, train_data, val_data, test_data, rows, s, v) for v in variants for s in seeds]
+    network = NetworkSpec.from_config(cfg.model)
+    jobs = [(network, train_data, val_data, test_data, rows, s, v) for v in variants for s in seeds]
     sq: dict[str, list[np.ndarray]] = {v: [] for v in variants}
     first_models = {}
     with Progress(len(jobs), "ablation: train + score", "model") as bar, \

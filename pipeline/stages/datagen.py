@@ -110,7 +110,7 @@ def generate(cfg: DictConfig, progress=None) -> Dataset:
                          "raise data.max_episode_s")
     arrays = {k: np.concatenate([p[k] for p in parts])[: int(d.samples)] for k in ds.COLUMNS}
     arrays["is_validation"] = ds.split_by_episode(arrays["episode"], float(d.validation_fraction), rng)
-    return Dataset(arrays, ds.make_card(cfg, arrays))
+    return Dataset(arrays, ds.DataSpec.from_config(cfg).card(arrays))
 
 
 def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
@@ -121,7 +121,7 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     wall = time.perf_counter() - t0
     path = ds.save(data, out_dir / "dataset.npz")
     (out_dir / "dataset_card.json").write_text(json.dumps(data.card, indent=2, sort_keys=True) + "\n")
-    store = ds.store_path(cfg)
+    store = ds.DataSpec.from_config(cfg).store_path
     store.parent.mkdir(parents=True, exist_ok=True)
     ds.save(data, store)
     run.log_artifact(out_dir / "dataset_card.json")

@@ -29,12 +29,12 @@ from pipeline.tracking.rerun import recording as rerun_recording
 
 def nmpc(cfg: DictConfig) -> Controller:
     """The fixed NMPC of this config: its spec, on the weights of ``model.weights`` or of the model store entry
-    this config trains (``weights_path``)."""
+    this config trains (``ModelStore``)."""
     from pipeline.control.nmpc import neural_mpc
     from pipeline.control.specs import NmpcSpec
-    from pipeline.kinematics.weights import weights_path
+    from pipeline.kinematics.weights import ModelStore
 
-    return neural_mpc(NmpcSpec.from_config(cfg), weights_path(cfg))
+    return neural_mpc(NmpcSpec.from_config(cfg), ModelStore.from_config(cfg).weights)
 
 
 def oracle_mpc(cfg: DictConfig) -> Controller:
@@ -74,7 +74,7 @@ def make_controller(cfg: DictConfig, out_dir: Path | None = None) -> Controller:
     if kind == "ppo":
         from pipeline.baselines.ppo import PpoController
 
-        return PpoController(cfg.controller, cfg)
+        return PpoController.from_config(cfg)
     if kind == "nmpc_fixed":
         return nmpc(cfg)
     if kind == "nmpc_oracle":

@@ -19,9 +19,10 @@ from omegaconf import DictConfig, OmegaConf
 from pipeline import CONF_DIR
 from pipeline.adapt.cache import LlmCache, prune
 from pipeline.errors import InputError
-from pipeline.kinematics.dataset import terrain_ranges
+from pipeline.kinematics.dataset import DataSpec
 from pipeline.report import sections as report_sections
 from pipeline.report.page import Section, write
+from pipeline.report.sections import PaperClaims
 from pipeline.results import Scalar, iter_ledger, ledger_numbers, read_metrics, span, sweep_rows, write_ledger
 from pipeline.stages.compare import compare_config
 from pipeline.tracking.discovery import Source, latest_comparison, latest_regulator_sweep, latest_stage, sweeps
@@ -86,9 +87,15 @@ def regulator_words(rows: list[dict]) -> str:
                      for group, model in named)
 
 
-def trained_heights(data: DictConfig) -> dict[str, tuple[float, float]]:
+def held_out_geometry(cfg: DictConfig) -> dict[str, dict[str, float]]:
+    """PPO's held-out geometry, {terrain: {height | riser | tread: m}}."""
+    return {t: {k: float(g[k]) for k in ("height", "riser", "tread") if g.get(k) is not None}
+            for t, g in cfg.ppo.held_out.items()}
+
+
+def trained_heights(cfg: DictConfig) -> dict[str, tuple[float, float]]:
     """The step heights the kinematics data saw (block height, stair riser), as (low, high) by terrain."""
-    return {f"{name} {key}": (lo, hi) for name, dims in terrain_ranges(data).items()
+    return {f"{name} {key}": (lo, hi) for name, dims in DataSpec.from_config(cfg).terrain_ranges.items()
             for key, (lo, hi) in dims.items() if key in ("height", "riser")}
 
 
@@ -125,7 +132,7 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
                "ablation": latest_stage(client, exp_id, "ablation", "ablation.json"),
                "train_ppo": latest_stage(client, exp_id, "train_ppo", "evaluation.json"),
                "imu": latest_stage(client, exp_id, "imu", "metrics.json")}
-    paper = cfg.report.paper
+    paper = PaperClaims.from_config(cfg.report.paper)
     found_sweeps = sweeps(client, exp_id)
     found_regulators = {name: latest_regulator_sweep(client, exp_id, name) for name in others}
     courses = {name: latest_stage(client, exp_id, "generalize", "per_height.json", llm_tag(name)) for name in others}
@@ -143,9 +150,10 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
                 report_sections.sweep(found_sweeps, sources["compare"], ledger_numbers(rows, section="sweep"),
                                       regulator),
                 report_sections.generalization(sources["generalize"], paper, generalize_row, regulator,
-                                               trained_heights(cfg.data)),
+                                               trained_heights(cfg)),
                 ablation_section,
-                report_sections.ppo(sources["train_ppo"], cfg.ppo, paper), report_sections.imu(sources["imu"]),
+                report_sections.ppo(sources["train_ppo"], len(cfg.ppo.terrains), held_out_geometry(cfg), paper),
+                report_sections.imu(sources["imu"]),
                 report_sections.regulators(sources["compare"], found_regulators,
                                            {"rules": sources["generalize"], **courses}, compare_config(cfg),
                                            int(cfg.seed),

@@ -16,8 +16,8 @@ from omegaconf import DictConfig
 from pipeline.kinematics import dataset as ds
 from pipeline.kinematics.evaluation import horizon_score, per_step_rmse
 from pipeline.kinematics.model import export
-from pipeline.kinematics.training import train
-from pipeline.kinematics.weights import model_hash, store_dir
+from pipeline.kinematics.training import NetworkSpec, train
+from pipeline.kinematics.weights import ModelStore
 from pipeline.progress import Progress
 from pipeline.results import Scalar, replace_dir
 from pipeline.tracking.mlflow import MlflowRun
@@ -25,7 +25,7 @@ from pipeline.tracking.mlflow import MlflowRun
 
 def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     torch.set_num_threads(int(cfg.model.train.threads))
-    data = ds.for_config(cfg)
+    data = ds.DataSpec.from_config(cfg).load()
     train_data, val_data = data.train_validation()
     t0 = time.perf_counter()
     with Progress(int(cfg.model.train.max_epochs), "train", "epoch") as bar:
@@ -33,16 +33,17 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
             run.log_metrics(metrics, step=epoch)
             bar.set(epoch + 1, val_fit=f"{metrics['val_fit']:.4f}")
 
-        model, result = train(cfg.model, train_data, val_data, int(cfg.seed), int(cfg.model.loss_type), on_epoch)
+        spec = NetworkSpec.from_config(cfg.model)
+        model, result = train(spec, train_data, val_data, int(cfg.seed), spec.loss_type, on_epoch)
         s = result["summary"]
         bar.close(f"{s['epochs']} epochs, best val_fit {s['best_val_fit']:.4f}"
                   + (" (early stop)" if s["epochs"] < int(cfg.model.train.max_epochs) else ""))
     wall = time.perf_counter() - t0
     files = export(model, result["meta"], out_dir / "model")
-    card = {**result["meta"], **result["summary"], "model_hash": model_hash(cfg)}
+    store = ModelStore.from_config(cfg)
+    card = {**result["meta"], **result["summary"], "model_hash": store.hash}
     (out_dir / "model" / "card.json").write_text(json.dumps(card, indent=2, sort_keys=True) + "\n")
-    store = store_dir(cfg)
-    replace_dir(out_dir / "model", store)  # swapped in whole: a reader never sees half a model
+    replace_dir(out_dir / "model", store.directory)  # swapped in whole: a reader never sees half a model
     for f in [*files, out_dir / "model" / "card.json"]:
         run.log_artifact(f, "model")
     horizon = int(cfg.ablation.horizon)

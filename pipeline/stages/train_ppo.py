@@ -22,7 +22,7 @@ import torch
 from omegaconf import DictConfig
 
 from pipeline import derived_seed
-from pipeline.baselines.ppo import LoadedPolicy, RandomPolicy, evaluate, store_dir, train
+from pipeline.baselines.ppo import LoadedPolicy, PolicyStore, PpoSpec, RandomPolicy, evaluate, train
 from pipeline.control.geometric import GeometricController
 from pipeline.progress import Progress
 from pipeline.results import Scalar
@@ -49,7 +49,7 @@ def evaluation(cfg: DictConfig) -> list[dict]:
     e = cfg.ppo.evaluation
     seeds = [derived_seed(int(cfg.seed), f"ppo_evaluation_{i}") for i in range(int(e.episodes))]
     env = GymEnvSpec.from_config(cfg)
-    policies = {"ppo": LoadedPolicy(store_dir(cfg) / "ppo.zip"),
+    policies = {"ppo": LoadedPolicy(PolicyStore.from_config(cfg).policy),
                 "random": RandomPolicy(PolicyInterface(env.gym, env.robot.limits, env.sim.sensing.n_m).action_space),
                 "geometric": GeometricPolicy(cfg)}
     jobs, keys = [], []
@@ -102,7 +102,7 @@ def plot_curve(curve: list[dict[str, float]], baselines: dict[str, dict[str, flo
 def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     torch.set_num_threads(1)
     t0 = time.perf_counter()
-    result = train(cfg, run)
+    result = train(PpoSpec.from_config(cfg), run)
     wall = time.perf_counter() - t0
     curve = result.pop("curve")
     rows = evaluation(cfg)

@@ -21,14 +21,13 @@ from pathlib import Path
 from hydra import compose
 from hydra.core.hydra_config import HydraConfig
 from hydra.errors import HydraException
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from pipeline.adapt.cache import CacheMiss
-from pipeline.baselines.ppo import store_dir as policy_dir
-from pipeline.baselines.ppo import untrusted_checkpoint
+from pipeline.baselines.ppo import PolicyStore, untrusted_checkpoint
 from pipeline.errors import ConfigError, PipelineError, first_line
 from pipeline.kinematics import dataset as ds
-from pipeline.kinematics.weights import weights_path
+from pipeline.kinematics.weights import ModelStore
 from pipeline.progress import Progress
 from pipeline.results import (
     LEDGER_COLUMNS,
@@ -78,7 +77,9 @@ def row_config(number: int, overrides: list[str]) -> DictConfig:
     try:
         cfg = compose(config_name="config", overrides=overrides)
         check_job(cfg)
-        if why := untrusted_checkpoint(cfg):  # refused before any file of the row is opened
+        checkpoint = OmegaConf.select(cfg, "controller.checkpoint", default=None)
+        trusted = bool(OmegaConf.select(cfg, "controller.trust_checkpoint", default=False))
+        if why := untrusted_checkpoint(checkpoint, trusted, Path(cfg.ppo.store)):  # before any file of the row opens
             raise ConfigError(why)
     except (HydraException, PipelineError) as exc:
         raise ConfigError(f"ledger row {number}: {first_line(exc, 1000)}") from None
@@ -104,11 +105,12 @@ def ensure_inputs(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> list[str]:
     """Rebuild from config whatever the row's controller needs and the stores lack; the stages run."""
     built = []
     needs_model = cfg.controller.get("kind") in ("nmpc_fixed", "nmpc_oracle", "nmpc_adaptive")
-    if needs_model and not weights_path(cfg).exists():
-        if not cfg.data.get("path") and not ds.store_path(cfg).exists():
+    if needs_model and not ModelStore.from_config(cfg).weights.exists():
+        if not cfg.data.get("path") and not ds.DataSpec.from_config(cfg).store_path.exists():
             built.append("datagen")
         built.append("train")
-    if cfg.controller.name == "ppo" and not cfg.controller.checkpoint and not (policy_dir(cfg) / "ppo.zip").exists():
+    ppo_missing = cfg.controller.name == "ppo" and not cfg.controller.checkpoint
+    if ppo_missing and not PolicyStore.from_config(cfg).policy.exists():
         built.append("train_ppo")
     for name in built:
         log.info("verify: %s is not in the store; rebuilding it from config", name)
