@@ -17,7 +17,7 @@ from pipeline import timing
 from pipeline.results import METRICS_FILE, Scalar, headline_keys, is_wall_clock, write_timing
 from pipeline.stages import check_job, record, run_stage
 from pipeline.tracking.callbacks import sweep_dir_if_multirun
-from pipeline.tracking.mlflow import MlflowRun, config_hash, git_state, job_run, tracking_uri
+from pipeline.tracking.mlflow import JobRecord, MlflowRun, TrackingSpec, config_hash, git_state, job_run
 
 log = logging.getLogger(__name__)
 
@@ -40,7 +40,7 @@ def run_job(cfg: DictConfig) -> dict[str, Scalar]:
     out_dir = Path(HydraConfig.get().runtime.output_dir)
     name, sweep_dir, t0 = cfg.stage.name, sweep_dir_if_multirun(), time.monotonic()
     try:
-        with job_run(cfg, out_dir, sweep_dir) as run:
+        with job_run(TrackingSpec.from_config(cfg), JobRecord.from_config(cfg), out_dir, sweep_dir) as run:
             try:
                 if name == "all":
                     metrics = record(run_all(cfg, out_dir, run), out_dir, run)
@@ -72,10 +72,10 @@ def summary(cfg: DictConfig, out_dir: Path, metrics: dict[str, Scalar], seconds:
              f"  metrics    {_shown(out_dir / METRICS_FILE)}  ({len(metrics)} values)"]
     recordings = sorted(out_dir.glob("*.rrd")) + sorted(out_dir.glob("*/*.rrd"))
     lines += [f"  recording  rerun {_shown(rrd)}" for rrd in recordings[:3]]
-    uri = tracking_uri(cfg)
-    db = uri.removeprefix("sqlite:///")
-    lines.append("  MLflow     " + (f"mlflow ui --backend-store-uri sqlite:///{_shown(Path(db))}" if db != uri
-                                    else f"{uri} (experiment {cfg.tracking.mlflow.experiment})"))
+    tracking = TrackingSpec.from_config(cfg)
+    db = tracking.uri.removeprefix("sqlite:///")
+    lines.append("  MLflow     " + (f"mlflow ui --backend-store-uri sqlite:///{_shown(Path(db))}" if db != tracking.uri
+                                    else f"{tracking.uri} (experiment {tracking.experiment})"))
     return os.linesep.join(lines)
 
 

@@ -53,8 +53,9 @@ def test_no_module_imports_one_that_imports_it_back() -> None:
     assert circles == []
 
 
-# Modules below stages/ whose functions take a DictConfig besides from_config constructors: Hydra's callbacks,
-# the config checks and the tracking of the config itself (its params, tags and content hashes), by their nature.
+# Modules below stages/ whose functions take a DictConfig besides from_config constructors, by their nature:
+# Hydra's callbacks (Hydra hands them the config), the config checks, and the content hashes of the config
+# (``content_hash``, ``config_hash``). MLflow runs themselves take a ``TrackingSpec`` and a ``JobRecord``.
 TAKE_THE_CONFIG = {"checks.py", "tracking/callbacks.py", "tracking/content.py", "tracking/mlflow.py"}
 
 

@@ -59,7 +59,7 @@ class ComparisonCallback(Callback):
                                           sweep_dir / "comparison")
         parent = tracking.parent_run_id_for(sweep_dir)
         if parent is not None:
-            tracking.log_artifacts(config, parent, paths)
+            tracking.log_artifacts(tracking.TrackingSpec.from_config(config), parent, paths)
         log.info("comparison: %s; aggregate penalty (paper normalisation) %s", paths[1], summary["aggregate"])
 
 
@@ -77,5 +77,5 @@ class SensitivityCallback(Callback):
                                      int(config.seed), sweep_dir / "sensitivity")
         parent = tracking.parent_run_id_for(sweep_dir)
         if parent is not None:
-            tracking.log_artifacts(config, parent, paths)
+            tracking.log_artifacts(tracking.TrackingSpec.from_config(config), parent, paths)
         log.info("sensitivity: %s", paths[1])

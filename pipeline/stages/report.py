@@ -27,7 +27,7 @@ from pipeline.results import Scalar, iter_ledger, ledger_numbers, read_metrics, 
 from pipeline.stages.compare import compare_config
 from pipeline.tracking.discovery import Source, latest_comparison, latest_regulator_sweep, latest_stage, sweeps
 from pipeline.tracking.ledger import episode_row
-from pipeline.tracking.mlflow import MlflowRun, ensure_experiment, git_state
+from pipeline.tracking.mlflow import MlflowRun, TrackingSpec, ensure_experiment, git_state
 
 
 def comparison_jobs(src: Source) -> list[Path]:
@@ -124,7 +124,7 @@ def shrinkage(rows: list[dict], ledger: Path, sources: dict[str, Source | None])
 
 
 def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
-    client, exp_id = ensure_experiment(cfg)
+    client, exp_id = ensure_experiment(TrackingSpec.from_config(cfg))
     others = list(cfg.report.regulators)
     sources = {"compare": latest_comparison(client, exp_id),  # the course under the comparison's regulator:
                "generalize": latest_stage(client, exp_id, "generalize", "per_height.json",  # no other's

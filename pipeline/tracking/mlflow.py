@@ -14,6 +14,7 @@ import subprocess
 import time
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -34,14 +35,35 @@ def _sqlite_path(uri: str) -> Path | None:
     return Path(uri.removeprefix("sqlite:///")).resolve() if uri.startswith("sqlite:///") else None
 
 
-def tracking_uri(cfg: DictConfig) -> str:
-    m = cfg.tracking.mlflow
-    uri = str(m.uri) if m.uri else f"sqlite:///{Path(m.local_dir) / 'mlflow.db'}"
-    db = _sqlite_path(uri)
-    if db is not None:
-        db.parent.mkdir(parents=True, exist_ok=True)
-        uri = f"sqlite:///{db}"
-    return uri
+@dataclass(frozen=True)
+class TrackingSpec:
+    """``tracking.mlflow``: the store (``uri``, else a SQLite database in ``local_dir``; a SQLite path made
+    absolute) and the experiment every run goes into."""
+
+    uri: str
+    experiment: str
+
+    @classmethod
+    def from_config(cls, cfg: Mapping[str, Any]) -> "TrackingSpec":
+        m = cfg["tracking"]["mlflow"]
+        uri = str(m["uri"]) if m["uri"] else f"sqlite:///{Path(m['local_dir']) / 'mlflow.db'}"
+        db = _sqlite_path(uri)
+        return cls(f"sqlite:///{db}" if db is not None else uri, str(m["experiment"]))
+
+
+@dataclass(frozen=True)
+class JobRecord:
+    """What a job's run is named, tagged and given as params, taken from its config once: the name
+    (``stage.run_name``), the plain tags to filter by and the config hash, and the params of the groups it reads."""
+
+    name: str
+    tags: dict[str, str]
+    params: dict[str, Any]
+
+    @classmethod
+    def from_config(cls, cfg: DictConfig) -> "JobRecord":
+        return cls(str(cfg["stage"]["run_name"]), {"config_hash": config_hash(cfg), **_stage_tags(cfg)},
+                   _tracked_params(cfg))
 
 
 # A tracking server that does not answer fails a job in seconds, not minutes (MLflow's own defaults:
@@ -50,8 +72,6 @@ HTTP_LIMITS = {"MLFLOW_HTTP_REQUEST_TIMEOUT": "10", "MLFLOW_HTTP_REQUEST_MAX_RET
                "MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR": "1"}
 
 
-def _client(cfg: DictConfig):
-    return _client_for(tracking_uri(cfg))
 
 
 @functools.cache
@@ -69,23 +89,23 @@ def _client_for(uri: str):
     db = _sqlite_path(uri)
     if db is None:
         return MlflowClient(tracking_uri=uri)
+    db.parent.mkdir(parents=True, exist_ok=True)
     with FileLock(db.with_name(db.name + ".lock")):
         return MlflowClient(tracking_uri=uri)  # opens the store: creates or upgrades the schema
 
 
-def ensure_experiment(cfg: DictConfig) -> tuple[Any, str]:
+def ensure_experiment(spec: TrackingSpec) -> tuple[Any, str]:
     """Create the database (schema) and the experiment once; return (client, experiment id). A store that
     cannot be reached is one ``InputError`` naming the URI."""
-    name = cfg.tracking.mlflow.experiment
+    name, uri = spec.experiment, spec.uri
     try:
-        client = _client(cfg)
+        client = _client_for(uri)
         exp = client.get_experiment_by_name(name)
     except Exception as exc:
-        raise InputError(f"tracking.mlflow.uri={tracking_uri(cfg)}: the tracking store does not answer "
+        raise InputError(f"tracking.mlflow.uri={uri}: the tracking store does not answer "
                          f"({type(exc).__name__}: {first_line(exc)})") from None
     if exp is not None:
         return client, exp.experiment_id
-    uri = tracking_uri(cfg)
     # A SQLite store keeps artifacts beside the database; a server decides for itself.
     db = _sqlite_path(uri)
     artifact_location = (db.parent / "artifacts").as_uri() if db is not None else None
@@ -104,7 +124,7 @@ def config_hash(cfg: DictConfig) -> str:
     return content_hash(cfg, [k for k in cfg if k != "hydra"])
 
 
-def resolved_without_hydra(cfg: DictConfig) -> dict[str, Any]:
+def _resolved_without_hydra(cfg: DictConfig) -> dict[str, Any]:
     """The resolved config as plain containers, minus the ``hydra`` node (present in callbacks)."""
     return {k: OmegaConf.to_container(cfg[k], resolve=True) if OmegaConf.is_config(cfg[k]) else cfg[k]
             for k in cfg if k != "hydra"}
@@ -141,7 +161,7 @@ def git_state() -> dict[str, str]:
             **package}
 
 
-def tracked_groups(cfg: DictConfig) -> list[str]:
+def _tracked_groups(cfg: DictConfig) -> list[str]:
     """The config groups a job reads: ``stage.tracked_groups``, with ``controller.tracked_groups`` when the
     stage runs a controller (the adaptive NMPC reads model, llm and adapt; the geometric one none)."""
     groups = list(OmegaConf.select(cfg, "stage.tracked_groups", default=[]) or [])
@@ -150,23 +170,23 @@ def tracked_groups(cfg: DictConfig) -> list[str]:
     return groups
 
 
-def stage_tags(cfg: DictConfig) -> dict[str, str]:
+def _stage_tags(cfg: DictConfig) -> dict[str, str]:
     """Plain tags to filter runs by: the stage, and the controller, terrain and LLM where the stage uses them."""
-    groups = set(tracked_groups(cfg))
-    tags = {"stage": str(cfg.stage.name), "seed": str(cfg.seed)}
+    groups = set(_tracked_groups(cfg))
+    tags = {"stage": str(cfg["stage"]["name"]), "seed": str(cfg["seed"])}
     if "controller" in groups:
-        tags["controller"] = str(cfg.controller.name)
+        tags["controller"] = str(cfg["controller"]["name"])
     if "terrain" in groups:
-        tags["terrain"] = str(cfg.terrain.name)
+        tags["terrain"] = str(cfg["terrain"]["name"])
     if "llm" in groups:
-        tags["llm"] = f"{cfg.llm.provider}:{cfg.llm.model}"
+        tags["llm"] = f"{cfg['llm']['provider']}:{cfg['llm']['model']}"
     return tags | git_state()
 
 
-def tracked_params(cfg: DictConfig) -> dict[str, str]:
+def _tracked_params(cfg: DictConfig) -> dict[str, str]:
     """The top-level scalars and the config groups the job reads (``tracked_groups``), flattened."""
-    groups = tracked_groups(cfg)
-    resolved = resolved_without_hydra(cfg)
+    groups = _tracked_groups(cfg)
+    resolved = _resolved_without_hydra(cfg)
     picked = {k: v for k, v in resolved.items() if k in groups or not isinstance(v, Mapping)}
     return _flatten(picked)
 
@@ -276,7 +296,7 @@ def parent_run_id_for(sweep_dir: Path) -> str | None:
 
 
 @contextmanager
-def job_run(cfg: DictConfig, out_dir: Path, sweep_dir: Path | None) -> Iterator[MlflowRun]:
+def job_run(spec: TrackingSpec, job: JobRecord, out_dir: Path, sweep_dir: Path | None) -> Iterator[MlflowRun]:
     """The run of one Hydra job: a child of the multirun's parent when there is one.
 
     Named by ``stage.run_name`` (``control/nmpc_adaptive/stairs_up/s0-r1``; in a multirun `` #<job number>``
@@ -285,14 +305,14 @@ def job_run(cfg: DictConfig, out_dir: Path, sweep_dir: Path | None) -> Iterator[
     LLM, git commit, output dir and config hash.
     """
     started = time.perf_counter()
-    client, exp_id = ensure_experiment(cfg)
+    client, exp_id = ensure_experiment(spec)
     for run_id in mark_stale_runs(client, exp_id):
         log.warning("MLflow run %s was left RUNNING by a process that is gone: marked KILLED", run_id)
     parent = parent_run_id_for(sweep_dir) if sweep_dir is not None else None
-    tags = {"hydra.output_dir": str(out_dir), "config_hash": config_hash(cfg), **stage_tags(cfg)}
-    name = str(cfg.stage.run_name) + (f" #{out_dir.name}" if sweep_dir is not None else "")
+    tags = {"hydra.output_dir": str(out_dir), **job.tags}
+    name = job.name + (f" #{out_dir.name}" if sweep_dir is not None else "")
     with open_run(client, exp_id, name, parent_run_id=parent, tags=tags) as run:
-        run.log_params(tracked_params(cfg))
+        run.log_params(job.params)
         for f in ("config.yaml", "overrides.yaml", "hydra.yaml"):
             p = out_dir / ".hydra" / f
             if p.exists():
@@ -303,39 +323,32 @@ def job_run(cfg: DictConfig, out_dir: Path, sweep_dir: Path | None) -> Iterator[
     timing.add("finish", time.perf_counter() - ending)
 
 
-def start_parent_run(cfg: DictConfig, sweep_dir: Path) -> str:
-    """Create the DB, experiment and the multirun's parent run before any worker starts. It is named
-    ``multirun/<stage>/<sweep folder>``, tagged ``kind=multirun``, and logs the sweep definition: the
-    command's overrides, the sweeper and its search space as params."""
-    client, exp_id = ensure_experiment(cfg)
-    name = f"multirun/{cfg.stage.name}/{sweep_dir.name}"
-    overrides = list(cfg.hydra.overrides.task)
-    tags = {"mlflow.runName": name, "kind": "multirun", "stage": str(cfg.stage.name), "hydra.sweep_dir": str(sweep_dir),
-            "config_hash": config_hash(cfg), "sweep.overrides": " ".join(overrides)[:5000],
+def start_parent_run(spec: TrackingSpec, sweep: JobRecord, sweep_dir: Path) -> str:
+    """Create the DB, experiment and the multirun's parent run before any worker starts, named and tagged as
+    ``sweep`` says (with ``kind=multirun``, the sweep folder, the commit and the owner) and its params (the
+    sweep's definition) logged; its id goes into the sweep folder for the workers."""
+    client, exp_id = ensure_experiment(spec)
+    tags = {"mlflow.runName": sweep.name, "kind": "multirun", "hydra.sweep_dir": str(sweep_dir), **sweep.tags,
             **git_state(), **_owner()}
-    run = client.create_run(exp_id, tags=tags, run_name=name)
-    sweeper = OmegaConf.to_container(cfg.hydra.sweeper, resolve=False)
-    space = {f"sweep.params.{k}": v for k, v in (sweeper.get("params") or {}).items()}
-    MlflowRun(client, exp_id, run.info.run_id).log_params(
-        {"sweep.sweeper": sweeper.get("_target_", "?"), **space,
-         **{f"sweep.{k}": v for k, v in sweeper.items() if k in ("n_trials", "direction", "study_name")}})
+    run = client.create_run(exp_id, tags=tags, run_name=sweep.name)
+    MlflowRun(client, exp_id, run.info.run_id).log_params(sweep.params)
     sweep_dir.mkdir(parents=True, exist_ok=True)
     (sweep_dir / PARENT_RUN_FILE).write_text(run.info.run_id)
-    log.info("MLflow parent run %s (%s)", run.info.run_id, tracking_uri(cfg))
+    log.info("MLflow parent run %s (%s)", run.info.run_id, spec.uri)
     return run.info.run_id
 
 
-def log_artifacts(cfg: DictConfig, run_id: str, paths: list[Path]) -> None:
-    client = _client(cfg)
+def log_artifacts(spec: TrackingSpec, run_id: str, paths: list[Path]) -> None:
+    client = _client_for(spec.uri)
     for path in paths:
         client.log_artifact(run_id, str(path))
 
 
-def end_parent_run(cfg: DictConfig, run_id: str) -> None:
+def end_parent_run(spec: TrackingSpec, run_id: str) -> None:
     """End the multirun's parent (a no-op for one already ended): children still RUNNING here lost their
     worker (an interrupt, or a failed job that stopped the others) and end KILLED; then the parent is
     FINISHED when every child finished, FAILED when one failed (or none started), else KILLED."""
-    client = _client(cfg)
+    client = _client_for(spec.uri)
     if client.get_run(run_id).info.status != "RUNNING":
         return
     children = client.search_runs([client.get_run(run_id).info.experiment_id],
