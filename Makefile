@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: run smoke report verify golden sensitivity test test-slow lint bench bench-episode bench-llm local-llm
+.PHONY: install run smoke report verify golden sensitivity test test-slow lint bench bench-episode bench-llm local-llm
 
 # `make run EXP=smoke`: the same chain at CI scale (a few minutes).
 EXP ?=
@@ -15,6 +15,9 @@ PLUS := $(if $(EXP),$(comma)$(EXP),)
 REPEATS := $(if $(EXP),repeat=0,)
 TRIALS := $(if $(EXP),2,20)
 SWEEP_TERRAINS := $(if $(EXP),stairs_down,block stairs_up stairs_down)
+
+# The environment only (.venv with torch's CPU wheel and the project, editable); `make run` and `make test` start with it.
+install: $(STAMP)
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -68,7 +71,7 @@ report: run
 # compileall: the byte code once for the few hundred processes the tests start (where PYTHONDONTWRITEBYTECODE
 # is set, as here, each would compile the package again)
 test: $(STAMP)
-	$(PY) -m compileall -q pipeline tests
+	$(PY) -m compileall -q pipeline hydra_plugins tests
 	$(PY) -m ruff check pipeline hydra_plugins tests
 	$(VENV)/bin/lint-imports
 	$(PY) -m pytest -m "not slow and not serial" -q --durations=25 -n 2 --maxschedchunk 1

@@ -28,6 +28,10 @@ seed: 0
 repeat: 0
 # The metric the job returns to a sweeper (Optuna minimises it); null: none.
 objective: null
+# What a job needs from the stores (the dataset, the model, the PPO policy) and lacks is built from its
+# config first, once per multirun (pipeline.stages.build_missing); false: refuse, naming the commands.
+stores:
+  build_missing: true
 
 paths:
   root: ${work_root:}

@@ -9,7 +9,7 @@ import pytest
 
 from pipeline.metrics.penalties import INDICATORS, aggregate, improvements, penalties
 from pipeline.tracking.mlflow import parent_run_id_for
-from tests.conftest import SHORT_EPISODE, mlflow_runs, run_cli
+from tests.conftest import SHORT_EPISODE, error_lines, mlflow_runs, run_cli
 
 SCALES = dict.fromkeys(INDICATORS, 2.0)
 
@@ -158,8 +158,12 @@ def test_ppo_trains_stores_and_drives(tmp_path, mlflow_db) -> None:
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert json.loads((tmp_path / "drive" / "metrics.json").read_text())["controller"] == "ppo"
     proc = run_cli("stage=control", "controller=ppo", f"ppo.store={tmp_path / 'none'}", "sim.timeout_s=1",
-                   mlflow_uri=mlflow_db, out_dir=tmp_path / "missing")
-    assert proc.returncode == 2 and "run stage=train_ppo first" in proc.stderr
+                   "stores.build_missing=false", mlflow_uri=mlflow_db, out_dir=tmp_path / "missing")
+    [line] = error_lines(proc)
+    assert proc.returncode == 2
+    assert line.startswith(f"error: stage=control controller=ppo needs the PPO policy (not in {tmp_path / 'none'}/")
+    assert line.endswith("run `lgnmpc stage=train_ppo` with this config first, or drop stores.build_missing=false "
+                         "to build on demand")
 
 
 def test_the_sensitivity_table_pairs_each_probe_with_lambda_0_on_the_same_repeats(tmp_path) -> None:

@@ -292,3 +292,25 @@ def test_bench_episode_splits_a_single_run_and_a_parallel_multirun(tmp_path, mlf
     jobs = [json.loads(p.read_text()) for p in (tmp_path / "bench" / "multirun").glob("*/timing.json")]
     assert sorted(j["earlier_jobs"] for j in jobs)[:2] == [0, 0] and len(jobs) == 3
     assert "overhead / loop" in (tmp_path / "bench" / "table.txt").read_text()
+
+
+@pytest.mark.long(seconds=25)
+def test_a_multirun_on_empty_stores_builds_the_dataset_and_the_model_once(tmp_path) -> None:
+    """The first command of a fresh checkout: a geometric and an NMPC controller, two repeats each, on 2 workers
+    with nothing built. Whichever NMPC job takes the lock first builds the dataset and then the model (one
+    line each, saying so); the other waits and finds them. Every job finishes."""
+    root = tmp_path / "root"
+    proc = run_cli("-m", "stage=control", "controller=geometric,nmpc_fixed", "terrain=block", "repeat=0,1",
+                   "+experiment=smoke", "sim.timeout_s=3", "data.samples=400", "data.max_episode_s=3",
+                   "model.train.max_epochs=40",
+                   "hydra/launcher=local_parallel", f"hydra.sweep.dir={tmp_path / 'sweep'}",
+                   mlflow_uri=f"sqlite:///{tmp_path / 'm.db'}", env={"LGNMPC_ROOT": str(root)})
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert len(list((root / ".datasets").glob("*.npz"))) == 1
+    assert len([d for d in (root / ".models").iterdir() if (d / "weights.npz").exists()]) == 1
+    built = [r.info.run_name for r in mlflow_runs(f"sqlite:///{tmp_path / 'm.db'}")
+             if r.info.run_name in ("control/datagen", "control/train")]
+    assert sorted(built) == ["control/datagen", "control/train"]
+    logs = "".join(p.read_text() for p in (tmp_path / "sweep").glob("*/*.log"))
+    assert logs.count("needs the dataset (not in") == 1 and logs.count("needs the model (not in") == 1
+    assert len(list((tmp_path / "sweep").glob("*/metrics.json"))) == 4

@@ -17,7 +17,7 @@ from pipeline.kinematics.model import export, load_checkpoint
 from pipeline.kinematics.training import NetworkSpec, train
 from pipeline.kinematics.weights import check_compatible
 from pipeline.stages.datagen import generate
-from tests.conftest import mlflow_runs, run_cli
+from tests.conftest import error_lines, mlflow_runs, run_cli
 
 W = LossWeights(w_fit=(1.0, 1.0, 1.0, 1.0, 1.0), over=2.0, sm=3.0, mag=0.5, delta=3.0, reg=0.1)
 ZERO, ONE = torch.zeros(5), torch.ones(5)
@@ -226,7 +226,9 @@ def test_ablation_smoke_end_to_end(tmp_path, mlflow_db) -> None:
     assert run.info.status == "FINISHED" and "rmse_x_step10_type3" in run.data.metrics
 
 
-def test_train_without_a_dataset_is_a_clear_error(tmp_path, mlflow_db) -> None:
-    proc = run_cli("stage=train", f"data.store={tmp_path}/empty", mlflow_uri=mlflow_db, out_dir=tmp_path / "o")
-    assert proc.returncode == 2
-    assert "run stage=datagen" in proc.stderr
+def test_train_without_a_dataset_and_no_build_names_the_command(tmp_path, mlflow_db) -> None:
+    proc = run_cli("stage=train", f"data.store={tmp_path}/empty", "stores.build_missing=false", mlflow_uri=mlflow_db,
+                   out_dir=tmp_path / "o")
+    [line] = error_lines(proc)
+    assert proc.returncode == 2 and line.startswith(f"error: stage=train needs the dataset (not in {tmp_path}/empty/")
+    assert "run `lgnmpc stage=datagen` with this config first" in line

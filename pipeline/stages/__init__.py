@@ -16,7 +16,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from pipeline import timing
 from pipeline.checks import check
-from pipeline.errors import ConfigError
+from pipeline.errors import ConfigError, InputError
 from pipeline.results import Scalar, validate_metrics, write_metrics
 from pipeline.seeding import seed_everything
 from pipeline.sim.specs import RobotSpec, SimSpec, TerrainSpec
@@ -78,12 +78,87 @@ def check_job(cfg: DictConfig) -> None:
 
 
 def run_stage(name: str, cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
-    """Stage ``name`` seeded from ``cfg.seed`` into ``out_dir``, its metrics recorded."""
+    """Stage ``name`` seeded from ``cfg.seed`` into ``out_dir``, its metrics recorded; what it needs from the
+    stores and lacks is built first (``build_missing``), before the seeding, so the stage runs as it would
+    have with the stores full."""
     with timing.phase("imports"):
         module = load(name)
     out_dir.mkdir(parents=True, exist_ok=True)
+    build_missing(cfg, name, out_dir, run)
     seed_everything(int(cfg.seed))
     log.info("stage %s → %s", name, out_dir)
     metrics = module.run(cfg, out_dir, run)
     with timing.phase("finish"):
         return record(metrics, out_dir, run)
+
+
+# ------------------------------------------------------------------------- artefacts built on demand
+# The artefacts a job needs from the stores, built from its config when they are missing: the kinematics
+# dataset, the f_θ trained on it, the PPO policy (the chain stage=datagen → stage=train, and stage=train_ppo),
+# as stage=verify rebuilds a ledger row's. Each is built once: the jobs of a multirun wait on one lock in the
+# work root, and whoever holds it first builds; the others find the entry done. stores.build_missing=false
+# refuses instead, in one line naming the commands to run.
+NEEDS_MODEL = ("nmpc_fixed", "nmpc_oracle", "nmpc_adaptive")
+# What each build takes at the paper's scale on the 2-core machine (README, `make run`'s split).
+ABOUT = {"datagen": "about 25 s for 5000 samples", "train": "about 2 min at 5000 samples",
+         "train_ppo": "about 12 min for 100k steps"}
+LOCK = ".stores.lock"
+
+
+def missing(cfg: DictConfig, stage: str) -> list[str]:
+    """The stages whose store entries a ``stage`` job of this config needs and lacks, in build order. An
+    explicit file (``data.path``, ``model.weights``, ``controller.checkpoint``) is not the store's to build."""
+    kind = cfg.controller.get("kind", cfg.controller.name)
+    drives = stage in ("control", "generalize")
+    chain = []
+    if drives and kind == "ppo":
+        from pipeline.baselines.ppo import PolicyStore
+
+        if not cfg.controller.get("checkpoint") and not PolicyStore.from_config(cfg).policy.exists():
+            chain.append("train_ppo")
+    if (drives and kind in NEEDS_MODEL) or stage in ("train", "ablation"):
+        from pipeline.kinematics.dataset import DataSpec
+        from pipeline.kinematics.weights import ModelStore
+
+        if drives and not cfg.model.get("weights") and not ModelStore.from_config(cfg).weights.exists():
+            chain.append("train")
+        if (chain or not drives) and not cfg.data.get("path") and not DataSpec.from_config(cfg).store_path.exists():
+            chain.insert(0, "datagen")
+    return chain
+
+
+def build_missing(cfg: DictConfig, stage: str, out_dir: Path, run: MlflowRun, build: bool | None = None) -> list[str]:
+    """Build what ``missing`` names, each in ``out_dir/<stage>`` under a child run; returns what was built.
+    ``build``: whether to (default ``stores.build_missing``); refused, the error names the commands."""
+    if not (chain := missing(cfg, stage)):
+        return []
+    if not (cfg.stores.build_missing if build is None else build):
+        commands = " then ".join(f"`lgnmpc stage={s}`" for s in chain)
+        raise InputError(f"{stage_needs(cfg, stage, chain)}: run {commands} with this config first, or drop "
+                         "stores.build_missing=false to build on demand")
+    import torch
+    from filelock import FileLock
+
+    built, threads = [], torch.get_num_threads()  # a build sets its own; the job keeps what it had
+    with FileLock(str(Path(cfg.paths.root) / LOCK)):
+        for name in missing(cfg, stage):  # again: another job may have built them while this one waited
+            log.info("%s: building it from this config first (stage=%s, %s)", stage_needs(cfg, stage, [name]), name,
+                     ABOUT[name])
+            with run.child(f"{stage}/{name}") as child:
+                run_stage(name, cfg, out_dir / name, child)
+            built.append(name)
+    torch.set_num_threads(threads)
+    return built
+
+
+def stage_needs(cfg: DictConfig, stage: str, chain: list[str]) -> str:
+    """What is missing, in words: "stage=control controller=nmpc_fixed needs the model (not in .models/…)"."""
+    from pipeline.baselines.ppo import PolicyStore
+    from pipeline.kinematics.dataset import DataSpec
+    from pipeline.kinematics.weights import ModelStore
+
+    what = {"datagen": f"the dataset (not in {DataSpec.from_config(cfg).store_path})",
+            "train": f"the model (not in {ModelStore.from_config(cfg).directory})",
+            "train_ppo": f"the PPO policy (not in {PolicyStore.from_config(cfg).directory})"}
+    job = f"stage={stage}" + (f" controller={cfg.controller.name}" if stage in ("control", "generalize") else "")
+    return f"{job} needs " + " and ".join(what[s] for s in chain)

@@ -24,10 +24,8 @@ from hydra.errors import HydraException
 from omegaconf import DictConfig, OmegaConf
 
 from pipeline.adapt.cache import CacheMiss
-from pipeline.baselines.ppo import PolicyStore, untrusted_checkpoint
+from pipeline.baselines.ppo import untrusted_checkpoint
 from pipeline.errors import ConfigError, PipelineError, first_line
-from pipeline.kinematics import dataset as ds
-from pipeline.kinematics.weights import ModelStore
 from pipeline.progress import Progress
 from pipeline.results import (
     LEDGER_COLUMNS,
@@ -40,7 +38,7 @@ from pipeline.results import (
     write_metrics,
     write_table,
 )
-from pipeline.stages import check_job, run_stage
+from pipeline.stages import build_missing, check_job, run_stage
 from pipeline.tracking.ledger import SECTION_STAGE, rerun_overrides
 from pipeline.tracking.mlflow import MlflowRun
 
@@ -101,24 +99,6 @@ def wall_limit(seconds: float, what: str) -> Iterator[None]:
         signal.signal(signal.SIGALRM, previous)
 
 
-def ensure_inputs(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> list[str]:
-    """Rebuild from config whatever the row's controller needs and the stores lack; the stages run."""
-    built = []
-    needs_model = cfg.controller.get("kind") in ("nmpc_fixed", "nmpc_oracle", "nmpc_adaptive")
-    if needs_model and not ModelStore.from_config(cfg).weights.exists():
-        if not cfg.data.get("path") and not ds.DataSpec.from_config(cfg).store_path.exists():
-            built.append("datagen")
-        built.append("train")
-    ppo_missing = cfg.controller.name == "ppo" and not cfg.controller.checkpoint
-    if ppo_missing and not PolicyStore.from_config(cfg).policy.exists():
-        built.append("train_ppo")
-    for name in built:
-        log.info("verify: %s is not in the store; rebuilding it from config", name)
-        with run.child(f"verify/{name}") as child:
-            run_stage(name, cfg, out_dir / name, child)
-    return built
-
-
 def differences(row: dict[str, str], metrics: dict[str, Scalar], keys: list[str]) -> list[str]:
     """Every metric (and the cache key sequence) that is not what the ledger says, as 'name: old → new'."""
     found = [] if " ".join(keys) == row["llm_keys"] else ["llm_keys: the cache keys differ"]
@@ -138,7 +118,7 @@ def check(number: int, row: dict[str, str], cfg: DictConfig, out_dir: Path, run:
                                  "controller": row["controller"], "repeat": row["repeat"]}
     try:
         with run.child(f"verify/{number}") as child:  # a miss ends the row's run FAILED, with the key
-            ensure_inputs(row_cfg, out_dir, child)  # a rebuild is not the row's time
+            build_missing(row_cfg, stage, out_dir, child, build=True)  # a rebuild is not the row's time
             with wall_limit(float(cfg.verify.row_timeout_s), f"row {number}"):
                 metrics = run_stage(stage, row_cfg, out_dir, child)
     except CacheMiss as miss:

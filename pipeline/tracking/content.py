@@ -16,8 +16,8 @@ from omegaconf import DictConfig, OmegaConf
 
 from pipeline.results import canonical_json
 
-STORAGE_KEYS = frozenset({"store", "dir", "build_dir", "local_dir", "records", "llm_records", "root", "shared",
-                          "sweep_dir"})
+STORAGE_KEYS = frozenset({"store", "stores", "dir", "build_dir", "local_dir", "records", "llm_records", "root",
+                          "shared", "sweep_dir"})
 EXECUTION_KEYS = frozenset({"workers", "threads"})
 TRACKING_KEYS = frozenset({"run_name", "tracked_groups", "headline"})
 _LEFT_OUT = STORAGE_KEYS | EXECUTION_KEYS | TRACKING_KEYS
