@@ -2,7 +2,7 @@
 
 Hydra composes every job of a sweep twice: the sweeper composes the whole batch in the main process, to fail
 early on a bad override (``Sweeper.validate_batch_is_legal``), and the joblib worker composes the job again
-(``execute_job``). Composition is most of a short job's overhead (about 0.4 s of this package's config), so
+(``execute_job``). Composition is the larger part of a short job's overhead for a config of many groups, so
 this launcher keeps what the sweeper composed, pickled, and sends it with the job: the worker unpickles it
 instead. A job the sweeper did not compose (the Optuna sweeper does not validate) is composed by the worker,
 as before. Everything else is the joblib launcher's: its options, its loky processes, its ``execute_job``.
