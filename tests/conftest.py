@@ -13,6 +13,16 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("PIPELINE_SHARED", REPO.parent / "shared"))
 
 
+def imu_logs() -> Path:
+    """The real IMU recordings (``../shared/data/imu``, or ``$PIPELINE_SHARED/data/imu``); a test that reads
+    them fails in one line saying where it looked, when they are missing."""
+    folder = SHARED / "data" / "imu"
+    if not folder.is_dir():
+        pytest.fail(f"{folder} is missing: this test reads the real IMU logs of the project's shared folder; "
+                    "put it beside the checkout (../shared) or set PIPELINE_SHARED to it", pytrace=False)
+    return folder
+
+
 # What a run stores, logs and caches inside the checkout (the git-ignored stores, the LLM cache and its
 # committed records): every test works in a root or store of its own, so the session fails if any of them
 # changed. (.build/ is left out: compiled f_θ libraries, named by what they are built from, like __pycache__.)
@@ -88,6 +98,21 @@ def rerun_cli(*args: object) -> subprocess.CompletedProcess:
     """The ``rerun`` CLI without network (``unshare -rn``; CI set: its usage analytics stay off)."""
     return subprocess.run(["unshare", "-rn", RERUN, *map(str, args)], capture_output=True, text=True,
                           env={**os.environ, "CI": "1"})
+
+
+def layout_gaps(rrd: Path) -> tuple[set[str], set[str]]:
+    """The recording's blueprint against what it holds: (views whose origin holds no logged entity, logged
+    entities no view's origin holds). Both empty: no panel of the layout is blank, no series is unseen."""
+    from pipeline.tracking.rerun import blueprint_views, entity_paths
+
+    views, entities = blueprint_views(rrd), entity_paths(rrd)
+
+    def under(entity: str, origin: str) -> bool:
+        return entity == origin or entity.startswith(origin.rstrip("/") + "/")
+
+    empty = {name for name, origin in views.items() if not any(under(e, origin) for e in entities)}
+    unseen = {e for e in entities if not any(under(e, origin) for origin in views.values())}
+    return empty, unseen
 
 
 def same_recording(a: Path, b: Path) -> bool:

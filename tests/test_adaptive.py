@@ -16,7 +16,7 @@ from pipeline.control.model import analytic_model
 from pipeline.control.nmpc import NeuralMpc
 from pipeline.control.specs import NmpcSpec
 from pipeline.tracking.rerun import entity_paths
-from tests.conftest import REPO, mlflow_runs, offline_env, run_cli, same_recording
+from tests.conftest import REPO, layout_gaps, mlflow_runs, offline_env, run_cli, same_recording
 from tests.fake_llm import FakeLlm
 from tests.test_sim import config
 
@@ -110,6 +110,7 @@ def test_closed_loop_records_then_replays_offline_identically(tmp_path, trained_
                 "/reference/pitch", "/height_map", "/world/height_map", "/wall/nmpc_solve_ms", "/nmpc/status",
                 "/nmpc/cost", "/nmpc/cost_terms/pitch", "/nmpc/cost_terms/v"}
     assert recorded <= entity_paths(tmp_path / "a" / "episode.rrd")
+    assert layout_gaps(tmp_path / "a" / "episode.rrd") == (set(), set())
     # the replay's recording equals the recording run's on the simulation timeline (solve times aside)
     assert same_recording(tmp_path / "a" / "episode.rrd", tmp_path / "b" / "episode.rrd")
 

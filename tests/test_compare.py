@@ -9,7 +9,8 @@ import pytest
 
 from pipeline.metrics.penalties import INDICATORS, aggregate, improvements, penalties
 from pipeline.tracking.mlflow import parent_run_id_for
-from tests.conftest import SHORT_EPISODE, error_lines, mlflow_runs, run_cli
+from pipeline.tracking.rerun import entity_paths
+from tests.conftest import SHORT_EPISODE, error_lines, layout_gaps, mlflow_runs, run_cli
 
 SCALES = dict.fromkeys(INDICATORS, 2.0)
 
@@ -157,6 +158,8 @@ def test_ppo_trains_stores_and_drives(tmp_path, mlflow_db) -> None:
                    mlflow_uri=mlflow_db, out_dir=tmp_path / "drive")
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert json.loads((tmp_path / "drive" / "metrics.json").read_text())["controller"] == "ppo"
+    assert layout_gaps(tmp_path / "drive" / "episode.rrd") == (set(), set())  # its action and value, no NMPC panel
+    assert {"/ppo/action/a0", "/ppo/value"} <= entity_paths(tmp_path / "drive" / "episode.rrd")
     proc = run_cli("stage=control", "controller=ppo", f"ppo.store={tmp_path / 'none'}", "sim.timeout_s=1",
                    "stores.build_missing=false", mlflow_uri=mlflow_db, out_dir=tmp_path / "missing")
     [line] = error_lines(proc)

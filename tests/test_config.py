@@ -48,7 +48,7 @@ def test_every_group_has_options() -> None:
         assert _options(CONF / g), f"conf/{g} is empty"
 
 
-# launchers whose plugin is an optional extra (README, "Beyond one machine"): without it, composing one fails
+# launchers whose plugin is an optional extra (docs/cluster.md, "Beyond one machine"): without it, composing one fails
 OPTIONAL_PLUGIN = {"ray_cluster": "hydra_plugins.hydra_ray_launcher"}
 
 

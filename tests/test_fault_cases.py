@@ -414,9 +414,9 @@ def test_a_semicolon_or_tab_csv_reads_as_the_comma_one(tmp_path, imu_opts, sep, 
     import pandas as pd
 
     from pipeline.imu.readers import read_log
-    from tests.conftest import SHARED
+    from tests.conftest import imu_logs
 
-    original = SHARED / "data" / "imu" / "borealtc" / "SNOW" / "imu_20.csv"
+    original = imu_logs() / "borealtc" / "SNOW" / "imu_20.csv"
     pd.read_csv(original).to_csv(tmp_path / "local.csv", sep=sep, decimal=decimal, index=False)
     a, b = read_log(original, "auto", imu_opts), read_log(tmp_path / "local.csv", "auto", imu_opts)
     assert np.allclose(a.accel, b.accel, rtol=1e-12) and np.allclose(a.t, b.t, rtol=1e-12)

@@ -1,4 +1,4 @@
-"""Interrupts, faults and bad input (the README's "Errors" and "Tracking"): a signal ends a run KILLED
+"""Interrupts, faults and bad input (docs/stages.md's "Errors", docs/tracking.md): a signal ends a run KILLED
 in one line, bad values end before any run opens, naming their key, a key-shaped value is refused
 without being persisted."""
 
@@ -295,9 +295,9 @@ def test_imu_values_beyond_any_sensor_are_one_line_naming_the_log(tmp_path, mlfl
 
 
 def test_a_truncated_pcap_is_analysed_and_says_so(tmp_path, mlflow_db) -> None:
-    from tests.conftest import SHARED
+    from tests.conftest import imu_logs
 
-    pcap = SHARED / "data" / "imu" / "ouster" / "OS-1-128_v2.3.0_1024x10_lb_n3.pcap"
+    pcap = imu_logs() / "ouster" / "OS-1-128_v2.3.0_1024x10_lb_n3.pcap"
     cut = tmp_path / pcap.name
     cut.write_bytes(pcap.read_bytes()[:-30])  # the capture ends inside its last record
     (tmp_path / "OS-1-128_v2.3.0_1024x10.json").write_bytes((pcap.parent / "OS-1-128_v2.3.0_1024x10.json").read_bytes())

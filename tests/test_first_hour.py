@@ -5,6 +5,7 @@ env's frames, and the launchers and tracking server for more than one machine.""
 import json
 import logging
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -57,6 +58,18 @@ def test_pyproject_lists_every_package_of_the_tree() -> None:
     tree = {".".join(p.parent.relative_to(REPO).parts) for top in ("pipeline", "hydra_plugins")
             for p in (REPO / top).rglob("__init__.py")}
     assert listed == tree | {"pipeline.conf", "pipeline.conf.experiment"}
+
+
+def test_the_readme_and_docs_link_only_to_pages_and_files_that_exist() -> None:
+    """The README's first screen points into docs/; every relative link of it and of the pages resolves."""
+    pages = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
+    assert len(pages) > 10
+    for page in pages:
+        for target in re.findall(r"\]\(([^)#]+)(?:#[^)]*)?\)", page.read_text()):
+            if not target.startswith(("http://", "https://")):
+                assert (page.parent / target).exists(), f"{page.name}: {target}"
+    linked = set(re.findall(r"\]\(docs/([^)#]+)", (REPO / "README.md").read_text()))
+    assert linked == {p.name for p in pages[1:]}  # every page is reachable from the README
 
 
 def test_a_wheel_install_runs_a_stage_outside_the_checkout(tmp_path) -> None:
@@ -122,12 +135,19 @@ def test_a_multirun_names_tags_and_summarises_its_runs_and_records_comparably(tm
                                                          "control/geometric/block/s0-r0 #1",
                                                          "control/geometric/flat/s0-r0 #2"]
     assert parent.data.tags["kind"] == "multirun" and "terrain=block,block,flat" in parent.data.tags["sweep.overrides"]
+    from mlflow.tracking import MlflowClient
+
+    experiment = MlflowClient(db).get_experiment(parent.info.experiment_id)  # a training experiment, not GenAI
+    assert experiment.tags["mlflow.experimentKind"] == "custom_model_development"
     commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
     for run in children:
         tags = run.data.tags
         assert tags["mlflow.parentRunId"] == parent.info.run_id
         assert (tags["stage"], tags["controller"]) == ("control", "geometric") and tags["terrain"] in ("block", "flat")
         assert tags["mlflow.source.git.commit"] == commit and tags["git_dirty"] in ("true", "false")
+        # MLflow's UI: the source (a local run of the console script) and its entry point, the stage
+        assert (tags["mlflow.source.name"], tags["mlflow.source.type"], tags["mlflow.project.entryPoint"]) == \
+            ("lgnmpc", "LOCAL", "stage=control")
         groups = {k.split(".")[0] for k in run.data.params}
         assert groups <= {"sim", "robot", "terrain", "controller", "compare", "seed", "repeat", "objective"}, groups
         assert {"sim", "terrain", "controller"} <= groups
@@ -207,7 +227,7 @@ def _free_port() -> int:
 @pytest.fixture
 def mlflow_server(tmp_path):
     """``mlflow server`` on 127.0.0.1 with a SQLite backend and an artifact root: the shared store of a
-    cluster (README, "Beyond one machine")."""
+    cluster (docs/cluster.md, "Beyond one machine")."""
     import urllib.request
 
     port = _free_port()
@@ -244,6 +264,56 @@ def test_two_parallel_workers_log_to_an_mlflow_server(tmp_path, mlflow_server) -
     for run in children:  # the artifacts went through the server into its artifact root
         assert list(artifacts.rglob(f"{run.info.run_id}/artifacts/metrics.json"))
         assert list(artifacts.rglob(f"{run.info.run_id}/artifacts/rerun/episode.rrd"))
+
+
+CHROMIUM = Path("/usr/bin/chromium")
+
+
+@pytest.mark.slow
+def test_the_mlflow_ui_shows_training_runs_with_their_source_and_distinct_names(tmp_path, mlflow_server) -> None:
+    """MLflow's own UI in headless Chromium (``make screenshots``: Debian's chromium and the ``ui`` extra): the
+    same command run twice gives two runs of distinct names; the page the job's summary prints opens in the
+    model-training view (runs, not GenAI evaluations) and shows the source, the console script at its commit.
+    The screenshots go to ``$LGNMPC_SCREENSHOTS`` (``docs/`` for the committed ones)."""
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        pytest.fail("needs the ui extra: pip install -e '.[ui]' (or make screenshots)", pytrace=False)
+    if not CHROMIUM.exists():
+        pytest.fail(f"needs Debian's chromium at {CHROMIUM} (apt-get install chromium)", pytrace=False)
+    url, _ = mlflow_server
+    pages = []
+    for i in range(2):
+        proc = run_cli(*EPISODE, "terrain=block", mlflow_uri=url, out_dir=tmp_path / f"run{i}")
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        pages += re.findall(r"http://\S+\?workflowType=machine_learning", proc.stdout)  # the summary's link
+        time.sleep(1.1)  # the two names differ in their start second
+    runs = {r.info.run_id: r for r in mlflow_runs(url)}
+    names = [r.info.run_name for r in runs.values()]
+    assert len(pages) == 2 and len(set(names)) == 2
+    assert all(n.startswith("control/geometric/block/s0-r0 @") for n in names)
+    shots = Path(os.environ.get("LGNMPC_SCREENSHOTS", tmp_path))
+    commit = subprocess.run(["git", "rev-parse", "--short=7", "HEAD"], cwd=REPO, capture_output=True, text=True)
+    flags = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
+             "--disable-component-update", "--disable-sync"]  # no connection beyond 127.0.0.1
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=flags)
+        view = browser.new_page(viewport={"width": 1400, "height": 900})
+        view.goto(pages[0])
+        view.get_by_text("About this run").wait_for(timeout=60_000)
+        body = view.inner_text("body")
+        run = runs[pages[0].split("/runs/")[1].split("?")[0]]
+        assert run.info.run_name in body and "Model training" in body and "Evaluation runs" not in body
+        source = view.get_by_text("Source", exact=True).locator("xpath=..").inner_text()
+        assert "lgnmpc" in source and commit.stdout.strip()[:7] in source, source
+        if view.get_by_role("button", name="Close").count():  # MLflow's assistant opens on a first visit
+            view.get_by_role("button", name="Close").first.click()
+        view.screenshot(path=str(shots / "mlflow_run.png"))
+        view.goto(pages[0].split("/runs/")[0] + "?workflowType=machine_learning")
+        for name in names:
+            view.get_by_text(name).first.wait_for(timeout=60_000)
+        view.screenshot(path=str(shots / "mlflow_runs.png"))
+        browser.close()
 
 
 @pytest.mark.slow

@@ -1,6 +1,7 @@
 """The PyBullet world: terrains, sensing, determinism, IMU, tip-over, geometric baseline, Gymnasium env."""
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -16,7 +17,7 @@ from pipeline.sim.sensors import HistoryBuffer, build_height_map, height_sequenc
 from pipeline.sim.specs import RobotSpec, SimSpec, TerrainSpec
 from pipeline.sim.terrain import build_terrain
 from pipeline.tracking.rerun import entity_paths
-from tests.conftest import error_lines, rerun_cli, run_cli
+from tests.conftest import error_lines, layout_gaps, mlflow_runs, rerun_cli, run_cli
 
 D_M = 0.0625
 
@@ -200,7 +201,9 @@ def test_control_stage_end_to_end(tmp_path, mlflow_db) -> None:
     summary = proc.stdout[proc.stdout.index("control/geometric/block/s0-r0 finished in"):].splitlines()
     assert "success True" in summary[0] and "time_to_goal_s" in summary[0]
     assert summary[1].split()[:2] == ["metrics", str(out / "metrics.json")]
-    assert summary[2].split() == ["recording", "rerun", str(out / "episode.rrd")]
+    assert summary[2].split() == ["recording", "rerun", "--bind", "127.0.0.1", str(out / "episode.rrd")]
+    [run] = [r for r in mlflow_runs(mlflow_db) if r.data.tags.get("hydra.output_dir") == str(out)]
+    assert re.fullmatch(r"control/geometric/block/s0-r0 @\d\d:\d\d:\d\d", run.info.run_name)  # a single job's start
     m = json.loads((out / "metrics.json").read_text())
     for key in ("success", "time_to_goal_s", "max_abs_roll", "max_abs_pitch", "max_abs_roll_rate",
                 "max_abs_pitch_rate", "max_abs_ax", "max_abs_az", "wall_real_time_factor"):
@@ -211,6 +214,9 @@ def test_control_stage_end_to_end(tmp_path, mlflow_db) -> None:
     assert rerun_cli("rrd", "verify", rrd).returncode == 0
     assert {"/world/terrain", "/world/robot/chassis", "/world/robot/flipper_front_left", "/world/lidar",
             "/world/height_sequence", "/state/pitch", "/command/v", "/imu/specific_force/z"} <= entity_paths(rrd)
+    # the geometric controller's layout: its own rule targets, and no NMPC, λ or adaptation panel left empty
+    assert layout_gaps(rrd) == (set(), set())
+    assert "/rules/theta_front_target" in entity_paths(rrd) and "/lambda/speeds_m_per_s/v_ref" not in entity_paths(rrd)
     imu = read_log(out / "imu.npz", "auto", {"reference": "auto"})  # the IMU stage reads the sim's log
     assert imu.format == "sim" and imu.reference is not None
     assert np.median(np.linalg.norm(imu.accel, axis=1)) == pytest.approx(9.81, abs=0.3)

@@ -1,14 +1,14 @@
 """MLflow parent/child runs for a multirun, crash status, and Rerun recordings."""
 
+import json
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import rerun as rr
 
 from pipeline.tracking.rerun import entity_paths, recording
-from tests.conftest import REPO, error_lines, mlflow_runs, run_cli
+from tests.conftest import RERUN, error_lines, mlflow_runs, rerun_cli, run_cli
 
 SMALL_BENCH = ["stage=bench", "+experiment=smoke", "bench.modules=[pipeline.results]", "bench.repeats=1"]
 
@@ -55,10 +55,27 @@ def test_rerun_recording_verifies_and_holds_entities(tmp_path) -> None:
             rec.log("imu/pitch", rr.Scalars(np.sin(0.1 * i)))
         rec.log("world/terrain", rr.Boxes3D(half_sizes=[[1.0, 0.5, 0.1]]), static=True)
     path = tmp_path / "episode.rrd"
-    verify = subprocess.run([Path(sys.executable).parent / "rerun", "rrd", "verify", str(path)],
-                            capture_output=True, text=True, cwd=REPO)
+    verify = rerun_cli("rrd", "verify", path)
     assert verify.returncode == 0, verify.stderr
     assert {"/imu/pitch", "/world/terrain"} <= entity_paths(path)
+
+
+def test_the_projects_rerun_cli_calls_collect_no_usage_data(tmp_path, monkeypatch) -> None:
+    """The tests' ``rerun`` calls (``rerun_cli``: ``CI`` set) neither greet nor write an analytics config that
+    is on; the same call without it does both, so this would see a Rerun release that stops honouring ``CI``."""
+    with recording(tmp_path, "r", "lgnmpc") as rec:
+        rec.log("x", rr.Scalars(1.0))
+    config = tmp_path / "home" / ".config" / "rerun" / "analytics.json"
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    monkeypatch.delenv("XDG_CONFIG_HOME", raising=False)
+    monkeypatch.delenv("FORCE_RERUN_ANALYTICS", raising=False)
+    proc = rerun_cli("rrd", "verify", tmp_path / "r.rrd")
+    assert proc.returncode == 0 and "Welcome to Rerun" not in proc.stdout + proc.stderr
+    assert not config.exists() or json.loads(config.read_text())["analytics_enabled"] is False
+    monkeypatch.delenv("CI", raising=False)
+    plain = subprocess.run(["unshare", "-rn", RERUN, "rrd", "verify", str(tmp_path / "r.rrd")], capture_output=True,
+                           text=True)  # no network: nothing is sent
+    assert "Welcome to Rerun" in plain.stdout + plain.stderr and json.loads(config.read_text())["analytics_enabled"]
 
 
 def test_columns_send_each_entity_with_its_own_times_in_batches(tmp_path) -> None:

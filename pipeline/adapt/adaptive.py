@@ -21,7 +21,7 @@ from pipeline.adapt.regulator import LanguageRegulator
 from pipeline.adapt.specs import AdaptationSpec
 from pipeline.results import Scalar, Update, answer_counts, write_updates
 from pipeline.sim.episode import Observation
-from pipeline.sim.loop import Controller, TunableController
+from pipeline.sim.loop import Controller, Panel, TunableController
 from pipeline.tracking.mlflow import MlflowRun
 from pipeline.tracking.rerun import Columns
 
@@ -42,6 +42,7 @@ class AdaptiveNmpc(Controller):
         self._candidate, self._count, self.cycle = None, 0, 0
         self.updates: list[Update] = []
         self.frozen = False  # this cycle's command was the freeze
+        self.panels = (*mpc.panels, Panel("/adapt", "adaptation: prompt → answer → gate", "nmpc", "text"))
 
     def _instruction(self, obs: Observation, terrain_class: str) -> str | None:
         if self.active_class is not None and abs(float(obs.state[2])) > self.max_pitch:

@@ -13,7 +13,7 @@ import signal
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -22,11 +22,14 @@ from pipeline.progress import Progress
 from pipeline.results import atomic_path
 from pipeline.sim.episode import Observation
 from pipeline.sim.gym_env import PolicyInterface, TrackedRobotEnv
-from pipeline.sim.loop import Controller, drive
+from pipeline.sim.loop import Controller, Panel, drive
 from pipeline.sim.specs import GymEnvSpec
 from pipeline.specs import build_spec
 from pipeline.tracking.content import content_hash
 from pipeline.tracking.mlflow import MlflowRun
+
+if TYPE_CHECKING:  # the Rerun SDK loads with the recording, not in the trainer's processes
+    from pipeline.tracking.rerun import Columns
 
 
 @dataclass(frozen=True)
@@ -235,7 +238,11 @@ class LoadedPolicy:
 
 
 class PpoController(Controller):
-    """A trained policy as a controller: observation → action → u (``PolicyInterface``)."""
+    """A trained policy as a controller: observation → action → u (``PolicyInterface``); the recording holds
+    each cycle's action and the critic's value V(o) of the observation it acted on."""
+
+    panels = (Panel("/ppo/action", "policy action a_t (in [-1, 1])", "ppo"),
+              Panel("/ppo/value", "value V(o_t)", "ppo"))
 
     def __init__(self, path: Path, policy: PolicyInterface, deterministic: bool):
         from stable_baselines3 import PPO
@@ -250,6 +257,7 @@ class PpoController(Controller):
             raise InputError(f"{path}: a policy for observations of shape {self.model.observation_space.shape}, "
                              f"this config gives {self.policy.observation_space.shape}")
         self.deterministic = deterministic
+        self.observed, self.action = None, None
 
     @classmethod
     def from_config(cls, cfg: Mapping[str, Any]) -> "PpoController":
@@ -264,5 +272,15 @@ class PpoController(Controller):
         return cls(path, PolicyInterface(env.gym, env.robot.limits, env.sim.sensing.n_m), bool(ctrl["deterministic"]))
 
     def __call__(self, obs: Observation) -> np.ndarray:
-        action, _ = self.model.predict(self.policy.observe(obs), deterministic=self.deterministic)
-        return self.policy.command(action)
+        self.observed = self.policy.observe(obs)
+        self.action, _ = self.model.predict(self.observed, deterministic=self.deterministic)
+        return self.policy.command(self.action)
+
+    def log(self, cols: "Columns") -> None:
+        import torch
+
+        for i, a in enumerate(np.ravel(self.action)):
+            cols.scalar(f"ppo/action/a{i}", float(a))
+        with torch.no_grad():
+            value = self.model.policy.predict_values(self.model.policy.obs_to_tensor(self.observed)[0])
+        cols.scalar("ppo/value", float(value.item()))

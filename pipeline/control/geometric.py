@@ -14,13 +14,19 @@ use them too); ``GeometricController`` tracks them by a P-law on the flipper rat
 ω = clip(K_p (θ_target − θ)), and drives at ``v_ref``.
 """
 
+from __future__ import annotations
+
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from omegaconf import DictConfig
 
 from pipeline.sim.episode import Observation
-from pipeline.sim.loop import Controller
+from pipeline.sim.loop import Controller, Panel
+
+if TYPE_CHECKING:  # the Rerun SDK loads with the recording, not with data generation's episodes
+    from pipeline.tracking.rerun import Columns
 
 
 @dataclass
@@ -38,7 +44,7 @@ class FlipperRules:
     d_m: float
 
     @classmethod
-    def from_config(cls, rules: DictConfig, robot: DictConfig, d_m: float) -> "FlipperRules":
+    def from_config(cls, rules: DictConfig, robot: DictConfig, d_m: float) -> FlipperRules:
         """``rules``: a ``conf/flipper_rules`` entry."""
         deg = np.radians
         return cls(float(robot.limits.flipper_angle), float(robot.flipper.length + rules.reach_margin),
@@ -90,14 +96,22 @@ class GeometricController(Controller):
     v_ref: float
     kp: float
     rate_limit: float
+    targets: tuple[float, float] = (0.0, 0.0)  # this cycle's (θ_f, θ_r), for the recording
+
+    panels = (Panel("/rules", "flipper targets θ_f, θ_r (rad)", "rules"),)
 
     @classmethod
-    def from_config(cls, ctrl: DictConfig, robot: DictConfig, d_m: float) -> "GeometricController":
+    def from_config(cls, ctrl: DictConfig, robot: DictConfig, d_m: float) -> GeometricController:
         """``ctrl``: ``conf/controller/geometric.yaml`` (its ``rules``, ``v_ref``, ``kp``)."""
         return cls(FlipperRules.from_config(ctrl.rules, robot, d_m), float(ctrl.v_ref), float(ctrl.kp),
                    float(robot.limits.flipper_rate))
 
     def __call__(self, obs: Observation) -> np.ndarray:
-        tf, tr = self.rules.targets(obs)
-        w = np.clip(self.kp * (np.array([tf, tr]) - obs.state[3:5]), -self.rate_limit, self.rate_limit)
+        self.targets = self.rules.targets(obs)
+        w = np.clip(self.kp * (np.array(self.targets) - obs.state[3:5]), -self.rate_limit, self.rate_limit)
         return np.array([self.v_ref, w[0], w[1]])
+
+    def log(self, cols: Columns) -> None:
+        """The targets the P-law tracked this cycle, beside the flipper angles of the task state."""
+        cols.scalar("rules/theta_front_target", self.targets[0])
+        cols.scalar("rules/theta_rear_target", self.targets[1])

@@ -73,7 +73,7 @@ def l4casadi_model(weights_path: Path, build_dir: Path) -> tuple[ca.Function, ca
         import l4casadi
     except ImportError as exc:
         raise ConfigError("controller.solver.model=l4casadi: the l4casadi package is not installed "
-                          "(README, Optional extras)") from exc
+                          "(docs/nmpc.md, Optional extras)") from exc
     from pipeline.kinematics.model import load_checkpoint
 
     model, meta = load_checkpoint(weights_path.parent / "model.pt")

@@ -20,7 +20,7 @@ onto the 3H input steps by a forward recursion, solves it with DAQP and backtrac
 converge on it). The whole iteration is one CasADi function (``sqp_iteration``), called in place on
 NumPy arrays: no Python between the model, the condensing, the QP and the line search. The number of
 iterations is the smallest whose closed-loop cost is level with the converged SQP's (target: within
-1 %, ``bench=nmpc``) inside the 1 ms cycle; the README has the measurements.
+1 %, ``bench=nmpc``) inside the 1 ms cycle; docs/nmpc.md has the measurements.
 
 A cycle's budget is that iteration count, never the wall clock: a reproducible trajectory must not
 depend on how busy the machine is. A solve slower than ``controller.solver.deadline_ms`` is only
@@ -61,7 +61,7 @@ from pipeline.kinematics.weights import check_compatible
 from pipeline.params import COST_TERMS, LAMBDA_GROUPS, STATE_NAMES, NmpcParams
 from pipeline.results import Scalar
 from pipeline.sim.episode import Observation
-from pipeline.sim.loop import Controller
+from pipeline.sim.loop import Controller, Panel
 from pipeline.tracking.rerun import Columns
 
 
@@ -92,6 +92,12 @@ class SolveStats:
 
 class NeuralMpc(Controller):
     """Algorithm 1's loop body: references and feedforward → SQP-RTI solve → post-processing."""
+
+    panels = (Panel("/reference", "reference s_ref,1 (eq. 14)", "nmpc"),
+              Panel("/nmpc", "NMPC cost and its terms (eq. 7a)", "nmpc"),
+              Panel("/wall", "solve time (ms, wall clock)", "nmpc"),
+              Panel("/nmpc/status", "QP status", "nmpc", "text"),
+              *(Panel(f"/lambda/{group}", f"λ: {group.replace('_', ' ')}", "λ") for group in LAMBDA_GROUPS))
 
     def __init__(self, spec: NmpcSpec, f: ca.Function, model: tuple[ca.Function, ca.Function] | None = None):
         """``model``: (linearisation X → (F, J), forward pass X → F) over this horizon (``model_functions``);

@@ -3,14 +3,16 @@ timeout ends the episode (or ``max_steps``). Every episode runs through it: the 
 data generation, the benchmarks and the tests.
 
 A controller of a stage's episode is a ``Controller``: ``__call__`` (observation → command), ``log``
-(what it did this cycle, into the episode's Rerun recording) and ``metrics`` (its own numbers for
-metrics.json, and its artifacts in the job folder and MLflow run). The loop never asks which kind it is.
+(what it did this cycle, into the episode's Rerun recording), ``panels`` (the views of what it logs, in the
+recording's layout) and ``metrics`` (its own numbers for metrics.json, and its artifacts in the job folder
+and MLflow run). The loop never asks which kind it is.
 A ``TunableController`` is one whose λ an outer loop edits between cycles (the adaptive NMPC's inner NMPC).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -23,8 +25,21 @@ if TYPE_CHECKING:  # the Rerun SDK loads with the recording, not with every epis
     from pipeline.tracking.rerun import Columns
 
 
+@dataclass(frozen=True)
+class Panel:
+    """One view of a controller's own entities in the episode's Rerun layout: a time series (``series``) or
+    a text log (``text``) of everything under ``origin``, in the layout's column ``column``."""
+
+    origin: str
+    name: str
+    column: str
+    kind: str = "series"
+
+
 class Controller:
     """The interface, with the defaults of a controller that adds nothing to the recording or metrics."""
+
+    panels: tuple[Panel, ...] = ()
 
     def __call__(self, obs: Observation) -> np.ndarray:
         raise NotImplementedError
@@ -44,6 +59,7 @@ class TunableController(Protocol):
 
     params: NmpcParams
     u_prev: np.ndarray
+    panels: tuple[Panel, ...]
 
     def __call__(self, obs: Observation) -> np.ndarray: ...
 

@@ -2,36 +2,39 @@
 sequence, task state, commands and IMU. Logged next to the episode loop (``log_step``, held as columns
 and sent in batches: ``tracking.rerun.Columns``) and once at the end at IMU rate (``log_imu``). A controller
 logs its own entities where it computes them (``Controller.log``: the NMPC's plan, cost and λ; the
-adaptation's prompt, answer and gate outcome); ``views`` lays them all out."""
+adaptation's prompt, answer and gate outcome) and names its views (``Controller.panels``); ``views`` lays
+them all out."""
 
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from pipeline.params import INPUT_NAMES, LAMBDA_GROUPS, STATE_NAMES
+from pipeline.params import INPUT_NAMES, STATE_NAMES
 from pipeline.sim.bullet import p
 from pipeline.sim.episode import Episode, EpisodeLog, Observation
+from pipeline.sim.loop import Panel
 from pipeline.tracking.rerun import SIM_TIME, Columns
 
 _WHEEL_AXIS = [np.sin(np.pi / 4), 0.0, 0.0, np.cos(np.pi / 4)]  # cylinder z-axis onto the y axle
 
 
-def views() -> rrb.Container:
-    """The default layout: the scene beside the height map; state, command and references; the NMPC's
-    cost, solve time and status; λ per unit group; the adaptation's text log and the IMU."""
+def views(panels: tuple[Panel, ...] = ()) -> rrb.Container:
+    """The layout: the scene beside the height map; the task state, command, chassis contact and IMU; then
+    the controller's own panels, a column each (the NMPC: its reference, cost, solve time and status; λ per
+    unit group; the adaptation's text log). A view shows only what was logged: no controller gets another's
+    panels."""
     scene = rrb.Vertical(rrb.Spatial3DView(origin="/world", name="robot, terrain, lidar, height sequence, plan"),
                          rrb.Spatial2DView(origin="/height_map", name="height map (m)"), row_shares=[3, 1])
     signals = rrb.Vertical(rrb.TimeSeriesView(origin="/state", name="task state s_t"),
-                           rrb.TimeSeriesView(origin="/reference", name="reference s_ref,1 (eq. 14)"),
                            rrb.TimeSeriesView(origin="/command", name="command u_t"),
+                           rrb.TimeSeriesView(origin="/contact", name="chassis contact impulse (N·s)"),
                            rrb.TimeSeriesView(origin="/imu", name="IMU"))
-    nmpc = rrb.Vertical(rrb.TimeSeriesView(origin="/nmpc/cost_terms", name="NMPC cost terms (eq. 7a)"),
-                        rrb.TimeSeriesView(origin="/wall", name="solve time (ms, wall clock)"),
-                        rrb.TextLogView(origin="/nmpc/status", name="QP status"),
-                        rrb.TextLogView(origin="/adapt", name="adaptation: prompt → answer → gate"))
-    lam = rrb.Vertical(*[rrb.TimeSeriesView(origin=f"/lambda/{g}", name=f"λ: {g.replace('_', ' ')}")
-                         for g in LAMBDA_GROUPS])
-    return rrb.Horizontal(scene, signals, nmpc, lam, column_shares=[3, 2, 2, 2])
+    columns: dict[str, list[rrb.View]] = {}
+    for panel in panels:
+        view = rrb.TextLogView if panel.kind == "text" else rrb.TimeSeriesView
+        columns.setdefault(panel.column, []).append(view(origin=panel.origin, name=panel.name))
+    own = [rrb.Vertical(*column) for column in columns.values()]
+    return rrb.Horizontal(scene, signals, *own, column_shares=[3, 2] + [2] * len(own))
 
 
 def log_height_map(rec: rr.RecordingStream, episode: Episode) -> None:

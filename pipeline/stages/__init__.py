@@ -75,6 +75,19 @@ def check_job(cfg: DictConfig) -> None:
         from pipeline.control.specs import NmpcSpec
 
         NmpcSpec.from_config(cfg)
+    if "imu" in (OmegaConf.select(cfg, "stage.stages", default=None) or [cfg.stage.name]):
+        _check_shared_log(cfg)
+
+
+def _check_shared_log(cfg: DictConfig) -> None:
+    """The default IMU log is a real recording of the project's shared folder (``paths.shared``): without that
+    folder, one line says where it was looked for and how to point elsewhere, before ``stage=all`` spends
+    its hour on the stages before ``imu``."""
+    shared, log_path = Path(cfg.paths.shared), Path(cfg.imu.log)
+    if not shared.is_dir() and log_path.is_relative_to(shared):
+        raise InputError(f"imu.log: {log_path} does not exist: it is in the shared data folder paths.shared={shared}, "
+                         "which is missing; put the project's shared folder there (beside the checkout), set "
+                         "PIPELINE_SHARED to it, or give imu.log=<a log>")
 
 
 def run_stage(name: str, cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
@@ -99,7 +112,7 @@ def run_stage(name: str, cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict
 # work root, and whoever holds it first builds; the others find the entry done. stores.build_missing=false
 # refuses instead, in one line naming the commands to run.
 NEEDS_MODEL = ("nmpc_fixed", "nmpc_oracle", "nmpc_adaptive")
-# What each build takes at the paper's scale on the 2-core machine (README, `make run`'s split).
+# What each build takes at the paper's scale on the 2-core machine (docs/experiments.md, `make run`'s split).
 ABOUT = {"datagen": "about 25 s for 5000 samples", "train": "about 2 min at 5000 samples",
          "train_ppo": "about 12 min for 100k steps"}
 LOCK = ".stores.lock"

@@ -109,8 +109,9 @@ def run_episode(cfg: DictConfig, out_dir: Path, run: MlflowRun, terrain_cfg: Dic
                             float(cfg.sim.sensing.d_m),
                             np.random.default_rng(episode_seed))
     controller = make_controller(cfg, out_dir)
+    layout = recording.views(controller.panels)
     with Episode.from_config(cfg, terrain, episode_seed) as episode, \
-            rerun_recording(out_dir, "episode", str(cfg.tracking.rerun.app_id), run, views=recording.views(),
+            rerun_recording(out_dir, "episode", str(cfg.tracking.rerun.app_id), run, views=layout,
                             recording_id=f"episode-{config_hash(cfg)}") as rec:
         obs = episode.reset()
         x0 = float(obs.state[0])

@@ -33,7 +33,7 @@ class MlflowMultirunCallback(Callback):
         if any(name in launcher for name in MULTI_HOST) and spec.uri.startswith("sqlite:"):
             log.warning("%s may run jobs on several hosts, and a SQLite tracking database is not safe to share "
                         "between hosts (file locks over NFS): start an MLflow server and set "
-                        "tracking.mlflow.uri=http://<host>:<port> (README, 'Beyond one machine')",
+                        "tracking.mlflow.uri=http://<host>:<port> (docs/cluster.md, 'Beyond one machine')",
                         launcher.rsplit(".", 1)[-1])
         sweep_dir = Path(config.hydra.sweep.dir)
         self._parent = tracking.start_parent_run(spec, sweep_record(config, sweep_dir), sweep_dir)

@@ -71,7 +71,8 @@ class JobRecord:
 HTTP_LIMITS = {"MLFLOW_HTTP_REQUEST_TIMEOUT": "10", "MLFLOW_HTTP_REQUEST_MAX_RETRIES": "1",
                "MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR": "1"}
 
-
+# MLflow's UI opens an experiment of this kind on its runs table (training), not as GenAI evaluations.
+EXPERIMENT_KIND, ML_EXPERIMENT = "mlflow.experimentKind", "custom_model_development"
 
 
 @functools.cache
@@ -105,12 +106,15 @@ def ensure_experiment(spec: TrackingSpec) -> tuple[Any, str]:
         raise InputError(f"tracking.mlflow.uri={uri}: the tracking store does not answer "
                          f"({type(exc).__name__}: {first_line(exc)})") from None
     if exp is not None:
+        if EXPERIMENT_KIND not in exp.tags:  # one made before the kind was set
+            client.set_experiment_tag(exp.experiment_id, EXPERIMENT_KIND, ML_EXPERIMENT)
         return client, exp.experiment_id
     # A SQLite store keeps artifacts beside the database; a server decides for itself.
     db = _sqlite_path(uri)
     artifact_location = (db.parent / "artifacts").as_uri() if db is not None else None
     try:
-        return client, client.create_experiment(name, artifact_location=artifact_location)
+        return client, client.create_experiment(name, artifact_location=artifact_location,
+                                                tags={EXPERIMENT_KIND: ML_EXPERIMENT})
     except Exception:  # another process created it between our lookup and create
         exp = client.get_experiment_by_name(name)
         if exp is None:
@@ -161,6 +165,13 @@ def git_state() -> dict[str, str]:
             **package}
 
 
+def source_tags(stage: str | None) -> dict[str, str]:
+    """What ran, in the tags MLflow's UI shows as a run's source and entry point: the console script (a
+    local run) and the stage where the run is one's, with the commit and its package version (``git_state``)."""
+    entry = {"mlflow.project.entryPoint": f"stage={stage}"} if stage else {}
+    return {"mlflow.source.name": "lgnmpc", "mlflow.source.type": "LOCAL", **entry, **git_state()}
+
+
 def _tracked_groups(cfg: DictConfig) -> list[str]:
     """The config groups a job reads: ``stage.tracked_groups``, with ``controller.tracked_groups`` when the
     stage runs a controller (the adaptive NMPC reads model, llm and adapt; the geometric one none)."""
@@ -180,7 +191,7 @@ def _stage_tags(cfg: DictConfig) -> dict[str, str]:
         tags["terrain"] = str(cfg["terrain"]["name"])
     if "llm" in groups:
         tags["llm"] = f"{cfg['llm']['provider']}:{cfg['llm']['model']}"
-    return tags | git_state()
+    return tags
 
 
 def _tracked_params(cfg: DictConfig) -> dict[str, str]:
@@ -273,7 +284,8 @@ def mark_stale_runs(client: Any, experiment_id: str) -> list[str]:
 def open_run(client: Any, experiment_id: str, name: str, parent_run_id: str | None = None,
              tags: Mapping[str, str] | None = None) -> Iterator[MlflowRun]:
     """A run that always ends: FINISHED on success, KILLED on Ctrl-C/SIGTERM, FAILED otherwise."""
-    all_tags = {"mlflow.runName": name, **_owner(), **(tags or {})}
+    tags = dict(tags or {})
+    all_tags = {"mlflow.runName": name, **source_tags(tags.get("stage")), **_owner(), **tags}
     if parent_run_id:
         all_tags["mlflow.parentRunId"] = parent_run_id
     run = client.create_run(experiment_id, tags=all_tags, run_name=name)
@@ -299,10 +311,11 @@ def parent_run_id_for(sweep_dir: Path) -> str | None:
 def job_run(spec: TrackingSpec, job: JobRecord, out_dir: Path, sweep_dir: Path | None) -> Iterator[MlflowRun]:
     """The run of one Hydra job: a child of the multirun's parent when there is one.
 
-    Named by ``stage.run_name`` (``control/nmpc_adaptive/stairs_up/s0-r1``; in a multirun `` #<job number>``
-    follows, the job's folder, so a sweep's trials differ by name too); logs the groups the stage uses
-    as params and the composed config and overrides as artifacts; tags the stage, controller, terrain,
-    LLM, git commit, output dir and config hash.
+    Named by ``stage.run_name`` (``control/nmpc_adaptive/stairs_up/s0-r1``), then `` #<job number>`` in a
+    multirun (the job's folder, so a sweep's trials differ by name too) or `` @<start time>`` for a single
+    job (the same command run twice gives two names); logs the groups the stage uses as params and the
+    composed config and overrides as artifacts; tags the stage, controller, terrain, LLM, source, git
+    commit, output dir and config hash.
     """
     started = time.perf_counter()
     client, exp_id = ensure_experiment(spec)
@@ -310,7 +323,7 @@ def job_run(spec: TrackingSpec, job: JobRecord, out_dir: Path, sweep_dir: Path |
         log.warning("MLflow run %s was left RUNNING by a process that is gone: marked KILLED", run_id)
     parent = parent_run_id_for(sweep_dir) if sweep_dir is not None else None
     tags = {"hydra.output_dir": str(out_dir), **job.tags}
-    name = job.name + (f" #{out_dir.name}" if sweep_dir is not None else "")
+    name = job.name + (f" #{out_dir.name}" if sweep_dir is not None else time.strftime(" @%H:%M:%S"))
     with open_run(client, exp_id, name, parent_run_id=parent, tags=tags) as run:
         run.log_params(job.params)
         for f in ("config.yaml", "overrides.yaml", "hydra.yaml"):
@@ -329,7 +342,7 @@ def start_parent_run(spec: TrackingSpec, sweep: JobRecord, sweep_dir: Path) -> s
     sweep's definition) logged; its id goes into the sweep folder for the workers."""
     client, exp_id = ensure_experiment(spec)
     tags = {"mlflow.runName": sweep.name, "kind": "multirun", "hydra.sweep_dir": str(sweep_dir), **sweep.tags,
-            **git_state(), **_owner()}
+            **source_tags(sweep.tags["stage"]), **_owner()}
     run = client.create_run(exp_id, tags=tags, run_name=sweep.name)
     MlflowRun(client, exp_id, run.info.run_id).log_params(sweep.params)
     sweep_dir.mkdir(parents=True, exist_ok=True)

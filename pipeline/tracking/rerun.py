@@ -120,3 +120,20 @@ def entity_paths(path: Path) -> set[str]:
     from rerun.chunk import RrdReader
 
     return set(RrdReader(str(path)).store().schema().entity_paths())
+
+
+def blueprint_views(path: Path) -> dict[str, str]:
+    """The views of an .rrd's default blueprint, name → origin (reads the file back; used by tests)."""
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(str(path))
+    views = {}
+    for entry in reader.blueprints():
+        for chunk in reader.store(store=entry).stream():
+            batch = chunk.to_record_batch()
+            columns = {f.name: batch.column(f.name).to_pylist() for f in batch.schema}
+            if "ViewBlueprint:space_origin" in columns:
+                for [name], [origin] in zip(columns["ViewBlueprint:display_name"],
+                                            columns["ViewBlueprint:space_origin"], strict=True):
+                    views[name] = origin
+    return views
