@@ -1,5 +1,5 @@
 # FTR-Bench's budget and network: `ppo=ftr` (opt-in, not part of `make run`: hours on 2 CPU cores;
-# README "PPO at FTR-Bench's budget" has the measured rate).
+# docs/experiments.md, "PPO at FTR-Bench's budget", has the measured rate).
 defaults: [default, _self_]
 
 total_steps: 1000000

@@ -355,7 +355,7 @@ def ppo(src: Source | None, terrains: int, held_out: dict[str, dict[str, float]]
     s.table(["", "environment steps", "network", "simulator"],
             [["here", m.get("timesteps"), m.get("net_arch"), f"PyBullet, {m.get('wall_train_s', 0) / 60:.0f} min on "
               "one CPU core"], ["FTR-Bench", ftr.steps, ftr.network, ftr.simulator],
-             ["`ppo=ftr` (opt-in)", "1 000 000", "512x512x512", "README: measured rate and wall time"]])
+             ["`ppo=ftr` (opt-in)", "1 000 000", "512x512x512", "docs/experiments.md: measured rate and wall time"]])
     n = next(iter(ev["training"].values()))["episodes"]
     per_terrain = n // terrains
     held = "; ".join(f"{t} " + ", ".join(f"{k} {v:.2f} m" for k, v in g.items()) for t, g in held_out.items())
