@@ -113,7 +113,7 @@ def run_stage(name: str, cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict
 # refuses instead, in one line naming the commands to run.
 NEEDS_MODEL = ("nmpc_fixed", "nmpc_oracle", "nmpc_adaptive")
 # What each build takes at the paper's scale on the 2-core machine (docs/experiments.md, `make run`'s split).
-ABOUT = {"datagen": "about 25 s for 5000 samples", "train": "about 2 min at 5000 samples",
+ABOUT = {"datagen": "about 30 s for 5000 samples", "train": "about 3 min at 5000 samples",
          "train_ppo": "about 12 min for 100k steps"}
 LOCK = ".stores.lock"
 
