@@ -287,7 +287,6 @@ def test_the_mlflow_ui_shows_training_runs_with_their_source_and_distinct_names(
         proc = run_cli(*EPISODE, "terrain=block", mlflow_uri=url, out_dir=tmp_path / f"run{i}")
         assert proc.returncode == 0, proc.stderr[-2000:]
         pages += re.findall(r"http://\S+\?workflowType=machine_learning", proc.stdout)  # the summary's link
-        time.sleep(1.1)  # the two names differ in their start second
     runs = {r.info.run_id: r for r in mlflow_runs(url)}
     names = [r.info.run_name for r in runs.values()]
     assert len(pages) == 2 and len(set(names)) == 2

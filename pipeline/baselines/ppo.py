@@ -277,6 +277,7 @@ class PpoController(Controller):
         return self.policy.command(self.action)
 
     def log(self, cols: "Columns") -> None:
+        """The action this cycle's command came from and the critic's value of what the policy saw."""
         import torch
 
         for i, a in enumerate(np.ravel(self.action)):
