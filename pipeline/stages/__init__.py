@@ -114,7 +114,7 @@ def run_stage(name: str, cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict
 NEEDS_MODEL = ("nmpc_fixed", "nmpc_oracle", "nmpc_adaptive")
 # What each build takes at the paper's scale on the 2-core machine (docs/experiments.md, `make run`'s split).
 ABOUT = {"datagen": "about 30 s for 5000 samples", "train": "about 3 min at 5000 samples",
-         "train_ppo": "about 12 min for 100k steps"}
+         "train_ppo": "12–18 min for 100k steps"}
 LOCK = ".stores.lock"
 
 
