@@ -268,8 +268,7 @@ class PpoController(Controller):
             raise InputError(f"controller.checkpoint: {path} does not exist (run stage=train_ppo first)")
         if why := untrusted_checkpoint(ctrl["checkpoint"], bool(ctrl["trust_checkpoint"]), Path(cfg["ppo"]["store"])):
             raise InputError(why)
-        env = GymEnvSpec.from_config(cfg)
-        return cls(path, PolicyInterface(env.gym, env.robot.limits, env.sim.sensing.n_m), bool(ctrl["deterministic"]))
+        return cls(path, PolicyInterface(GymEnvSpec.from_config(cfg)), bool(ctrl["deterministic"]))
 
     def __call__(self, obs: Observation) -> np.ndarray:
         self.observed = self.policy.observe(obs)

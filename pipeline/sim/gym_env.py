@@ -30,7 +30,7 @@ import numpy as np
 from gymnasium import spaces
 
 from pipeline.sim.episode import Episode, Observation
-from pipeline.sim.specs import GymEnvSpec, GymSpec, Limits
+from pipeline.sim.specs import GymEnvSpec
 from pipeline.sim.terrain import build_terrain
 
 ENV_ID = "lgnmpc/TrackedRobot-v0"
@@ -52,11 +52,13 @@ def composed_spec(overrides: list[str]) -> GymEnvSpec:
 class PolicyInterface:
     """What a policy sees and how its action becomes u — shared by the env and ``controller=ppo``."""
 
-    def __init__(self, gym_spec: GymSpec, limits: Limits, n_m: int):
-        self.full = gym_spec.action == "full"
-        self.speed = gym_spec.speed
+    def __init__(self, spec: GymEnvSpec):
+        """From the env's spec: its action (``gym``), the robot's limits and the height sequence's length."""
+        self.full = spec.gym.action == "full"
+        self.speed = spec.gym.speed
+        limits = spec.robot.limits
         self.scale = np.array([limits.speed, limits.flipper_rate, limits.flipper_rate])
-        n = 2 * n_m + 1
+        n = 2 * spec.sim.sensing.n_m + 1
         self.action_space = spaces.Box(-1.0, 1.0, (3 if self.full else 2,), np.float32)
         high = np.array([5.0] * n + [np.pi, np.pi, 50.0, 50.0, np.pi, np.pi, 5.0], np.float32)
         self.observation_space = spaces.Box(-high, high, dtype=np.float32)
@@ -80,7 +82,7 @@ class TrackedRobotEnv(gym.Env):
             raise ValueError(f"render_mode={render_mode!r}; available: {self.metadata['render_modes']}")
         self.render_mode = render_mode
         self.env_spec = spec = spec if spec is not None else composed_spec(list(overrides))
-        self.policy = PolicyInterface(spec.gym, spec.robot.limits, spec.sim.sensing.n_m)
+        self.policy = PolicyInterface(spec)
         self.action_space, self.observation_space = self.policy.action_space, self.policy.observation_space
         r = spec.gym.reward
         self.reward_weights = {k: getattr(r, k) for k in ("stall", "stall_dx", "height", "pitch", "roll", "goal",

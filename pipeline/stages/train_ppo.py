@@ -50,7 +50,7 @@ def evaluation(cfg: DictConfig) -> list[dict]:
     seeds = [derived_seed(int(cfg.seed), f"ppo_evaluation_{i}") for i in range(int(e.episodes))]
     env = GymEnvSpec.from_config(cfg)
     policies = {"ppo": LoadedPolicy(PolicyStore.from_config(cfg).policy),
-                "random": RandomPolicy(PolicyInterface(env.gym, env.robot.limits, env.sim.sensing.n_m).action_space),
+                "random": RandomPolicy(PolicyInterface(env).action_space),
                 "geometric": GeometricPolicy(cfg)}
     jobs, keys = [], []
     for geometry in ("training", "held_out"):

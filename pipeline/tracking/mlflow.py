@@ -256,6 +256,12 @@ def _owner() -> dict[str, str]:
     return {"host": socket.gethostname(), "pid": str(os.getpid())}
 
 
+def _run_tags(name: str, tags: Mapping[str, str]) -> dict[str, str]:
+    """Every run's tags: its name, its source (with the entry point of the stage it is tagged with), its
+    owner, then its own."""
+    return {"mlflow.runName": name, **source_tags(tags.get("stage")), **_owner(), **tags}
+
+
 def _alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -284,8 +290,7 @@ def mark_stale_runs(client: Any, experiment_id: str) -> list[str]:
 def open_run(client: Any, experiment_id: str, name: str, parent_run_id: str | None = None,
              tags: Mapping[str, str] | None = None) -> Iterator[MlflowRun]:
     """A run that always ends: FINISHED on success, KILLED on Ctrl-C/SIGTERM, FAILED otherwise."""
-    tags = dict(tags or {})
-    all_tags = {"mlflow.runName": name, **source_tags(tags.get("stage")), **_owner(), **tags}
+    all_tags = _run_tags(name, tags or {})
     if parent_run_id:
         all_tags["mlflow.parentRunId"] = parent_run_id
     run = client.create_run(experiment_id, tags=all_tags, run_name=name)
@@ -341,8 +346,7 @@ def start_parent_run(spec: TrackingSpec, sweep: JobRecord, sweep_dir: Path) -> s
     ``sweep`` says (with ``kind=multirun``, the sweep folder, the commit and the owner) and its params (the
     sweep's definition) logged; its id goes into the sweep folder for the workers."""
     client, exp_id = ensure_experiment(spec)
-    tags = {"mlflow.runName": sweep.name, "kind": "multirun", "hydra.sweep_dir": str(sweep_dir), **sweep.tags,
-            **source_tags(sweep.tags["stage"]), **_owner()}
+    tags = _run_tags(sweep.name, {"kind": "multirun", "hydra.sweep_dir": str(sweep_dir), **sweep.tags})
     run = client.create_run(exp_id, tags=tags, run_name=sweep.name)
     MlflowRun(client, exp_id, run.info.run_id).log_params(sweep.params)
     sweep_dir.mkdir(parents=True, exist_ok=True)
