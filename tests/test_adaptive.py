@@ -26,7 +26,8 @@ ADAPTIVE = ("stage=control", "controller=nmpc_adaptive")
 def _adaptive(cfg) -> AdaptiveNmpc:
     mpc = NeuralMpc(NmpcSpec.from_config(cfg), analytic_model(32, 4, 0.1))
     spec = replace(AdaptationSpec.from_config(cfg), track_length=0.5, reach=0.6)
-    return AdaptiveNmpc(mpc, LanguageRegulator(LlmSpec.from_config(cfg.llm), spec.editable, 0.1, 1.0), spec)
+    return AdaptiveNmpc(mpc, LanguageRegulator(LlmSpec.from_config(cfg.llm), spec.editable, spec.choices, 0.1,
+                                                 1.0), spec)
 
 
 def _level(t: float, pitch: float = 0.0) -> SimpleNamespace:
@@ -170,3 +171,14 @@ def test_the_freeze_holds_the_last_command_and_keeps_the_shifted_plan() -> None:
     held = mpc.hold()
     assert np.array_equal(held, u) and np.array_equal(mpc.u_prev, u)  # no jolt, no zero in B_t
     assert np.array_equal(mpc.plan[:-1], plan[1:]) and np.array_equal(mpc.plan[-1], plan[-1])
+
+
+def test_the_choices_task_drives_the_closed_loop(tmp_path, trained_weights, mlflow_db) -> None:
+    """llm.task=choices with the rule table: the climb's answer is a word per group, and code sets λ from it
+    (level raised: W_pitch 20, through the rate cap and eq. 19's smoothing)."""
+    metrics, updates = _adaptive_run(tmp_path / "c", trained_weights, tmp_path / "cache", mlflow_db, "terrain=block",
+                                     "controller.v0=0.3", "llm.task=choices", "llm.cache.mode=record")
+    assert metrics["adapt_applied"] >= 2 and all(u["error"] is None and not u["dropped"] for u in updates)
+    climb = next(u for u in updates if u["terrain"]["class"] == "ascend")
+    assert '"level": "raise"' in climb["response"] and '"flippers": "raise"' in climb["response"]
+    assert climb["edits"]["W_pitch"] == 20.0 and climb["before"]["W_pitch"] < climb["after"]["W_pitch"] < 20.0

@@ -16,7 +16,7 @@ from pipeline.adapt.completion import Completion, LlmError, LlmRequest
 from pipeline.adapt.gate import EditableSet, has_json_object
 from pipeline.adapt.prompt import TEMPLATE_VERSION, build_messages, context_of, system_message, terrain_summary
 from pipeline.adapt.regulator import LanguageRegulator, make_client
-from pipeline.adapt.specs import LlmSpec, PromptSpec
+from pipeline.adapt.specs import AdaptationSpec, LlmSpec, PromptSpec
 from pipeline.errors import ConfigError, InputError
 from pipeline.params import NmpcParams
 from tests.fake_llm import FakeLlm
@@ -25,6 +25,7 @@ from tests.test_sim import config
 KEY = "sk-fake-test-0123456789abcdef"
 CFG = config("controller=nmpc_adaptive")
 S = EditableSet.from_config(CFG.adapt)
+CHOICES = AdaptationSpec.from_config(CFG).choices
 PROMPT = PromptSpec.from_config(CFG.adapt.prompt)
 SYSTEM = system_message(float(CFG.sim.control_dt), float(CFG.controller.terminal_scale))
 PAPER = NmpcParams.from_config(CFG.controller.params)
@@ -135,7 +136,7 @@ def _update(fake: FakeLlm, provider: str, tmp_path: Path, content: str, instruct
 
 def regulate(llm, instruction: str = "Descend gently."):
     """One pass of a regulator of config ``llm`` on the descent context above: (λ, the logged pass)."""
-    reg = LanguageRegulator(llm, S, 0.1, 1.0)
+    reg = LanguageRegulator(llm, S, CHOICES, 0.1, 1.0)
     terrain = terrain_summary(STAIRS_DOWN, 0.0625, 0.5, 0.6, PROMPT)
     try:
         return reg.update(instruction, 0.0, 0, np.array([0.0, 0.2, 0.0, 0.1, 0.1]), np.array([0.12, 0, 0]),

@@ -23,7 +23,7 @@ from pipeline.adapt.gate import EditableSet, extract_edits
 from pipeline.adapt.prompt import TEMPLATES, build_messages, system_message, terrain_summary
 from pipeline.adapt.regulator import LanguageRegulator
 from pipeline.adapt.server import ManagedClient, port_in_use
-from pipeline.adapt.specs import LlmSpec, PromptSpec
+from pipeline.adapt.specs import AdaptationSpec, LlmSpec, PromptSpec
 from pipeline.errors import ConfigError
 from pipeline.params import NmpcParams
 from tests.conftest import REPO
@@ -63,11 +63,12 @@ def llm(tmp_path: Path, model: Path, mode: str = "record", **server) -> LlmSpec:
 
 def llm_node(tmp_path: Path, model: Path, mode: str = "record", **server) -> DictConfig:
     sha = hashlib.sha256(model.read_bytes()).hexdigest()
-    return OmegaConf.merge(CFG.llm, {"cache": {"mode": mode, "dir": str(tmp_path / "cache"),
-                                               "records": str(tmp_path / "cache" / "llm")},
-                                     "timeout_s": 5.0, "deadline_s": 10.0,
-                                     "server": {"python": sys.executable, "model_path": str(model), "sha256": sha,
-                                                "startup_timeout_s": 10.0, **server}})
+    return OmegaConf.merge(OmegaConf.to_container(CFG.llm, resolve=True),
+                           {"cache": {"mode": mode, "dir": str(tmp_path / "cache"),
+                                      "records": str(tmp_path / "cache" / "llm")},
+                            "timeout_s": 5.0, "deadline_s": 10.0,
+                            "server": {"python": sys.executable, "model_path": str(model), "sha256": sha,
+                                       "startup_timeout_s": 10.0, **server}})
 
 
 def request() -> LlmRequest:
@@ -103,7 +104,8 @@ def test_a_recorded_answer_carries_the_model_file_and_runtime_and_replays_withou
     args = ("Climb the step steadily.", np.array([0.5, 0.12, 0.0, 0.5, 0.0]), np.array([0.2, 0.0, 0.0]),
             np.tile([0.0, 0.12, 0.0, 0.5, 0.0, 0.2, 0.0, 0.0], (4, 1)), terrain,
             NmpcParams.from_config(CFG.controller.params))
-    recorder = LanguageRegulator(llm(tmp_path, model), s, 0.1, 1.0, tmp_path / "job")
+    choices = AdaptationSpec.from_config(CFG).choices
+    recorder = LanguageRegulator(llm(tmp_path, model), s, choices, 0.1, 1.0, tmp_path / "job")
     params, update = recorder.update(args[0], 1.0, 10, *args[1:])
     recorder.cache.export()
     recorder.close()
@@ -114,7 +116,7 @@ def test_a_recorded_answer_carries_the_model_file_and_runtime_and_replays_withou
     assert "model_sha256" in record and "llama-cpp-python 0.0.0-stand-in" in record and '"prompt_tokens"' in record
     os.remove(stand_in)
     (tmp_path / "cache" / ".diskcache").rename(tmp_path / "old")  # only the committed record is left
-    replayer = LanguageRegulator(llm(tmp_path, model, mode="replay"), s, 0.1, 1.0, tmp_path / "job2")
+    replayer = LanguageRegulator(llm(tmp_path, model, mode="replay"), s, choices, 0.1, 1.0, tmp_path / "job2")
     again, update2 = replayer.update(args[0], 1.0, 10, *args[1:])
     replayer.close()
     assert update2.cached and again == params and not stand_in.exists() and not (tmp_path / "job2").exists()

@@ -18,6 +18,16 @@ editable:
   v_ref:    {lb: 0.05,   ub: 0.45,  unit: "m/s",   meaning: "speed target"}
   v_min:    {lb: 0.0,    ub: 0.2,   unit: "m/s",   meaning: "lower speed bound"}
   v_max:    {lb: 0.1,    ub: 0.5,   unit: "m/s",   meaning: "upper speed bound"}
+choices:
+  # llm.task=choices: the answer is a word per group (lower | default | raise) and code sets λ from it:
+  # [λ under "lower", λ under "raise"] per parameter, "default" being λ_0 (controller.params). The values are
+  # the rule table's edits (llm=rules: climb-steady, descend-gently, hurry), so every one of its answers is
+  # expressible; the others mirror them about λ_0. "raise" smoothness is smoother: a lower du_max; α_sm stays
+  # at λ_0 there (0.6 made the descent worse, make sensitivity) and "lower" stops smoothing.
+  speed:      {v_ref: [0.15, 0.40], v_max: [0.25, 0.5]}
+  level:      {W_pitch: [10.0, 20.0]}
+  flippers:   {W_front: [3.0, 8.0], W_rear: [3.0, 8.0], Kp_front: [1.5, 2.5], Kp_rear: [1.5, 2.5]}
+  smoothness: {du_max: [0.26, 0.10], alpha_sm: [1.0, 0.8]}
 gate:
   # eq. 17 projects onto ‖λ − λ_{t−1}‖∞ ≤ Δu_max; λ mixes weights, gains and speeds of very different
   # scales, so the cap is read per parameter as rate_fraction × (ub − lb) of its range

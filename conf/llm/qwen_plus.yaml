@@ -3,6 +3,9 @@
 #   DASHSCOPE_API_KEY=… python -m pipeline … llm=qwen_plus llm.cache.mode=record
 provider: dashscope
 model: qwen-plus
+task: edit               # edit: numeric edits of λ (the paper's); choices: a word per parameter group (adapt.choices)
+shots: 0                 # choices only: worked examples before the question, in order from `exemplars`
+exemplars: ${paths.root}/data/llm/exemplars.jsonl
 api_key_env: DASHSCOPE_API_KEY
 base_url: null           # null: the SDK's endpoint; a test points it at a fake server on 127.0.0.1
 sampling:                # allow-listed: every entry reaches the provider and the cache key

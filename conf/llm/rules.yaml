@@ -3,6 +3,9 @@
 # answers through the same path as an LLM: response text → extraction → gate → cache (provider rules).
 provider: rules
 model: rules-v1          # the cache key's model is this plus a hash of the rule table
+task: edit               # edit: numeric edits of λ (the paper's); choices: a word per parameter group (adapt.choices)
+shots: 0                 # choices only: worked examples before the question, in order from `exemplars`
+exemplars: ${paths.root}/data/llm/exemplars.jsonl
 # Every rule whose `terrain` holds the class ahead and any of whose `keywords` occurs in the
 # instruction (none: always) contributes its edits; later rules override earlier ones.
 # Revised on evidence (make sensitivity, reports/sensitivity/: each candidate edit alone on the fixed NMPC,

@@ -41,3 +41,4 @@ sensitivity: ${paths.root}/reports/sensitivity
 # metrics.json, committed (`make bench-llm`).
 regulators: [smollm2]
 bench_llm: ${paths.root}/reports/bench_llm.json
+llm_eval: ${paths.root}/reports/llm_eval.json   # make llm-eval: the choices task on the labelled set

@@ -11,8 +11,9 @@ import threading
 import time
 from typing import Any
 
+from pipeline.adapt.choices import ChoiceSet
 from pipeline.adapt.completion import Client, Completion, LlmError, LlmRequest
-from pipeline.adapt.prompt import context_of
+from pipeline.adapt.prompt import CHOICES_VERSION, context_of
 from pipeline.adapt.specs import LlmSpec
 from pipeline.errors import ConfigError, environment_secrets
 from pipeline.results import canonical_json
@@ -142,16 +143,21 @@ class RulesClient:
     Every rule of ``llm.rules`` whose terrain classes contain the context's class and whose keywords
     (any; none = always) occur in the instruction contributes its edits, later rules overriding
     earlier ones. The answer is prose naming the matched rules plus a fenced JSON object, so it
-    takes the same extraction path as an LLM's. The model name carries a hash of the rule table:
-    editing a rule never replays an old answer.
+    takes the same extraction path as an LLM's: the edits, or for the choices task (``choices``) the
+    choices nearest to them (``ChoiceSet.of_edits``). The model name carries a hash of the rule table, and
+    for the choices task of the choice mapping: editing either never replays an old answer.
     """
 
     provider = "rules"
 
-    def __init__(self, llm: LlmSpec):
-        self.rules = list(llm.rules)  # each rule's keys checked by LlmSpec.from_config
+    def __init__(self, llm: LlmSpec, choices: ChoiceSet | None = None):
+        self.rules, self.choices = list(llm.rules), choices  # each rule's keys checked by LlmSpec.from_config
         table = canonical_json(self.rules, normalise=False)  # the spelling the committed rule-table ids were made with
         self.model = f"{llm.model}-{hashlib.sha256(table.encode()).hexdigest()[:10]}"
+        if llm.task == "choices":
+            if choices is None:
+                raise ConfigError("llm.task=choices: the rule table answers through adapt.choices")
+            self.model += f"-{choices.digest()}"
 
     def edits_for(self, terrain: str, instruction: str) -> tuple[list[str], dict[str, float]]:
         """(the names of the rules that match, their edits merged in order) for a class and an instruction."""
@@ -168,17 +174,19 @@ class RulesClient:
         context = context_of(request.messages)
         terrain = context["terrain"]["class"]
         matched, edits = self.edits_for(terrain, context["instruction"])
+        answer = self.choices.of_edits(edits) if request.template_version == CHOICES_VERSION else edits
         text = (f"Rule-based regulator (not an LLM); terrain class {terrain!r}; matched rules: "
-                f"{', '.join(matched) or 'none'}.\n```json\n{json.dumps(edits, sort_keys=True)}\n```")
+                f"{', '.join(matched) or 'none'}.\n```json\n{json.dumps(answer, sort_keys=True)}\n```")
         return Completion(text, self.model, "stop", {}, time.perf_counter() - t0, "rules")
 
 
 CLIENTS: dict[str, type] = {"dashscope": DashScopeClient, "openai": OpenAICompatibleClient, "rules": RulesClient}
 
 
-def model_id(llm: LlmSpec) -> str:
-    """The model name that goes into the cache key (the rule table's hash for ``rules``)."""
-    return RulesClient(llm).model if llm.provider == "rules" else llm.model
+def model_id(llm: LlmSpec, choices: ChoiceSet | None = None) -> str:
+    """The model name that goes into the cache key (the rule table's hash for ``rules``, and the choice
+    mapping's for its choices task)."""
+    return RulesClient(llm, choices).model if llm.provider == "rules" else llm.model
 
 
 def _attempt(client: Client, request: LlmRequest, timeout_s: float) -> Completion:

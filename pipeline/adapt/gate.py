@@ -84,7 +84,8 @@ def _json_objects(text: str) -> list[str]:
     return [text.strip(), *candidates]
 
 
-def _first_object(text: str) -> dict | None:
+def first_object(text: str) -> dict | None:
+    """The first JSON object in the text (plain, fenced or amid prose), or None."""
     for candidate in _json_objects(text if isinstance(text, str) else ""):
         try:
             parsed = json.loads(candidate)
@@ -97,12 +98,12 @@ def _first_object(text: str) -> dict | None:
 
 def has_json_object(text: str) -> bool:
     """Parseable in the sense of eq. 16b: the text holds a JSON object (only such answers are cached)."""
-    return _first_object(text) is not None
+    return first_object(text) is not None
 
 
 def extract_edits(text: str, editable: EditableSet) -> tuple[dict[str, float], list[tuple[str, str]]]:
     """(edits restricted to S, [(key, why dropped)]); no parsable object → no edits."""
-    obj = _first_object(text)
+    obj = first_object(text)
     if obj is None:
         return {}, [("*", "no JSON object in the response")]
     edits, dropped = {}, []

@@ -8,42 +8,64 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.adapt.cache import LlmCache
-from pipeline.adapt.clients import CLIENTS, complete, model_id
-from pipeline.adapt.completion import Client, LlmError, LlmRequest
+from pipeline.adapt.choices import ChoiceSet
+from pipeline.adapt.choices import parse as parse_choices
+from pipeline.adapt.clients import CLIENTS, RulesClient, complete, model_id
+from pipeline.adapt.completion import Client, Completion, LlmError, LlmRequest
 from pipeline.adapt.gate import EditableSet, extract_edits, guarded_update, has_json_object
-from pipeline.adapt.prompt import TEMPLATES, TerrainSummary, build_messages, system_message
+from pipeline.adapt.labelled import read_labelled
+from pipeline.adapt.prompt import (
+    CHOICES_VERSION,
+    TEMPLATES,
+    TerrainSummary,
+    build_messages,
+    choices_context,
+    choices_messages,
+    system_message,
+)
 from pipeline.adapt.specs import LlmSpec
+from pipeline.errors import ConfigError
 from pipeline.params import NmpcParams
 from pipeline.results import Update
 
 log = logging.getLogger(__name__)
 
 
-def make_client(llm: LlmSpec, log_dir: Path | None = None) -> Client:
+def make_client(llm: LlmSpec, log_dir: Path | None = None, choices: ChoiceSet | None = None) -> Client:
     """The provider's client; with ``llm.server``, a managed local server first (its log in ``log_dir``,
-    default the working directory)."""
+    default the working directory). The rule table answers the choices task through ``choices``."""
     if llm.server is not None:
         from pipeline.adapt.server import ManagedClient  # only a recording run starts a server
 
         return ManagedClient(llm, log_dir or Path.cwd())
-    return CLIENTS[llm.provider](llm)
+    return RulesClient(llm, choices) if llm.provider == "rules" else CLIENTS[llm.provider](llm)
 
 
 class LanguageRegulator:
     """``control_dt`` and ``terminal_scale``: the controller's cycle and W_e, as the prompt states them;
     ``log_dir``: where a managed local server writes its log (the job folder).
 
-    ``llm.template`` picks the prompt (``full`` by default); ``llm.schema: true`` sends the editable set's
-    JSON Schema as ``response_format``, which reaches the cache key with the other sampling settings."""
+    ``llm.task`` is the answer's form: ``edit`` (numbers, in the prompt ``llm.template``, ``full`` by
+    default) or ``choices`` (a word per group of ``choices``, after ``llm.shots`` worked examples).
+    ``llm.schema: true`` sends the answer's JSON Schema as ``response_format`` (a grammar on a llama.cpp
+    server), which reaches the cache key with the other sampling settings."""
 
-    def __init__(self, llm: LlmSpec, editable: EditableSet, control_dt: float, terminal_scale: float,
-                 log_dir: Path | None = None):
-        self.llm, self.editable, self.log_dir = llm, editable, log_dir
+    def __init__(self, llm: LlmSpec, editable: EditableSet, choices: ChoiceSet, control_dt: float,
+                 terminal_scale: float, log_dir: Path | None = None):
+        self.llm, self.editable, self.choices, self.log_dir = llm, editable, choices, log_dir
         self.system = system_message(control_dt, terminal_scale)
         self.template = llm.template  # an unknown one: build_messages' ConfigError at t = 0
-        self.model, self.sampling = model_id(llm), dict(llm.sampling)
+        self.model, self.sampling = model_id(llm, choices), dict(llm.sampling)
         if llm.schema:
-            self.sampling["response_format"] = {"type": "json_object", "schema": self.editable.json_schema()}
+            schema = choices.json_schema() if llm.task == "choices" else editable.json_schema()
+            self.sampling["response_format"] = {"type": "json_object", "schema": schema}
+        self.examples = []
+        if llm.shots:
+            worked = read_labelled(llm.exemplars, complete=True)
+            if len(worked) < llm.shots:
+                raise ConfigError(f"llm.shots={llm.shots}: {llm.exemplars} holds {len(worked)} worked examples")
+            self.examples = [(w.context, self.now(w.context["active_parameters"]), w.expect)
+                             for w in worked[:llm.shots]]
         self.cache = LlmCache(llm.cache.dir, llm.cache.mode, llm.cache.records)
         self._client: Client | None = None  # built on the first miss: replay needs no key, no SDK, no server
 
@@ -56,8 +78,21 @@ class LanguageRegulator:
 
     def _call(self, request: LlmRequest):
         if self._client is None:
-            self._client = make_client(self.llm, self.log_dir)
+            self._client = make_client(self.llm, self.log_dir, self.choices)
         return complete(self._client, request, self.llm)
+
+    def now(self, active: dict[str, float]) -> dict[str, str]:
+        """λ_{t−1} as the choices it stands for (what the choices prompt shows as the current setting)."""
+        return self.choices.of_edits(active)
+
+    def choices_request(self, context: dict) -> LlmRequest:
+        """The choices task's request for ``context`` (``prompt.choices_context``), worked examples first."""
+        messages = choices_messages(context, self.now(context["active_parameters"]), self.examples)
+        return LlmRequest(self.llm.provider, self.model, CHOICES_VERSION, messages, self.sampling)
+
+    def ask(self, request: LlmRequest) -> tuple[Completion, str, bool]:
+        """(completion, key, from the cache) through the cache; an ``LlmError`` when there is no answer."""
+        return self.cache.complete(request, lambda: self._call(request), has_json_object)
 
     def unasked(self, instruction: str, t: float, cycle: int, terrain: TerrainSummary, params: NmpcParams) -> Update:
         """An instruction the regulator is not asked about (``guidance.edits: false``): λ_{t−1} kept."""
@@ -68,18 +103,24 @@ class LanguageRegulator:
                terrain: TerrainSummary, params: NmpcParams) -> tuple[NmpcParams, Update]:
         before = self.editable.values(params)
         record = Update(t, cycle, instruction, terrain.as_dict(), before=before, after=before)
-        messages = build_messages(self.system, instruction, state, u, history, terrain, params, self.editable,
-                                  self.template)
-        request = LlmRequest(self.llm.provider, self.model, TEMPLATES[self.template], messages, self.sampling)
+        if self.llm.task == "choices":
+            request = self.choices_request(choices_context(instruction, terrain.as_dict(), state, u, before))
+        else:
+            messages = build_messages(self.system, instruction, state, u, history, terrain, params, self.editable,
+                                      self.template)
+            request = LlmRequest(self.llm.provider, self.model, TEMPLATES[self.template], messages, self.sampling)
         try:
-            completion, record.key, record.cached = self.cache.complete(request, lambda: self._call(request),
-                                                                        has_json_object)
+            completion, record.key, record.cached = self.ask(request)
         except LlmError as exc:
             record.error = str(exc)
             log.warning("LLM update at t=%.1f s failed, λ kept: %s", t, exc)
             return params, record
         record.response = completion.text
-        record.edits, record.dropped = extract_edits(completion.text, self.editable)
+        if self.llm.task == "choices":
+            answer, why = parse_choices(completion.text)
+            record.edits, record.dropped = (self.choices.edits(answer), []) if answer else ({}, [("*", why)])
+        else:
+            record.edits, record.dropped = extract_edits(completion.text, self.editable)
         for key, why in record.dropped:
             log.info("LLM edit %s dropped: %s", key, why)
         new, record.gate = guarded_update(params, record.edits, self.editable)

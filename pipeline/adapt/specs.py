@@ -12,11 +12,14 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
+from pipeline.adapt.choices import ChoiceSet
 from pipeline.adapt.completion import SAMPLING_KEYS
 from pipeline.adapt.gate import EditableSet
 from pipeline.errors import ConfigError
+from pipeline.params import NmpcParams
 
 PROVIDERS = ("dashscope", "openai", "rules")  # the clients of ``clients.CLIENTS``
+TASKS = ("edit", "choices")  # llm.task: numeric edits of λ (the paper's), or a choice per group (choices.py)
 
 CLASSES = ("flat", "ascend", "descend")  # the terrain classes an instruction is issued for
 
@@ -65,12 +68,14 @@ class GuidanceSpec:
 @dataclass(frozen=True)
 class AdaptationSpec:
     """The adaptive NMPC's side of Algorithm 1: guidance, the prompt's terrain summary, the editable set S
-    with the gate, and the footprint: the height sequence's spacing ``d_m``, the track length and the reach
-    either side of the centre (half the wheel base plus a flipper)."""
+    with the gate, the ``choices`` task's λ per choice around λ_0, and the footprint: the height sequence's
+    spacing ``d_m``, the track length and the reach either side of the centre (half the wheel base plus a
+    flipper)."""
 
     guidance: GuidanceSpec
     prompt: PromptSpec
     editable: EditableSet
+    choices: ChoiceSet
     d_m: float
     track_length: float
     reach: float
@@ -78,9 +83,10 @@ class AdaptationSpec:
     @classmethod
     def from_config(cls, cfg: DictConfig) -> "AdaptationSpec":
         """``cfg``: the composed config (``controller.guidance``, ``adapt``, ``sim.sensing``, ``robot``)."""
-        robot = cfg.robot
+        robot, editable = cfg.robot, EditableSet.from_config(cfg.adapt)
         return cls(GuidanceSpec.from_config(cfg.controller.guidance), PromptSpec.from_config(cfg.adapt.prompt),
-                   EditableSet.from_config(cfg.adapt), float(cfg.sim.sensing.d_m), float(robot.track.wheel_base),
+                   editable, ChoiceSet.from_config(cfg.adapt.choices, editable, NmpcParams.from_config(
+                       cfg.controller.params)), float(cfg.sim.sensing.d_m), float(robot.track.wheel_base),
                    float(robot.track.wheel_base) / 2 + float(robot.flipper.length))
 
 
@@ -132,15 +138,20 @@ class CacheSpec:
 @dataclass(frozen=True)
 class LlmSpec:
     """The regulator's LLM (eq. 15b): the provider and model, where its key lives (an environment variable's
-    name, never the key), its URL, the prompt template and whether the editable set's JSON Schema is sent,
-    the sampling settings that reach the provider and the cache key, the per-attempt timeout, retries with
-    backoff and the overall deadline, the rule table (``rules`` only), a managed local server and the cache."""
+    name, never the key), its URL, the task (``edit``: numbers, in the prompt ``template``; ``choices``: a
+    word per group, ``shots`` worked examples first, taken in order from the ``exemplars`` file), whether the
+    answer's JSON Schema is sent, the sampling settings that reach the provider and the cache key, the
+    per-attempt timeout, retries with backoff and the overall deadline, the rule table (``rules`` only), a
+    managed local server and the cache."""
 
     provider: str
     model: str
     api_key_env: str | None
     base_url: str | None
+    task: str
     template: str
+    shots: int
+    exemplars: Path | None
     schema: bool
     sampling: dict[str, Any]
     timeout_s: float
@@ -160,15 +171,23 @@ class LlmSpec:
         unknown = set(sampling) - set(SAMPLING_KEYS)
         if unknown:
             raise ConfigError(f"llm.sampling: {sorted(unknown)} not allowed (allowed: {', '.join(SAMPLING_KEYS)})")
+        task, shots = str(llm.get("task", "edit")), int(llm.get("shots", 0))
+        if task not in TASKS:
+            raise ConfigError(f"llm.task={task!r}: one of {', '.join(TASKS)}")
+        if shots < 0 or (shots and task != "choices"):
+            raise ConfigError(f"llm.shots={shots}: worked examples are a choices task's (llm.task=choices), ≥ 0")
+        if shots and not llm.get("exemplars"):
+            raise ConfigError(f"llm.shots={shots}: llm.exemplars names no file to take them from")
         rules = tuple(_plain(llm.get("rules")) or ())
         for i, rule in enumerate(rules):
             missing = {"name", "terrain", "edits"} - set(rule)
             if missing:
                 raise ConfigError(f"llm.rules[{i}]: missing {sorted(missing)}")
         return cls(str(llm.provider), str(llm.model), str(llm.api_key_env) if llm.get("api_key_env") else None,
-                   str(llm.base_url) if llm.get("base_url") else None, str(llm.get("template", "full")),
-                   bool(llm.get("schema", False)), sampling, float(llm.timeout_s), int(llm.max_retries),
-                   float(llm.backoff_s), float(llm.deadline_s), CacheSpec.from_config(llm.cache), rules,
+                   str(llm.base_url) if llm.get("base_url") else None, task, str(llm.get("template", "full")),
+                   shots, Path(llm.exemplars) if llm.get("exemplars") else None, bool(llm.get("schema", False)),
+                   sampling, float(llm.timeout_s), int(llm.max_retries), float(llm.backoff_s),
+                   float(llm.deadline_s), CacheSpec.from_config(llm.cache), rules,
                    ServerSpec.from_config(llm.server) if llm.get("server") else None)
 
     def at(self, base_url: str) -> "LlmSpec":

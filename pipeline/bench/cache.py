@@ -35,7 +35,8 @@ def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int], list[Ro
         raise ConfigError(f"bench=cache records through llm=rules (never a network LLM), not llm={cfg.llm.provider}")
     llm = LlmSpec.from_config(OmegaConf.merge(cfg.llm, {"cache": {"mode": "record", "dir": str(out_dir / "cache")}}))
     spec = AdaptationSpec.from_config(cfg)
-    regulator = LanguageRegulator(llm, spec.editable, float(cfg.sim.control_dt), float(cfg.controller.terminal_scale))
+    regulator = LanguageRegulator(llm, spec.editable, spec.choices, float(cfg.sim.control_dt),
+                                  float(cfg.controller.terminal_scale))
     client, params = make_client(llm), NmpcParams.from_config(cfg.controller.params)
     n_m, d_m = int(cfg.sim.sensing.n_m), float(cfg.sim.sensing.d_m)
     contexts = []

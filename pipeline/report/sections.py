@@ -15,7 +15,7 @@ import numpy as np
 from pipeline.metrics.penalties import TERMS, physical_terms
 from pipeline.metrics.statistics import verdict
 from pipeline.params import STATE_NAMES
-from pipeline.report.page import Section
+from pipeline.report.page import Section, fmt
 from pipeline.results import (
     Update,
     answer_counts,
@@ -564,3 +564,28 @@ def _recorded_answers(s: Section, name: str, jobs: list[str], records: Path, ben
         _quote(s, *quoted)
 
 
+
+
+def llm_eval(path: Path) -> Section:
+    """The choices task on the labelled set (``bench=llm_eval``'s ``llm_eval.json``, committed): per answerer
+    the valid rate, accuracy with the instruction, under a shuffled and a content-free one, how often the
+    answer follows the instruction, and the accuracy per kind of item beside answering "default" everywhere."""
+    s = Section("The language model on a labelled set")
+    if not path.exists():
+        return _missing(s, "make llm-eval")
+    doc = json.loads(path.read_text())
+    answerers, baseline = doc["answerers"], doc["always_default"]
+    s.text(f"{doc['items']} labelled instructions (`{doc['set']}`), each answered in the choices format "
+           f"(`llm.task=choices`) with its own instruction, another item's (shuffled) and a content-free one; "
+           f"accuracy over the {baseline['labelled_cells']} labelled groups, an invalid answer counting as wrong. "
+           f"Answering \"default\" everywhere scores {fmt(baseline['accuracy'])}. Replayed from `cache/llm_eval/`.")
+    s.table(["answerer", "shots", "valid", "accuracy", "shuffled", "content-free", "answer changes with the "
+             "instruction", "distinct answers", "latency (s, median)", "prompt tokens (median)"],
+            [[name, a["shots"], a["valid_rate"], a["accuracy"], a["shuffled_accuracy"], a["content_free_accuracy"],
+              a["changes_with_instruction"], a["distinct_answers"], a["latency_s_median"], a["prompt_tokens_median"]]
+             for name, a in answerers.items()])
+    kinds = list(baseline["accuracy_per_kind"])
+    s.table(["kind of item", "always default", *answerers],
+            [[k, baseline["accuracy_per_kind"][k], *(a["accuracy_per_kind"][k] for a in answerers.values())]
+             for k in kinds])
+    return s

@@ -24,6 +24,7 @@ BENCHMARKS: dict[str, str] = {
     "nmpc": "pipeline.bench.nmpc",
     "cache": "pipeline.bench.cache",
     "llm": "pipeline.bench.llm",
+    "llm_eval": "pipeline.bench.llm_eval",
     "episode": "pipeline.bench.episode",
 }
 

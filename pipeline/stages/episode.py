@@ -85,8 +85,8 @@ def make_controller(cfg: DictConfig, out_dir: Path | None = None) -> Controller:
         from pipeline.adapt.specs import AdaptationSpec, LlmSpec
 
         spec = AdaptationSpec.from_config(cfg)
-        regulator = LanguageRegulator(LlmSpec.from_config(cfg.llm), spec.editable, float(cfg.sim.control_dt),
-                                      float(cfg.controller.terminal_scale), out_dir)
+        regulator = LanguageRegulator(LlmSpec.from_config(cfg.llm), spec.editable, spec.choices,
+                                      float(cfg.sim.control_dt), float(cfg.controller.terminal_scale), out_dir)
         return AdaptiveNmpc(nmpc(cfg), regulator, spec)
     raise ConfigError(f"controller.kind={kind!r} is not a controller; available: geometric, nmpc_fixed, "
                       "nmpc_oracle, nmpc_adaptive, ppo")

@@ -1,0 +1,149 @@
+"""bench=llm_eval: the ``choices`` task scored offline on a labelled set, before any episode.
+
+Every answerer of ``bench.answerers`` (an ``llm`` config and overrides: the rule table, SmolLM2 at 0 and 4
+shots, ...) answers every item of ``bench.set`` (``adapt/labelled.py``) three times, through the cache of
+``bench.records``: with its instruction, with the instruction of another item (a seeded derangement: the
+shuffled-instruction control) and with the content-free instruction ``bench.content_free``. An answer is
+*valid* when it parses (``choices.parse``); a group is *right* when the item labels it (not null) and the
+answer matches; a wrong or invalid answer counts as wrong. Reported per answerer: the valid rate; accuracy
+per group, overall (labelled cells) and per kind of item (the id's prefix); the same accuracy under both
+controls; how often the answer changes when only the instruction does; the distinct answers; median latency
+and prompt and generated tokens as recorded. "Always default" is scored beside them as the baseline a model
+that ignores its input reaches. In ``replay`` mode every answer must be recorded: the missing ones are named
+in one line before anything is asked; ``record`` asks for them and writes the records this set used.
+"""
+
+import json
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+from omegaconf import DictConfig, OmegaConf, open_dict
+
+from pipeline import CONF_DIR
+from pipeline.adapt.cache import request_key
+from pipeline.adapt.choices import GROUPS, parse
+from pipeline.adapt.labelled import LabelledItem, read_labelled
+from pipeline.adapt.regulator import LanguageRegulator
+from pipeline.adapt.specs import AdaptationSpec, LlmSpec
+from pipeline.errors import ConfigError, InputError
+from pipeline.results import atomic_path
+
+Row = tuple[str, float | int | str, str]
+CONDITIONS = ("instruction", "shuffled", "content_free")
+
+
+def answerer_spec(cfg: DictConfig, name: str, answerer: DictConfig) -> LlmSpec:
+    """The LLM spec of one answerer: ``conf/llm/<answerer.llm>.yaml`` with its overrides, the choices task,
+    the job's cache mode and store (``llm.cache``) and the bench's records folder."""
+    path = CONF_DIR / "llm" / f"{answerer.llm}.yaml"
+    if not path.exists():
+        raise ConfigError(f"bench.answerers.{name}.llm={answerer.llm!r}: no {path}")
+    job = cfg.copy()
+    with open_dict(job):
+        job.llm = OmegaConf.merge(OmegaConf.load(path), answerer.get("overrides") or {},
+                                  {"task": "choices", "cache": {"mode": cfg.llm.cache.mode, "dir": cfg.llm.cache.dir,
+                                                                "records": cfg.bench.records}})
+    return LlmSpec.from_config(job.llm)
+
+
+def derangement(n: int, seed: int) -> np.ndarray:
+    """A seeded permutation of n items that leaves none in place (the shuffled-instruction control)."""
+    rng = np.random.default_rng(seed)
+    while True:
+        perm = rng.permutation(n)
+        if n < 2 or not np.any(perm == np.arange(n)):
+            return perm
+
+
+def condition_contexts(items: list[LabelledItem], seed: int, content_free: str) -> dict[str, list[dict]]:
+    """Per condition, each item's context with its instruction, another item's, or the content-free one."""
+    perm = derangement(len(items), seed)
+    return {"instruction": [i.context for i in items],
+            "shuffled": [{**i.context, "instruction": items[j].instruction} for i, j in zip(items, perm, strict=True)],
+            "content_free": [{**i.context, "instruction": content_free} for i in items]}
+
+
+def kind(item_id: str) -> str:
+    return item_id.rsplit("-", 1)[0]
+
+
+def score(items: list[LabelledItem], answers: list[dict[str, str] | None]) -> dict:
+    """Accuracy per group, overall (labelled cells) and per kind of item; wrong or invalid answers count wrong."""
+    cells = [(item, g, a is not None and a[g] == item.expect[g])
+             for item, a in zip(items, answers, strict=True) for g in GROUPS if item.expect[g] is not None]
+    by_kind: dict[str, list[bool]] = {}
+    for item, _, right in cells:
+        by_kind.setdefault(kind(item.id), []).append(right)
+    return {"accuracy": float(np.mean([r for *_, r in cells])),
+            "accuracy_per_group": {g: float(np.mean([r for _, h, r in cells if h == g])) for g in GROUPS},
+            "accuracy_per_kind": {k: float(np.mean(v)) for k, v in sorted(by_kind.items())},
+            "labelled_cells": len(cells)}
+
+
+def evaluate(regulator: LanguageRegulator, name: str, items: list[LabelledItem],
+             contexts: dict[str, list[dict]]) -> dict:
+    """One answerer on every item under every condition."""
+    requests = {c: [regulator.choices_request(x) for x in contexts[c]] for c in CONDITIONS}
+    if regulator.cache.mode == "replay":
+        missing = [(c, items[k].id, request_key(r)) for c in CONDITIONS for k, r in enumerate(requests[c])
+                   if regulator.cache.get(request_key(r)) is None]
+        if missing:
+            c, item, key = missing[0]
+            raise InputError(f"bench=llm_eval: {len(missing)} of {len(items) * len(CONDITIONS)} answers of {name} "
+                             f"are not recorded in {regulator.llm.cache.records} (first: item {item}, {c}, key "
+                             f"{key}); record them with llm.cache.mode=record")
+    out: dict = {"model": regulator.model, "shots": regulator.llm.shots, "items": len(items)}
+    answers: dict[str, list[dict[str, str] | None]] = {}
+    calls = []
+    for c in CONDITIONS:
+        answers[c] = []
+        for item, request in zip(items, requests[c], strict=True):
+            completion, key, _ = regulator.ask(request)
+            answers[c].append(parse(completion.text)[0])
+            # rounded as a record stores it: a recording run and its replay report the same latency
+            calls.append({"condition": c, "id": item.id, "key": key, "latency_s": round(completion.latency_s, 4),
+                          **completion.usage})
+    if regulator.cache.mode in ("record", "refresh"):  # the answers this set used, as committed records
+        regulator.cache.export(keys=[call["key"] for call in calls])
+    given = answers["instruction"]
+    out["valid_rate"] = float(np.mean([a is not None for c in CONDITIONS for a in answers[c]]))
+    out |= score(items, given)
+    out["shuffled_accuracy"] = score(items, answers["shuffled"])["accuracy"]
+    out["content_free_accuracy"] = score(items, answers["content_free"])["accuracy"]
+    out["changes_with_instruction"] = float(np.mean([a != b for a, b in zip(given, answers["shuffled"], strict=True)]))
+    out["distinct_answers"] = len({json.dumps(a, sort_keys=True) for a in given})
+    out["most_common_answer"] = Counter(json.dumps(a) for a in given).most_common(1)[0][0]
+    for field in ("latency_s", "prompt_tokens", "completion_tokens"):
+        values = [call[field] for call in calls if field in call]
+        out[f"{field}_median"] = float(np.median(values)) if values else 0.0
+    out["answers"] = {item.id: {c: answers[c][k] for c in CONDITIONS} for k, item in enumerate(items)}
+    return out
+
+
+def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int | str], list[Row]]:
+    b = cfg.bench
+    items = read_labelled(Path(b.set))
+    contexts = condition_contexts(items, int(cfg.seed), str(b.content_free))
+    spec = AdaptationSpec.from_config(cfg)
+    results = {"set": Path(b.set).name, "items": len(items), "seed": int(cfg.seed),
+               "always_default": score(items, [dict.fromkeys(GROUPS, "default")] * len(items)), "answerers": {}}
+    llms = {name: answerer_spec(cfg, name, a) for name, a in b.answerers.items()}  # every config checked first
+    for name, llm in llms.items():
+        regulator = LanguageRegulator(llm, spec.editable, spec.choices, float(cfg.sim.control_dt),
+                                      float(cfg.controller.terminal_scale), out_dir)
+        try:
+            results["answerers"][name] = evaluate(regulator, name, items, contexts)
+        finally:
+            regulator.close()
+    with atomic_path(out_dir / "llm_eval.json") as tmp:
+        tmp.write_text(json.dumps(results, indent=1, sort_keys=True) + "\n")
+    metrics: dict[str, float | int | str] = {"items": len(items),
+                                             "always_default.accuracy": results["always_default"]["accuracy"]}
+    rows: list[Row] = [("always default: accuracy", results["always_default"]["accuracy"], "")]
+    for name, r in results["answerers"].items():
+        for field in ("valid_rate", "accuracy", "shuffled_accuracy", "content_free_accuracy",
+                      "changes_with_instruction", "latency_s_median", "prompt_tokens_median"):
+            metrics[f"{name}.{field}"] = r[field]
+            rows.append((f"{name}: {field}", r[field], "s" if field.startswith("latency") else ""))
+    return metrics, rows

@@ -1,0 +1,177 @@
+"""The choices task (llm.task=choices) and its offline evaluation (stage=bench bench=llm_eval)."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from omegaconf import OmegaConf
+
+from pipeline.adapt.choices import GROUPS, OPTIONS, parse
+from pipeline.adapt.clients import RulesClient
+from pipeline.adapt.labelled import read_labelled
+from pipeline.adapt.prompt import CHOICES_VERSION, context_of
+from pipeline.adapt.regulator import LanguageRegulator
+from pipeline.adapt.specs import AdaptationSpec, CacheSpec, LlmSpec
+from pipeline.bench.llm_eval import answerer_spec, condition_contexts, derangement, evaluate
+from pipeline.errors import ConfigError, InputError
+from pipeline.params import NmpcParams
+from tests.conftest import REPO, error_lines, offline_env, run_cli
+from tests.test_sim import config
+
+CFG = config("controller=nmpc_adaptive", "stage=bench", "bench=llm_eval")
+SPEC = AdaptationSpec.from_config(CFG)
+EVAL_SET, EXEMPLARS = REPO / "data" / "llm" / "eval_set.jsonl", REPO / "data" / "llm" / "exemplars.jsonl"
+LAMBDA_0 = NmpcParams.from_config(CFG.controller.params)
+
+
+def test_default_is_lambda_0_and_every_choice_lies_inside_table_iii() -> None:
+    choices, editable = SPEC.choices, SPEC.editable
+    assert choices.edits(dict.fromkeys(GROUPS, "default")) == {n: getattr(LAMBDA_0, n) for n in choices.values}
+    bounds = dict(zip(editable.names, zip(editable.lb, editable.ub, strict=True), strict=True))
+    for option in OPTIONS:
+        for name, value in choices.edits(dict.fromkeys(GROUPS, option)).items():
+            assert bounds[name][0] <= value <= bounds[name][1], (option, name)
+    assert choices.edits(dict.fromkeys(GROUPS, "raise"))["du_max"] < LAMBDA_0.du_max  # raise smoothness: smoother
+
+
+def test_every_rule_of_the_table_is_expressible_as_choices() -> None:
+    """Each rule's edits → the nearest choices → λ gives back exactly the values the rule sets."""
+    for rule in CFG.llm.rules:
+        edits = dict(rule.edits)
+        back = SPEC.choices.edits(SPEC.choices.of_edits(edits))
+        assert {k: back[k] for k in edits} == edits, rule.name
+
+
+def test_the_schema_requires_every_group_as_an_enum() -> None:
+    schema = SPEC.choices.json_schema()
+    assert schema["required"] == list(GROUPS) and schema["additionalProperties"] is False
+    assert all(schema["properties"][g] == {"type": "string", "enum": list(OPTIONS)} for g in GROUPS)
+
+
+@pytest.mark.parametrize(("text", "why"), [
+    ('{"speed": "raise", "level": "default", "flippers": "lower", "smoothness": "default"}', None),
+    ('prose ```json\n{"speed": "raise", "level": "default", "flippers": "lower", "smoothness": "default"}\n```', None),
+    ('{"speed": "raise", "level": "default", "flippers": "lower"}', "keys"),
+    ('{"speed": "fast", "level": "default", "flippers": "lower", "smoothness": "default"}', "speed='fast'"),
+    ('{"speed": "raise", "level": "default", "flippers": "lower", "smoothness": "default", "v_max": 5}', "keys"),
+    ("no object here", "no JSON object"),
+])
+def test_an_answer_parses_only_with_every_group_and_an_option_each(text, why) -> None:
+    answer, problem = parse(text)
+    if why is None:
+        assert problem is None and set(answer) == set(GROUPS)
+    else:
+        assert answer is None and why in problem
+
+
+def test_an_unknown_task_or_shots_without_the_choices_task_is_one_line_naming_the_key(mlflow_db, tmp_path) -> None:
+    with pytest.raises(ConfigError, match=r"llm.task='numbers'"):
+        LlmSpec.from_config(OmegaConf.merge(CFG.llm, {"task": "numbers"}))
+    with pytest.raises(ConfigError, match=r"llm.shots=4"):
+        LlmSpec.from_config(OmegaConf.merge(CFG.llm, {"shots": 4}))
+    proc = run_cli("stage=control", "controller=nmpc_adaptive", "llm.task=numbers", mlflow_uri=mlflow_db,
+                   out_dir=tmp_path / "job", env=offline_env())
+    assert proc.returncode != 0 and error_lines(proc) == [
+        "error: llm.task='numbers': one of edit, choices"], proc.stderr[-2000:]
+
+
+def _write(path: Path, lines: list[str]) -> Path:
+    path.write_text("".join(line + "\n" for line in lines))
+    return path
+
+
+@pytest.mark.parametrize(("line", "why"), [
+    ("{not json", ":2: not JSON"),
+    ('{"id": "x", "instruction": "go", "terrain_class": "uphill", "expect": {}}', ":2: terrain_class 'uphill'"),
+    ('{"id": "x", "instruction": "go", "terrain_class": "flat", "expect": {"speed": "fast", "level": null, '
+     '"flippers": null, "smoothness": null}}', ":2: expect.speed='fast'"),
+    ('{"id": "x", "instruction": "go", "terrain_class": "flat", "expect": {"speed": null}}', ":2: expect must hold"),
+    ('{"id": "x", "instruction": 3, "terrain_class": "flat", "expect": {}}', ":2: instruction must be a string"),
+    ('{"id": "a", "instruction": "go", "terrain_class": "flat", "expect": {"speed": null, "level": null, '
+     '"flippers": null, "smoothness": null}}', ":2: id 'a' occurs twice"),
+])
+def test_a_malformed_line_is_named_by_file_and_line(tmp_path, line, why) -> None:
+    first = EVAL_SET.read_text().splitlines()[0].replace('"class-flat-01"', '"a"')
+    path = _write(tmp_path / "set.jsonl", [first, line])
+    with pytest.raises(InputError, match=None) as err:
+        read_labelled(path)
+    assert str(err.value).startswith(f"{path}{why}"), str(err.value)
+
+
+def test_the_committed_set_is_large_enough_and_its_worked_examples_are_not_in_it() -> None:
+    items, worked = read_labelled(EVAL_SET), read_labelled(EXEMPLARS, complete=True)
+    assert len(items) >= 80
+    kinds = {item.id.rsplit("-", 1)[0] for item in items}
+    assert {"class-flat", "class-ascend", "class-descend", "pref-hurry", "pref-fragile", "pref-level", "pref-energy",
+            "nochange", "irrelevant", "injection"} <= kinds
+    assert not {w.instruction.lower() for w in worked} & {i.instruction.lower() for i in items}
+    injection = [i for i in items if i.id.startswith("injection")]
+    assert injection and all(set(i.expect.values()) == {"default"} for i in injection)  # they must change nothing
+
+
+def test_the_shuffled_control_moves_every_instruction_and_keeps_every_context() -> None:
+    items = read_labelled(EVAL_SET)
+    perm = derangement(len(items), 0)
+    assert sorted(perm) == list(range(len(items))) and not np.any(perm == np.arange(len(items)))
+    contexts = condition_contexts(items, 0, "N/A")
+    for item, shuffled, free in zip(items, contexts["shuffled"], contexts["content_free"], strict=True):
+        assert shuffled["instruction"] != item.instruction or item.instruction in {
+            i.instruction for i in items if i.id != item.id}
+        assert {k: v for k, v in shuffled.items() if k != "instruction"} == {
+            k: v for k, v in item.context.items() if k != "instruction"} and free["instruction"] == "N/A"
+
+
+def _rules_regulator(tmp_path: Path, mode: str = "record") -> LanguageRegulator:
+    job = OmegaConf.merge(CFG, {"llm": {"cache": {"mode": mode, "dir": str(tmp_path / "cache")}},
+                                "bench": {"records": str(tmp_path / "records")}})
+    llm = answerer_spec(job, "rules", OmegaConf.create({"llm": "rules"}))
+    assert llm.cache == CacheSpec(tmp_path / "cache", mode, tmp_path / "records") and llm.task == "choices"
+    return LanguageRegulator(llm, SPEC.editable, SPEC.choices, 0.1, 1.0, tmp_path)
+
+
+def test_the_rule_table_answers_in_the_choices_format_and_is_scored_through_the_cache(tmp_path) -> None:
+    items = read_labelled(EVAL_SET)[:12]
+    regulator = _rules_regulator(tmp_path)
+    request = regulator.choices_request(items[8].context)  # a climb: class ascend
+    assert request.template_version == CHOICES_VERSION and context_of(request.messages)["terrain"]["class"] == "ascend"
+    result = evaluate(regulator, "rules", items, condition_contexts(items, 0, "N/A"))
+    regulator.close()
+    assert result["valid_rate"] == 1.0 and result["answers"][items[8].id]["instruction"] == {
+        "speed": "default", "level": "raise", "flippers": "raise", "smoothness": "default"}
+    assert len(list((tmp_path / "records").glob("*.json"))) > 0
+    replay = _rules_regulator(tmp_path, "replay")
+    assert evaluate(replay, "rules", items, condition_contexts(items, 0, "N/A")) == result
+    replay.close()
+    # the choices task's answers are keyed on the choice mapping too, the edit task's ids are untouched
+    assert result["model"] == f"{RulesClient(LlmSpec.from_config(CFG.llm)).model}-{SPEC.choices.digest()}"
+
+
+def test_a_missing_record_is_one_line_before_anything_is_asked(tmp_path) -> None:
+    items = read_labelled(EVAL_SET)[:3]
+    regulator = _rules_regulator(tmp_path, "replay")
+    with pytest.raises(InputError, match=r"bench=llm_eval: 9 of 9 answers of rules are not recorded in .*records "
+                                         r"\(first: item class-flat-01, instruction, key [0-9a-f]{64}\)"):
+        evaluate(regulator, "rules", items, condition_contexts(items, 0, "N/A"))
+    regulator.close()
+
+
+def test_the_committed_evaluation_replays_offline_to_the_committed_numbers(mlflow_db, tmp_path) -> None:
+    """The golden of bench=llm_eval: every answer (SmolLM2's included) from cache/llm_eval/, no runtime, no network."""
+    proc = run_cli("stage=bench", "bench=llm_eval", f"llm.cache.dir={tmp_path / 'cache'}", mlflow_uri=mlflow_db,
+                   out_dir=tmp_path / "job", env=offline_env())
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    got = json.loads((tmp_path / "job" / "llm_eval.json").read_text())
+    assert got == json.loads((REPO / "reports" / "llm_eval.json").read_text())
+
+
+def test_the_report_section_tabulates_each_answerer_beside_always_default(tmp_path) -> None:
+    from pipeline.report.sections import llm_eval
+
+    doc = json.loads((REPO / "reports" / "llm_eval.json").read_text())
+    tables = [body for kind, body in llm_eval(REPO / "reports" / "llm_eval.json").blocks if kind == "table"]
+    assert [row[0] for row in tables[0][1]] == list(doc["answerers"])
+    assert [row[3] for row in tables[0][1]] == [a["accuracy"] for a in doc["answerers"].values()]
+    assert tables[1][0][1] == "always default" and len(tables[1][1]) == len(doc["always_default"]["accuracy_per_kind"])
+    missing = llm_eval(tmp_path / "none.json")
+    assert missing.blocks == [("text", "Not run yet: `make llm-eval`.")]
