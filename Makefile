@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install run smoke report verify golden sensitivity test test-slow bench screenshots bench-episode bench-llm llm-eval local-llm
+.PHONY: install run smoke report verify golden sensitivity test test-slow bench screenshots bench-episode bench-llm llm-eval preferences local-llm local-llm-train
 
 # `make run EXP=smoke`: the same chain at CI scale (a few minutes).
 EXP ?=
@@ -28,7 +28,7 @@ $(STAMP): pyproject.toml
 # The main job: datagen → train → ablation → train_ppo → generalize → imu, the comparison multirun
 # (3 terrains × 7 controllers × 10 paired repeats), the adaptive episodes and the course again with SmolLM2
 # answering (llm=smollm2: replayed from cache/llm/; a miss needs `make local-llm`), an Optuna λ search per terrain,
-# then the report in reports/
+# the labelled-set evaluation and the preference experiment (not at EXP scale), then the report in reports/
 # with its ledger reports/runs.csv and exactly the LLM cache records its episodes used (cache/llm/).
 # The episodes record missing LLM answers (llm.cache.mode=record); verify and CI only replay.
 run: $(STAMP)
@@ -38,11 +38,23 @@ run: $(STAMP)
 	$(PY) -m pipeline stage=generalize llm=smollm2 llm.cache.mode=record $(XARG)
 	for t in $(SWEEP_TERRAINS); do \
 	  $(PY) -m pipeline +experiment=[sweep_optuna$(PLUS)] terrain=$$t hydra.sweeper.n_trials=$(TRIALS) || exit 1; done
+	$(if $(EXP),,$(MAKE) llm-eval LLM_EVAL_MODE=record && $(MAKE) preferences PREF_MODE=record)
 	$(PY) -m pipeline stage=report $(XARG)
 
-# Re-run every row of the committed ledger offline in strict replay; exit 2 unless every metric is identical.
+# Re-run every row of the committed ledger offline in strict replay; exit 2 unless every metric is identical. Then the
+# labelled-set evaluation and the preference experiment, replayed over a fresh cache of the committed records only,
+# must give the committed reports/llm_eval.json and reports/preferences.json byte for byte.
 verify: $(STAMP)
 	$(PY) -m pipeline stage=verify
+	rm -rf outputs/verify_llm
+	$(PY) -m pipeline stage=bench bench=llm_eval llm.cache.dir=outputs/verify_llm/cache hydra.run.dir=outputs/verify_llm/llm_eval
+	cmp outputs/verify_llm/llm_eval/llm_eval.json reports/llm_eval.json
+	$(PY) -m pipeline +experiment=preferences hydra/launcher=local_parallel llm.cache.dir=outputs/verify_llm/cache \
+	  hydra.sweep.dir=outputs/verify_llm/preferences/adaptive
+	$(PY) -m pipeline +experiment=preferences hydra/launcher=local_parallel controller=nmpc_freeze_only llm=rules \
+	  llm.cache.dir=outputs/verify_llm/cache hydra.sweep.dir=outputs/verify_llm/preferences/freeze_only
+	$(PY) -m pipeline stage=preferences preferences.root=outputs/verify_llm/preferences hydra.run.dir=outputs/verify_llm/table
+	cmp outputs/verify_llm/table/preferences.json reports/preferences.json
 
 # The CI golden (tests/golden/): the smoke chain's ledger and its LLM records, replayed by `make test`.
 golden: $(STAMP)
@@ -107,6 +119,22 @@ LLM_EVAL_MODE ?= replay
 llm-eval: $(STAMP)
 	$(PY) -m pipeline stage=bench bench=llm_eval llm.cache.mode=$(LLM_EVAL_MODE) hydra.run.dir=outputs/llm_eval
 	cp outputs/llm_eval/llm_eval.json reports/llm_eval.json
+
+# An operator preference in the closed loop (+experiment=preferences, ~15 min): the rule table and the fine-tuned
+# SmolLM2, then the freeze-only controller, under "hurry" and "fragile"; the contrasts into reports/preferences.json.
+# Replays cache/preferences/; PREF_MODE=record asks what is missing (SmolLM2's: needs make local-llm-train).
+PREF_MODE ?= replay
+preferences: $(STAMP)
+	rm -rf outputs/preferences
+	$(PY) -m pipeline +experiment=preferences hydra/launcher=local_parallel llm.cache.mode=$(PREF_MODE)
+	$(PY) -m pipeline +experiment=preferences hydra/launcher=local_parallel controller=nmpc_freeze_only llm=rules
+	$(PY) -m pipeline stage=preferences hydra.run.dir=outputs/preferences_table
+	cp outputs/preferences_table/preferences.json reports/preferences.json
+
+# Fine-tuning SmolLM2 for the choices task (llm=smollm2_ft, stage=train_llm, ~10 min) needs transformers in .venv and
+# the base GGUF of make local-llm; recording its answers too. Replay needs neither.
+local-llm-train: $(STAMP) $(LLM_STAMP)
+	$(PY) -m pip install -q --disable-pip-version-check -e '.[dev,llm-train]' --config-settings editable_mode=compat
 
 # The local language model behind llm=smollm2, for recording only (replay and CI need none of it): an environment
 # of its own, .venv-llm, with llama-cpp-python 0.3.38 built from source (8–12 min on 2 cores) and the wheel

@@ -13,6 +13,7 @@ defaults:
   - ablation: default
   - adapt: default
   - compare: default
+  - preferences: default
   - ppo: default
   - report: default
   - generalize: default

@@ -175,3 +175,54 @@ def test_the_report_section_tabulates_each_answerer_beside_always_default(tmp_pa
     assert tables[1][0][1] == "always default" and len(tables[1][1]) == len(doc["always_default"]["accuracy_per_kind"])
     missing = llm_eval(tmp_path / "none.json")
     assert missing.blocks == [("text", "Not run yet: `make llm-eval`.")]
+
+
+# ------------------------------------------------------------------- the model trained for the task (smollm2_ft)
+FT = config("controller=nmpc_adaptive", "llm=smollm2_ft")
+
+
+def test_the_training_set_follows_the_mix_and_the_label_table_and_is_seeded() -> None:
+    from pipeline.adapt.finetune import answer_of, training_set
+
+    spec = LlmSpec.from_config(FT.llm).finetune
+    examples = training_set(spec)
+    assert len(examples) == sum(spec.mix.values()) and examples == training_set(spec)
+    by_text = {}
+    for kind, phrases in spec.phrases.items():
+        by_text |= {p: kind for p in phrases}
+    for context, answer in examples:
+        text = context["instruction"]
+        kinds = [by_text[text]] if text in by_text else next(
+            [by_text[a], by_text[text[len(a) + 1:]]] for a in by_text if text.startswith(a + " ")
+            and text[len(a) + 1:] in by_text)
+        assert answer == answer_of(spec, *kinds), text
+    assert answer_of(spec, "ascend", "hurry") == {"speed": "raise", "level": "raise", "flippers": "raise",
+                                                  "smoothness": "default"}
+    other = LlmSpec.from_config(OmegaConf.merge(FT.llm, {"finetune": {"seed": 1}})).finetune
+    assert training_set(other) != examples and other.key() != spec.key()
+
+
+def test_no_evaluation_instruction_occurs_in_the_training_set_or_the_worked_examples() -> None:
+    from pipeline.adapt.finetune import training_set
+
+    evaluation = {i.instruction.lower() for i in read_labelled(EVAL_SET)}
+    trained = {c["instruction"].lower() for c, _ in training_set(LlmSpec.from_config(FT.llm).finetune)}
+    phrases = {p.lower() for ps in LlmSpec.from_config(FT.llm).finetune.phrases.values() for p in ps}
+    worked = {w.instruction.lower() for w in read_labelled(EXEMPLARS, complete=True)}
+    assert not evaluation & (trained | phrases | worked)
+    assert not any(e in t for e in evaluation for t in trained)  # nor inside a combined phrase
+
+
+def test_a_local_model_is_keyed_on_its_fine_tuning_and_needs_its_weights(tmp_path) -> None:
+    from pipeline.adapt.clients import model_id
+    from pipeline.adapt.finetune import LocalModelClient
+
+    llm = LlmSpec.from_config(FT.llm)
+    assert model_id(llm) == f"SmolLM2-135M-choices-ft-{llm.finetune.key()[:12]}"
+    faster = LlmSpec.from_config(OmegaConf.merge(FT.llm, {"finetune": {"lr": 2e-4}}))
+    assert model_id(faster) != model_id(llm)
+    with pytest.raises(ConfigError, match=r"llm.provider=local .* llm.finetune is missing"):
+        LlmSpec.from_config(OmegaConf.merge(CFG.llm, {"provider": "local"}))
+    empty = LlmSpec.from_config(OmegaConf.merge(FT.llm, {"finetune": {"store": str(tmp_path)}}))
+    with pytest.raises(ConfigError, match=r"no trained weights in .* stage=train_llm llm=smollm2_ft"):
+        LocalModelClient(model_id(empty), empty.finetune)

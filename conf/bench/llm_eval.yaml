@@ -15,3 +15,4 @@ bench:
     rules: {llm: rules}
     smollm2_generate_0shot: {llm: smollm2, overrides: {shots: 0, sampling: {max_tokens: 100}}}
     smollm2_generate_4shot: {llm: smollm2, overrides: {shots: 4, sampling: {max_tokens: 100}}}
+    smollm2_ft: {llm: smollm2_ft}   # trained for the task (stage=train_llm llm=smollm2_ft), answering in-process

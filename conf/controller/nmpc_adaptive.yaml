@@ -17,3 +17,7 @@ guidance:
   max_pitch_rad: 0.15  # and only while |pitch| ≤ this: no instruction mid-climb or mid-descent
   edits: true     # false: the instructions and freezes without the regulator (λ stays λ_0; attribution)
   schedule: []    # extra timed instructions, e.g. [{at_s: 4.0, text: "slow down, people ahead"}]
+  preference: null   # a key of `preferences`: the operator's preference, added to every class instruction
+  preferences:       # (+experiment=preferences: what the class does not say; the words a regulator must read)
+    hurry: "We are late: drive as fast as is safe."
+    fragile: "Fragile payload: avoid every shock."

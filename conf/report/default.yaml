@@ -42,3 +42,4 @@ sensitivity: ${paths.root}/reports/sensitivity
 regulators: [smollm2]
 bench_llm: ${paths.root}/reports/bench_llm.json
 llm_eval: ${paths.root}/reports/llm_eval.json   # make llm-eval: the choices task on the labelled set
+preferences: ${paths.root}/reports/preferences.json   # make preferences: an operator preference in the closed loop

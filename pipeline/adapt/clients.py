@@ -184,9 +184,11 @@ CLIENTS: dict[str, type] = {"dashscope": DashScopeClient, "openai": OpenAICompat
 
 
 def model_id(llm: LlmSpec, choices: ChoiceSet | None = None) -> str:
-    """The model name that goes into the cache key (the rule table's hash for ``rules``, and the choice
-    mapping's for its choices task)."""
-    return RulesClient(llm, choices).model if llm.provider == "rules" else llm.model
+    """The model name that goes into the cache key: with the rule table's hash for ``rules`` (and the choice
+    mapping's for its choices task), with the fine-tuning's for a ``local`` model."""
+    if llm.provider == "rules":
+        return RulesClient(llm, choices).model
+    return f"{llm.model}-{llm.finetune.key()[:12]}" if llm.provider == "local" else llm.model
 
 
 def _attempt(client: Client, request: LlmRequest, timeout_s: float) -> Completion:

@@ -28,6 +28,7 @@ from pipeline.params import INPUT_NAMES, STATE_NAMES, NmpcParams
 TEMPLATE_VERSION = "nmpc-edit-v2"
 TEMPLATES = {"full": TEMPLATE_VERSION, "compact": "nmpc-edit-compact-v1"}  # llm.template → version
 CHOICES_VERSION = "nmpc-choices-v1"  # the choices task's template
+CHOICES_BARE_VERSION = "nmpc-choices-bare-v1"  # the same without its system message (a model trained for the task)
 
 SYSTEM = """\
 You are the terrain-adaptation assistant of an articulated tracked robot (two tracks, a front and a \
@@ -92,10 +93,12 @@ def _choices_question(context: dict, now: dict[str, str]) -> str:
 
 
 def choices_messages(context: dict, now: dict[str, str],
-                     examples: list[tuple[dict, dict[str, str], dict[str, str]]] = ()) -> list[dict[str, str]]:
+                     examples: list[tuple[dict, dict[str, str], dict[str, str]]] = (),
+                     system: bool = True) -> list[dict[str, str]]:
     """``nmpc-choices-v1``: the system message, then per worked example (context, its current choices, its
-    answer) a question and the answer, then the question for ``context`` (``now``: λ_{t−1} as choices)."""
-    messages = [{"role": "system", "content": CHOICES_SYSTEM}]
+    answer) a question and the answer, then the question for ``context`` (``now``: λ_{t−1} as choices).
+    ``system=False`` (``nmpc-choices-bare-v1``): the same without the system message."""
+    messages = [{"role": "system", "content": CHOICES_SYSTEM}] if system else []
     for example, example_now, answer in examples:
         messages += [{"role": "user", "content": _choices_question(example, example_now)},
                      {"role": "assistant", "content": json.dumps(answer)}]

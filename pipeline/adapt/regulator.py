@@ -15,6 +15,7 @@ from pipeline.adapt.completion import Client, Completion, LlmError, LlmRequest
 from pipeline.adapt.gate import EditableSet, extract_edits, guarded_update, has_json_object
 from pipeline.adapt.labelled import read_labelled
 from pipeline.adapt.prompt import (
+    CHOICES_BARE_VERSION,
     CHOICES_VERSION,
     TEMPLATES,
     TerrainSummary,
@@ -33,7 +34,12 @@ log = logging.getLogger(__name__)
 
 def make_client(llm: LlmSpec, log_dir: Path | None = None, choices: ChoiceSet | None = None) -> Client:
     """The provider's client; with ``llm.server``, a managed local server first (its log in ``log_dir``,
-    default the working directory). The rule table answers the choices task through ``choices``."""
+    default the working directory). The rule table answers the choices task through ``choices``; a ``local``
+    model from its fine-tuned weights, in-process."""
+    if llm.provider == "local":
+        from pipeline.adapt.finetune import LocalModelClient  # torch and transformers: a recording run only
+
+        return LocalModelClient(model_id(llm), llm.finetune)
     if llm.server is not None:
         from pipeline.adapt.server import ManagedClient  # only a recording run starts a server
 
@@ -87,8 +93,10 @@ class LanguageRegulator:
 
     def choices_request(self, context: dict) -> LlmRequest:
         """The choices task's request for ``context`` (``prompt.choices_context``), worked examples first."""
-        messages = choices_messages(context, self.now(context["active_parameters"]), self.examples)
-        return LlmRequest(self.llm.provider, self.model, CHOICES_VERSION, messages, self.sampling)
+        system = self.llm.system_message
+        messages = choices_messages(context, self.now(context["active_parameters"]), self.examples, system)
+        return LlmRequest(self.llm.provider, self.model, CHOICES_VERSION if system else CHOICES_BARE_VERSION,
+                          messages, self.sampling)
 
     def ask(self, request: LlmRequest) -> tuple[Completion, str, bool]:
         """(completion, key, from the cache) through the cache; an ``LlmError`` when there is no answer."""

@@ -6,22 +6,27 @@ server). ``stages/`` builds them from the config once; the controller, the regul
 server read no config.
 """
 
-from dataclasses import dataclass, field, replace
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
-from pipeline.adapt.choices import ChoiceSet
+from pipeline.adapt.choices import GROUPS, OPTIONS, ChoiceSet
 from pipeline.adapt.completion import SAMPLING_KEYS
 from pipeline.adapt.gate import EditableSet
 from pipeline.errors import ConfigError
 from pipeline.params import NmpcParams
 
-PROVIDERS = ("dashscope", "openai", "rules")  # the clients of ``clients.CLIENTS``
+PROVIDERS = ("dashscope", "openai", "rules", "local")  # ``clients.CLIENTS`` and the fine-tuned ``local`` model
 TASKS = ("edit", "choices")  # llm.task: numeric edits of λ (the paper's), or a choice per group (choices.py)
 
 CLASSES = ("flat", "ascend", "descend")  # the terrain classes an instruction is issued for
+PREFERENCES = ("hurry", "fragile", "level", "energy")  # the operator preferences a fine-tuned model learns
+KINDS = (*CLASSES, *PREFERENCES, "none")  # the kinds of training phrase (``llm.finetune.phrases``)
+MIX = ("class", "preference", "combined", "none")  # the four parts of its training set
 
 
 @dataclass(frozen=True)
@@ -44,9 +49,10 @@ class PromptSpec:
 
 @dataclass(frozen=True)
 class GuidanceSpec:
-    """The operator's instructions: one per terrain class (``on_class``), issued at t = 0 and when a new
-    class persists ``hold_cycles`` cycles, never while |pitch| > ``max_pitch_rad``; timed extras
-    (``schedule``: (t, text), sorted); ``edits: false`` issues them without asking the regulator."""
+    """The operator's instructions: one per terrain class (``on_class``, followed by the operator's
+    ``preference`` where one is chosen), issued at t = 0 and when a new class persists ``hold_cycles``
+    cycles, never while |pitch| > ``max_pitch_rad``; timed extras (``schedule``: (t, text), sorted);
+    ``edits: false`` issues them without asking the regulator."""
 
     on_class: dict[str, str]
     schedule: tuple[tuple[float, str], ...]
@@ -60,7 +66,12 @@ class GuidanceSpec:
         missing = set(CLASSES) - set(guidance.on_class)
         if missing:
             raise ConfigError(f"controller.guidance.on_class: no instruction for {sorted(missing)}")
-        return cls({c: str(guidance.on_class[c]) for c in CLASSES},
+        preference = guidance.get("preference")
+        if preference is not None and preference not in guidance.preferences:
+            raise ConfigError(f"controller.guidance.preference={preference!r}: one of "
+                              f"{', '.join(guidance.preferences)} (controller.guidance.preferences) or null")
+        extra = f" {guidance.preferences[preference]}" if preference is not None else ""
+        return cls({c: f"{guidance.on_class[c]}{extra}" for c in CLASSES},
                    tuple(sorted((float(e.at_s), str(e.text)) for e in guidance.schedule)),
                    int(guidance.hold_cycles), float(guidance.max_pitch_rad), bool(guidance.edits))
 
@@ -122,6 +133,53 @@ class ServerSpec:
 
 
 @dataclass(frozen=True)
+class FinetuneSpec:
+    """``llm.finetune``: the base GGUF (found as ``llm=smollm2``'s server finds it), the store, the recorded
+    contexts, how many examples of each part (``mix``), the optimisation and the label table with its phrases."""
+
+    base: ServerSpec
+    store: Path
+    contexts: Path
+    mix: dict[str, int]
+    epochs: int
+    batch_size: int
+    lr: float
+    seed: int
+    threads: int
+    labels: dict[str, dict[str, str]]
+    phrases: dict[str, tuple[str, ...]]
+
+    @classmethod
+    def from_config(cls, ft: DictConfig) -> "FinetuneSpec":
+        """``ft``: ``llm.finetune``."""
+        plain = OmegaConf.to_container(ft, resolve=True)
+        for name in ("labels", "phrases"):
+            if set(plain[name]) != set(KINDS):
+                raise ConfigError(f"llm.finetune.{name}: one entry per kind ({', '.join(KINDS)})")
+        for kind, label in plain["labels"].items():
+            if bad := {g: o for g, o in label.items() if g not in GROUPS or o not in OPTIONS}:
+                raise ConfigError(f"llm.finetune.labels.{kind}: {bad} (groups {', '.join(GROUPS)}; "
+                                  f"options {', '.join(OPTIONS)})")
+        if set(plain["mix"]) != set(MIX) or min(plain["mix"].values()) < 0:
+            raise ConfigError(f"llm.finetune.mix: a count ≥ 0 for each of {', '.join(MIX)}")
+        return cls(ServerSpec.from_config(ft.base), Path(plain["store"]), Path(plain["contexts"]),
+                   {k: int(plain["mix"][k]) for k in MIX}, int(plain["epochs"]), int(plain["batch_size"]),
+                   float(plain["lr"]), int(plain["seed"]), int(plain["threads"]),
+                   {k: dict(v) for k, v in plain["labels"].items()},
+                   {k: tuple(v) for k, v in plain["phrases"].items()})
+
+    def key(self) -> str:
+        """The hash of what makes the weights: the base file, the data, the optimisation (not the store)."""
+        doc = {k: v for k, v in asdict(self).items() if k not in ("store", "base", "contexts")}
+        doc |= {"base_sha256": self.base.sha256, "contexts": json.loads(self.contexts.read_text())}
+        return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
+
+    @property
+    def entry(self) -> Path:
+        return self.store / self.key()[:16]
+
+
+@dataclass(frozen=True)
 class CacheSpec:
     """Where answers are looked up and how (``cache.py``): the local store, the mode, the committed records."""
 
@@ -139,10 +197,11 @@ class CacheSpec:
 class LlmSpec:
     """The regulator's LLM (eq. 15b): the provider and model, where its key lives (an environment variable's
     name, never the key), its URL, the task (``edit``: numbers, in the prompt ``template``; ``choices``: a
-    word per group, ``shots`` worked examples first, taken in order from the ``exemplars`` file), whether the
-    answer's JSON Schema is sent, the sampling settings that reach the provider and the cache key, the
-    per-attempt timeout, retries with backoff and the overall deadline, the rule table (``rules`` only), a
-    managed local server and the cache."""
+    word per group, ``shots`` worked examples first, taken in order from the ``exemplars`` file, after the
+    task's system message unless ``system_message`` is false), whether the answer's JSON Schema is sent, the
+    sampling settings that reach the provider and the cache key, the per-attempt timeout, retries with
+    backoff and the overall deadline, the rule table (``rules`` only), a managed local server, the
+    fine-tuning that makes a ``local`` model's weights, and the cache."""
 
     provider: str
     model: str
@@ -152,6 +211,7 @@ class LlmSpec:
     template: str
     shots: int
     exemplars: Path | None
+    system_message: bool
     schema: bool
     sampling: dict[str, Any]
     timeout_s: float
@@ -161,6 +221,7 @@ class LlmSpec:
     cache: CacheSpec
     rules: tuple[dict, ...] = ()
     server: ServerSpec | None = None
+    finetune: FinetuneSpec | None = None
 
     @classmethod
     def from_config(cls, llm: DictConfig) -> "LlmSpec":
@@ -176,6 +237,8 @@ class LlmSpec:
             raise ConfigError(f"llm.task={task!r}: one of {', '.join(TASKS)}")
         if shots < 0 or (shots and task != "choices"):
             raise ConfigError(f"llm.shots={shots}: worked examples are a choices task's (llm.task=choices), ≥ 0")
+        if llm.provider == "local" and not llm.get("finetune"):
+            raise ConfigError("llm.provider=local answers from fine-tuned weights: llm.finetune is missing")
         if shots and not llm.get("exemplars"):
             raise ConfigError(f"llm.shots={shots}: llm.exemplars names no file to take them from")
         rules = tuple(_plain(llm.get("rules")) or ())
@@ -185,10 +248,12 @@ class LlmSpec:
                 raise ConfigError(f"llm.rules[{i}]: missing {sorted(missing)}")
         return cls(str(llm.provider), str(llm.model), str(llm.api_key_env) if llm.get("api_key_env") else None,
                    str(llm.base_url) if llm.get("base_url") else None, task, str(llm.get("template", "full")),
-                   shots, Path(llm.exemplars) if llm.get("exemplars") else None, bool(llm.get("schema", False)),
-                   sampling, float(llm.timeout_s), int(llm.max_retries), float(llm.backoff_s),
-                   float(llm.deadline_s), CacheSpec.from_config(llm.cache), rules,
-                   ServerSpec.from_config(llm.server) if llm.get("server") else None)
+                   shots, Path(llm.exemplars) if llm.get("exemplars") else None,
+                   bool(llm.get("system_message", True)), bool(llm.get("schema", False)), sampling,
+                   float(llm.timeout_s), int(llm.max_retries), float(llm.backoff_s), float(llm.deadline_s),
+                   CacheSpec.from_config(llm.cache), rules,
+                   ServerSpec.from_config(llm.server) if llm.get("server") else None,
+                   FinetuneSpec.from_config(llm.finetune) if llm.get("finetune") else None)
 
     def at(self, base_url: str) -> "LlmSpec":
         """The same LLM behind another URL (a managed server's, once it listens)."""

@@ -233,3 +233,37 @@ def regulator_statistics(runs: pd.DataFrame, scales: dict[str, float], resamples
     ``reference`` and of the other regulator over every row."""
     others = [m for m in dict.fromkeys(runs.method) if m not in (reference, "nmpc_fixed", "nmpc_freeze_only")]
     return statistics(runs, scales, resamples, seed, ours=others[0] if others else reference, reference=reference)
+
+
+CONTRASTS = {"time_to_goal_s": "time to goal (s)", "shock_physical": "shock (physical)",
+             "aggregate_physical": "physical aggregate"}
+
+
+def preference_contrasts(runs: pd.DataFrame, scales: dict[str, float], resamples: int, seed: int,
+                         faster: str = "hurry", gentler: str = "fragile") -> dict:
+    """Per answerer (``runs.answerer``): the paired differences between its episodes under two operator
+    preferences (``runs.preference``) on the same (terrain, repeat). Time to goal as ``faster`` − ``gentler``
+    (negative: the hurried robot arrives sooner), the shock and the physical aggregate as ``gentler`` −
+    ``faster`` (negative: the careful robot is gentler), each a mean with its 90 % paired-bootstrap interval,
+    terrains as strata. An answerer *follows* the words when both the time and the shock intervals lie below
+    zero. A pair where either run missed the goal has no time difference and is left out of that one."""
+    runs = runs.assign(**pd.DataFrame([physical_terms(r, scales) for r in runs.to_dict("records")],
+                                      index=runs.index))
+    out = {}
+    for answerer, group in runs.groupby("answerer", sort=False):
+        a = group[group.preference == faster].set_index(["terrain", "repeat"])
+        b = group[group.preference == gentler].set_index(["terrain", "repeat"])
+        keys = [k for k in a.index if k in b.index]
+        a, b = a.loc[keys], b.loc[keys]
+        result = {"pairs": len(keys)}
+        for column in CONTRASTS:
+            diff = (a[column] - b[column] if column == "time_to_goal_s" else b[column] - a[column]).to_numpy(float)
+            keep = np.isfinite(diff)
+            strata = np.array([k[0] for k, ok in zip(keys, keep, strict=True) if ok])
+            idx = resample_indices(strata, resamples, seed)
+            result[column] = mean_with_interval(diff[keep], idx) if keep.any() else {"mean": None, "ci90": None,
+                                                                                     "n": 0}
+        result["follows"] = all(result[c]["ci90"] is not None and result[c]["ci90"][1] < 0
+                                for c in ("time_to_goal_s", "shock_physical"))
+        out[str(answerer)] = result
+    return out

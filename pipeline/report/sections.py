@@ -589,3 +589,27 @@ def llm_eval(path: Path) -> Section:
             [[k, baseline["accuracy_per_kind"][k], *(a["accuracy_per_kind"][k] for a in answerers.values())]
              for k in kinds])
     return s
+
+
+def preferences(path: Path) -> Section:
+    """Who follows the operator's words in the closed loop (``make preferences``' ``preferences.json``,
+    committed): per answerer the paired contrasts between the two preferences, and whether both the time
+    to goal and the shock moved as asked with their intervals excluding zero."""
+    s = Section("An operator preference in the closed loop")
+    if not path.exists():
+        return _missing(s, "make preferences")
+    doc = json.loads(path.read_text())
+    faster, gentler = doc["contrast"]
+    s.text(f"The adaptive NMPC with every class instruction followed by “{doc['preferences'][faster]}” "
+           f"({faster}) or “{doc['preferences'][gentler]}” ({gentler}), on the comparison's terrains and paired "
+           f"repeats. Time to goal is {faster} − {gentler}, shock and aggregate {gentler} − {faster}: negative "
+           f"where the words were followed. {doc['interval']}. An answerer follows the instruction when both "
+           f"the time and the shock intervals lie below zero.")
+
+    def cell(c: dict) -> str:
+        return "–" if c["mean"] is None else f"{c['mean']:+.3g} [{c['ci90'][0]:+.3g}, {c['ci90'][1]:+.3g}] (n={c['n']})"
+
+    s.table(["answerer", "pairs", "time to goal (s)", "shock (physical)", "physical aggregate", "follows"],
+            [[name, a["pairs"], cell(a["time_to_goal_s"]), cell(a["shock_physical"]), cell(a["aggregate_physical"]),
+              a["follows"]] for name, a in doc["answerers"].items()])
+    return s

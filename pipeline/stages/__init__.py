@@ -33,6 +33,8 @@ STAGES: dict[str, str] = {
     "ablation": "pipeline.stages.ablation",
     "compare": "pipeline.stages.compare",
     "train_ppo": "pipeline.stages.train_ppo",
+    "train_llm": "pipeline.stages.train_llm",
+    "preferences": "pipeline.stages.preferences",
     "generalize": "pipeline.stages.generalize",
     "report": "pipeline.stages.report",
     "verify": "pipeline.stages.verify",

@@ -160,7 +160,8 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
                                            {n: span(ledger_numbers(rows, section="regulators", llm=n)) for n in others},
                                            Path(cfg.report.llm_records),
                                            Path(cfg.report.bench_llm)),
-                report_sections.llm_eval(Path(cfg.report.llm_eval))]
+                report_sections.llm_eval(Path(cfg.report.llm_eval)),
+                report_sections.preferences(Path(cfg.report.preferences))]
     now = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
     intro = Section("About this report")
     intro.text(f"Generated {now} from commit `{_commit()}` by `python -m pipeline stage=report` "
