@@ -36,7 +36,7 @@ def _runs(answerer: str, time_gap: float, shock_gap: float, rng: np.random.Gener
             for preference, dt, ds in (("hurry", 0.0, 0.0), ("fragile", time_gap, shock_gap)):
                 noise = 0.01 * rng.standard_normal()
                 rows.append({**base, "max_abs_ax": base["max_abs_ax"] + ds + noise,
-                             "max_abs_az": base["max_abs_az"] + ds, "time_to_goal_s": t + dt + noise,
+                             "max_abs_az": base["max_abs_az"] + ds, "time_to_goal_s": t + dt + noise, "success": True,
                              "answerer": answerer, "preference": preference, "terrain": terrain, "repeat": repeat})
     return rows
 
@@ -55,9 +55,10 @@ def test_an_answerer_follows_only_when_time_falls_under_hurry_and_shock_under_fr
 
 def test_a_pair_that_missed_the_goal_has_no_time_difference() -> None:
     rows = _runs("a", 2.0, -1.0, np.random.default_rng(1))
-    rows[0]["time_to_goal_s"] = float("nan")  # block, repeat 0, hurry: did not arrive
+    rows[0] |= {"time_to_goal_s": float("nan"), "success": False}  # block, repeat 0, hurry: did not arrive
     out = preference_contrasts(pd.DataFrame(rows), SCALES, 200, 0)["a"]
     assert out["time_to_goal_s"]["n"] == 29 and out["shock_physical"]["n"] == 30
+    assert out["reached_goal"] == {"hurry": 29, "fragile": 30}
 
 
 def test_the_report_section_names_who_follows(tmp_path) -> None:

@@ -13,7 +13,6 @@ training nor torch.
 """
 
 import json
-import logging
 import shutil
 import time
 from dataclasses import asdict
@@ -29,7 +28,6 @@ from pipeline.adapt.specs import CLASSES, MIX, PREFERENCES, FinetuneSpec
 from pipeline.errors import ConfigError, InputError
 from pipeline.results import replace_dir
 
-log = logging.getLogger(__name__)
 
 def answer_of(spec: FinetuneSpec, *kinds: str) -> dict[str, str]:
     """The label table read for a phrase of ``kinds`` (later kinds override earlier ones)."""

@@ -162,7 +162,10 @@ class FinetuneSpec:
                                   f"options {', '.join(OPTIONS)})")
         if set(plain["mix"]) != set(MIX) or min(plain["mix"].values()) < 0:
             raise ConfigError(f"llm.finetune.mix: a count ≥ 0 for each of {', '.join(MIX)}")
-        return cls(ServerSpec.from_config(ft.base), Path(plain["store"]), Path(plain["contexts"]),
+        base = plain["base"]  # where the GGUF is found, as a server of llm=smollm2 finds it (server.probe)
+        server = ServerSpec(str(base["python"]), "llama_cpp.server", str(base["model_package"]),
+                            str(base["model_file"]), None, str(base["sha256"]), 0, 0.0, 0.0)
+        return cls(server, Path(plain["store"]), Path(plain["contexts"]),
                    {k: int(plain["mix"][k]) for k in MIX}, int(plain["epochs"]), int(plain["batch_size"]),
                    float(plain["lr"]), int(plain["seed"]), int(plain["threads"]),
                    {k: dict(v) for k, v in plain["labels"].items()},

@@ -27,6 +27,7 @@ from pipeline.adapt.labelled import LabelledItem, read_labelled
 from pipeline.adapt.regulator import LanguageRegulator
 from pipeline.adapt.specs import AdaptationSpec, LlmSpec
 from pipeline.errors import ConfigError, InputError
+from pipeline.progress import Progress
 from pipeline.results import atomic_path
 
 Row = tuple[str, float | int | str, str]
@@ -96,14 +97,16 @@ def evaluate(regulator: LanguageRegulator, name: str, items: list[LabelledItem],
     out: dict = {"model": regulator.model, "shots": regulator.llm.shots, "items": len(items)}
     answers: dict[str, list[dict[str, str] | None]] = {}
     calls = []
-    for c in CONDITIONS:
-        answers[c] = []
-        for item, request in zip(items, requests[c], strict=True):
-            completion, key, _ = regulator.ask(request)
-            answers[c].append(parse(completion.text)[0])
-            # rounded as a record stores it: a recording run and its replay report the same latency
-            calls.append({"condition": c, "id": item.id, "key": key, "latency_s": round(completion.latency_s, 4),
-                          **completion.usage})
+    with Progress(len(items) * len(CONDITIONS), f"llm_eval {name}", "answer") as progress:
+        for c in CONDITIONS:
+            answers[c] = []
+            for item, request in zip(items, requests[c], strict=True):
+                completion, key, _ = regulator.ask(request)
+                progress.update()
+                answers[c].append(parse(completion.text)[0])
+                # rounded as a record stores it: a recording run and its replay report the same latency
+                calls.append({"condition": c, "id": item.id, "key": key,
+                              "latency_s": round(completion.latency_s, 4), **completion.usage})
     if regulator.cache.mode in ("record", "refresh"):  # the answers this set used, as committed records
         regulator.cache.export(keys=[call["key"] for call in calls])
     given = answers["instruction"]

@@ -246,7 +246,8 @@ def preference_contrasts(runs: pd.DataFrame, scales: dict[str, float], resamples
     (negative: the hurried robot arrives sooner), the shock and the physical aggregate as ``gentler`` −
     ``faster`` (negative: the careful robot is gentler), each a mean with its 90 % paired-bootstrap interval,
     terrains as strata. An answerer *follows* the words when both the time and the shock intervals lie below
-    zero. A pair where either run missed the goal has no time difference and is left out of that one."""
+    zero. A pair where either run missed the goal has no time difference and is left out of that one; how
+    many runs under each preference reached it is reported beside (a robot that stalls is gentle too)."""
     runs = runs.assign(**pd.DataFrame([physical_terms(r, scales) for r in runs.to_dict("records")],
                                       index=runs.index))
     out = {}
@@ -255,7 +256,8 @@ def preference_contrasts(runs: pd.DataFrame, scales: dict[str, float], resamples
         b = group[group.preference == gentler].set_index(["terrain", "repeat"])
         keys = [k for k in a.index if k in b.index]
         a, b = a.loc[keys], b.loc[keys]
-        result = {"pairs": len(keys)}
+        result = {"pairs": len(keys), "reached_goal": {faster: int(a.success.astype(bool).sum()),
+                                                        gentler: int(b.success.astype(bool).sum())}}
         for column in CONTRASTS:
             diff = (a[column] - b[column] if column == "time_to_goal_s" else b[column] - a[column]).to_numpy(float)
             keep = np.isfinite(diff)

@@ -609,7 +609,9 @@ def preferences(path: Path) -> Section:
     def cell(c: dict) -> str:
         return "–" if c["mean"] is None else f"{c['mean']:+.3g} [{c['ci90'][0]:+.3g}, {c['ci90'][1]:+.3g}] (n={c['n']})"
 
-    s.table(["answerer", "pairs", "time to goal (s)", "shock (physical)", "physical aggregate", "follows"],
-            [[name, a["pairs"], cell(a["time_to_goal_s"]), cell(a["shock_physical"]), cell(a["aggregate_physical"]),
-              a["follows"]] for name, a in doc["answerers"].items()])
+    s.table(["answerer", "pairs", f"reached the goal ({faster} / {gentler})", "time to goal (s)", "shock (physical)",
+             "physical aggregate", "follows"],
+            [[name, a["pairs"], f"{a['reached_goal'][faster]} / {a['reached_goal'][gentler]}",
+              cell(a["time_to_goal_s"]), cell(a["shock_physical"]), cell(a["aggregate_physical"]), a["follows"]]
+             for name, a in doc["answerers"].items()])
     return s

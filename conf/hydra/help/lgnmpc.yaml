@@ -13,12 +13,14 @@ footer: |
     train       fit the terrain-conditioned kinematics model with the control-aware loss (eq. 9–12)
     ablation    the loss ablation, Types 1–3 (Table I, Figs. 4–5)
     train_ppo   the PPO baseline's policy
+    train_llm   SmolLM2 fine-tuned for the choices task (llm=smollm2_ft)
     generalize  the multi-height course (Fig. 7)
     compare     Table II from a control multirun (+experiment=compare)
+    preferences an operator preference's contrasts per answerer (+experiment=preferences)
     imu         real-log IMU analysis (pitch, vibration)
     report      reports/: Markdown, HTML, figures, comparison.json and the ledger runs.csv
     verify      re-run the ledger's rows offline; exit 2 unless every number is identical
-    bench       a benchmark (bench=startup|nmpc|sim|train|datagen|imu|cache): table + metrics.json
+    bench       a benchmark (bench=startup|nmpc|sim|train|datagen|imu|cache|llm|llm_eval|episode): table + metrics.json
     all         datagen → train → ablation → train_ppo → generalize → imu (make run adds the rest)
 
   examples:
