@@ -119,7 +119,8 @@ def test_every_provider_a_spec_accepts_has_a_client() -> None:
     from pipeline.adapt.clients import CLIENTS
     from pipeline.adapt.specs import PROVIDERS
 
-    assert tuple(CLIENTS) == PROVIDERS
+    # the fine-tuned ``local`` model answers in-process: make_client builds it (test_llm_eval)
+    assert (*CLIENTS, "local") == PROVIDERS
 
 
 def test_only_allow_listed_sampling_parameters() -> None:

@@ -215,7 +215,7 @@ def test_no_evaluation_instruction_occurs_in_the_training_set_or_the_worked_exam
 
 def test_a_local_model_is_keyed_on_its_fine_tuning_and_needs_its_weights(tmp_path) -> None:
     from pipeline.adapt.clients import model_id
-    from pipeline.adapt.finetune import LocalModelClient
+    from pipeline.adapt.regulator import make_client
 
     llm = LlmSpec.from_config(FT.llm)
     assert model_id(llm) == f"SmolLM2-135M-choices-ft-{llm.finetune.key()[:12]}"
@@ -225,4 +225,4 @@ def test_a_local_model_is_keyed_on_its_fine_tuning_and_needs_its_weights(tmp_pat
         LlmSpec.from_config(OmegaConf.merge(CFG.llm, {"provider": "local"}))
     empty = LlmSpec.from_config(OmegaConf.merge(FT.llm, {"finetune": {"store": str(tmp_path)}}))
     with pytest.raises(ConfigError, match=r"no trained weights in .* stage=train_llm llm=smollm2_ft"):
-        LocalModelClient(model_id(empty), empty.finetune)
+        make_client(empty)  # the provider's client: the fine-tuned weights, in-process

@@ -67,8 +67,9 @@ def record(metrics: dict[str, object], out_dir: Path, run: MlflowRun) -> dict[st
 
 def check_job(cfg: DictConfig) -> None:
     """What a job's config must satisfy before any run is opened, or one line naming the key: the plain
-    checks (``checks.check``), then the typed specs of the simulator, the robot and the terrain, and of the
-    NMPC the config holds (``NmpcSpec``: the solver's options, the horizon, the bounds), whichever stage runs."""
+    checks (``checks.check``), then the typed specs of the simulator, the robot and the terrain, of the
+    NMPC the config holds (``NmpcSpec``: the solver's options, the horizon, the bounds) and of its LLM
+    (``LlmSpec``: provider, task, sampling), whichever stage runs."""
     check(cfg)
     SimSpec.from_config(cfg.sim)
     RobotSpec.from_config(cfg.robot)
@@ -77,6 +78,10 @@ def check_job(cfg: DictConfig) -> None:
         from pipeline.control.specs import NmpcSpec
 
         NmpcSpec.from_config(cfg)
+    if OmegaConf.select(cfg, "llm", default=None) is not None:
+        from pipeline.adapt.specs import LlmSpec
+
+        LlmSpec.from_config(cfg.llm)  # an unknown llm.task or provider before a store is built or an episode runs
     if "imu" in (OmegaConf.select(cfg, "stage.stages", default=None) or [cfg.stage.name]):
         _check_shared_log(cfg)
 
