@@ -96,6 +96,17 @@ def probe(server: ServerSpec) -> tuple[str, Path]:
     return f"llama-cpp-python {found['version']}", model
 
 
+def pinned_model(server: ServerSpec, key: str) -> tuple[str, Path, str]:
+    """(runtime, the model file, its SHA-256) as ``probe`` finds them; a file that is not the one pinned in
+    ``server.sha256`` is a ``ConfigError`` naming the config ``key`` that pins it."""
+    runtime, model = probe(server)
+    sha = sha256_of(model)
+    if server.sha256 and sha != server.sha256:
+        raise ConfigError(f"{key}: {model} has SHA-256 {sha}, not the pinned {server.sha256} "
+                          "(another model file would answer under the same cache key's model name)")
+    return runtime, model, sha
+
+
 def server_python(server: ServerSpec) -> str:
     return server.python or sys.executable
 
@@ -190,11 +201,7 @@ class ManagedClient:
         server = llm.server
         if server is None:
             raise ConfigError(f"llm={llm.model}: no llm.server to start")
-        runtime, model = probe(server)
-        sha = sha256_of(model)
-        if server.sha256 and sha != server.sha256:
-            raise ConfigError(f"llm.server.sha256: {model} has SHA-256 {sha}, not the pinned {server.sha256} "
-                              "(another model file would answer under the same cache key's model name)")
+        runtime, model, sha = pinned_model(server, "llm.server.sha256")
         self.model = llm.model
         self.runtime = {"model_file": model.name, "model_sha256": sha, "runtime": runtime,
                         **{f"server.{k}": str(v) for k, v in server.args.items()}}

@@ -564,8 +564,6 @@ def _recorded_answers(s: Section, name: str, jobs: list[str], records: Path, ben
         _quote(s, *quoted)
 
 
-
-
 def llm_eval(path: Path) -> Section:
     """The choices task on the labelled set (``bench=llm_eval``'s ``llm_eval.json``, committed): per answerer
     the valid rate, accuracy with the instruction, under a shuffled and a content-free one, how often the

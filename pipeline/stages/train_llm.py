@@ -13,7 +13,7 @@ from omegaconf import DictConfig
 
 from pipeline.adapt.finetune import finetune, training_set
 from pipeline.adapt.regulator import LanguageRegulator
-from pipeline.adapt.server import probe, sha256_of
+from pipeline.adapt.server import pinned_model
 from pipeline.adapt.specs import AdaptationSpec, LlmSpec
 from pipeline.errors import ConfigError
 from pipeline.results import Scalar
@@ -27,9 +27,7 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
                           f"not llm.provider={llm.provider!r} with task {llm.task!r}")
     spec = llm.finetune
     if not (spec.entry / "train.json").exists():
-        _, base = probe(spec.base)
-        if spec.base.sha256 and (sha := sha256_of(base)) != spec.base.sha256:
-            raise ConfigError(f"llm.finetune.base.sha256: {base} has SHA-256 {sha}, not the pinned {spec.base.sha256}")
+        _, base, _ = pinned_model(spec.base, "llm.finetune.base.sha256")
         adapt = AdaptationSpec.from_config(cfg)
         asker = LanguageRegulator(llm, adapt.editable, adapt.choices, float(cfg.sim.control_dt),
                                   float(cfg.controller.terminal_scale), out_dir)
