@@ -31,3 +31,5 @@ tracking:
 report:
   dir: ${paths.root}/outputs/report_smoke   # the committed reports/ come from the full chain only
   llm_records: ${report.dir}/llm            # its LLM records beside it (`make golden` copies both to tests/golden/)
+preferences:
+  root: ${paths.root}/outputs/preferences_smoke   # the chain's one preference episode (make golden's), apart from the paper's

@@ -207,6 +207,7 @@ class Update:
     terrain: dict
     key: str = ""
     cached: bool = False
+    calibration_key: str = ""  # llm.decode=score with llm.calibrate: the content-free scoring's key
     response: str = ""
     edits: dict[str, float] = field(default_factory=dict)
     dropped: list[tuple[str, str]] = field(default_factory=list)
@@ -257,7 +258,7 @@ def answer_counts(updates: Sequence[Update]) -> dict[str, int]:
 
 def llm_keys(job_dir: Path) -> list[str]:
     """The LLM cache keys a job's regulator passes used, in call order (an unasked pass has none)."""
-    return [u.key for u in read_updates(job_dir) if u.key]
+    return [k for u in read_updates(job_dir) for k in (u.key, u.calibration_key) if k]
 
 
 def headline_keys(keys: list[str], patterns: list[str]) -> list[str]:

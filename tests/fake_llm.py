@@ -6,6 +6,11 @@ adds a Retry-After header), ``("sleep", seconds, content)``, ``("raw", body)`` (
 ``("trickle", bytes_per_second, content)`` (the answer a byte at a time) and ``("echo",)`` (an answer
 quoting the request's Authorization header). ``content`` may be a callable of the request's messages.
 Every request is kept in ``requests`` (path, headers, body) for assertions.
+
+``/v1/completions`` answers as llama.cpp's server does a scoring request (one token decoded, its option
+forced by ``logit_bias``, ``logprobs``): the token is the biased one and its log-probability
+``scorer(prompt, token)``; a ``tokens`` entry maps an option to what is decoded instead (a model for which it
+is not one token).
 """
 
 import json
@@ -15,6 +20,11 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 DASHSCOPE_PATH = "/api/v1/services/aigc/text-generation/generation"
 OPENAI_PATH = "/v1/chat/completions"
+COMPLETIONS_PATH = "/v1/completions"
+
+
+def default_scorer(prompt: str, token: str) -> float:
+    return -1.0 if token == "default" else -3.0
 
 
 class FakeLlm:
@@ -22,6 +32,7 @@ class FakeLlm:
         self.script: list[tuple] = []
         self.default = default
         self.requests: list[dict] = []
+        self.scorer, self.tokens = default_scorer, {}
         self._lock = threading.Lock()
         fake = self
 
@@ -61,6 +72,8 @@ class FakeLlm:
 
     def _answer(self, handler: BaseHTTPRequestHandler, behaviour: tuple, body: dict) -> None:
         kind = behaviour[0]
+        if handler.path.endswith(COMPLETIONS_PATH) and kind == "ok":
+            return self._send(handler, 200, json.dumps(self._scored(body)).encode())
         openai = handler.path.endswith("/chat/completions")
         messages = body["messages"] if openai else body["input"]["messages"]
         if kind == "sleep":
@@ -78,6 +91,16 @@ class FakeLlm:
             return self._trickle(handler, behaviour[1], json.dumps(self._document(openai, body, messages,
                                                                                   behaviour[2])).encode())
         self._send(handler, 200, json.dumps(self._document(openai, body, messages, behaviour[1])).encode())
+
+    def _scored(self, body: dict) -> dict:
+        (forced,) = body["logit_bias"]
+        token = self.tokens.get(forced, forced)
+        logprobs = {"tokens": [token], "text_offset": [len(body["prompt"])], "top_logprobs": [{token: -0.1}],
+                    "token_logprobs": [self.scorer(body["prompt"], token)]}
+        return {"id": "fake-c", "object": "text_completion", "created": 0, "model": body["model"],
+                "choices": [{"index": 0, "text": token, "logprobs": logprobs, "finish_reason": "length"}],
+                "usage": {"prompt_tokens": len(body["prompt"]) // 4, "completion_tokens": 1,
+                          "total_tokens": len(body["prompt"]) // 4 + 1}}
 
     @staticmethod
     def _document(openai: bool, body: dict, messages: list, content) -> dict:

@@ -44,14 +44,20 @@ def test_the_smoke_chain_end_to_end(tmp_path) -> None:
     proc = run_cli("+experiment=[sweep_optuna,smoke]", "terrain=stairs_down", "hydra.sweeper.n_trials=2",
                    f"hydra.sweep.dir={tmp_path / 'sweep'}", mlflow_uri=db)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    proc = run_cli("stage=report", "+experiment=smoke", f"report.dir={tmp_path / 'report'}",
+    prefs = f"preferences.root={tmp_path / 'prefs'}"  # the chain's one preference episode, the fine-tuned model's
+    proc = run_cli("+experiment=[preferences,smoke]", "llm=smollm2_ft", "controller.guidance.preference=hurry",
+                   "terrain=block", "repeat=0", *golden, prefs, mlflow_uri=db)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    proc = run_cli("stage=report", "+experiment=smoke", f"report.dir={tmp_path / 'report'}", prefs,
                    f"llm.cache.dir={tmp_path / 'cache'}", mlflow_uri=db, out_dir=tmp_path / "rep")
     assert proc.returncode == 0, proc.stderr[-3000:]
     # the ledger: every episode behind the report, and exactly the LLM records they used beside it
     ledger = read_ledger(tmp_path / "report" / "runs.csv")
     assert [r["section"] for r in ledger] == ["comparison"] * 21 + ["generalization", "sweep"] + ["regulators"] * 3 \
-        + ["generalization"]
-    assert {r["llm"] for r in ledger[-4:]} == {"smollm2"} and ledger[-1]["llm_model"] == "SmolLM2-135M-Instruct-Q4_1"
+        + ["generalization", "preferences"]
+    assert {r["llm"] for r in ledger[-5:-1]} == {"smollm2"} and ledger[-2]["llm_model"] == "SmolLM2-135M-Instruct-Q4_1"
+    assert ledger[-1]["llm"] == "smollm2_ft" and json.loads(ledger[-1]["overrides"]) == {
+        "+experiment": "smoke", "controller.guidance.preference": "hurry", "llm.task": "choices"}
     used = {k for r in ledger for k in r["llm_keys"].split()}
     assert used and {p.stem for p in (tmp_path / "report" / "llm").glob("*.json")} == used
     assert all(r["llm_keys"] for r in ledger if r["controller"] == "nmpc_adaptive")

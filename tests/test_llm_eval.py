@@ -7,16 +7,19 @@ import numpy as np
 import pytest
 from omegaconf import OmegaConf
 
-from pipeline.adapt.choices import GROUPS, OPTIONS, parse
+from pipeline.adapt.choices import GROUPS, OPTIONS, candidates, decide, parse, parse_scores
 from pipeline.adapt.clients import RulesClient
+from pipeline.adapt.completion import SCORE_SUFFIX, LlmError
 from pipeline.adapt.labelled import read_labelled
-from pipeline.adapt.prompt import CHOICES_VERSION, context_of
+from pipeline.adapt.prompt import CHOICES_VERSION, TerrainSummary, context_of
 from pipeline.adapt.regulator import LanguageRegulator
 from pipeline.adapt.specs import AdaptationSpec, CacheSpec, LlmSpec
-from pipeline.bench.llm_eval import answerer_spec, condition_contexts, derangement, evaluate
+from pipeline.bench.llm_eval import answerer_spec, best_model, condition_contexts, derangement, evaluate
 from pipeline.errors import ConfigError, InputError
-from pipeline.params import NmpcParams
+from pipeline.params import INPUT_NAMES, STATE_NAMES, NmpcParams
+from pipeline.results import llm_keys, write_updates
 from tests.conftest import REPO, error_lines, offline_env, run_cli
+from tests.fake_llm import COMPLETIONS_PATH, FakeLlm
 from tests.test_sim import config
 
 CFG = config("controller=nmpc_adaptive", "stage=bench", "bench=llm_eval")
@@ -70,10 +73,87 @@ def test_an_unknown_task_or_shots_without_the_choices_task_is_one_line_naming_th
         LlmSpec.from_config(OmegaConf.merge(CFG.llm, {"task": "numbers"}))
     with pytest.raises(ConfigError, match=r"llm.shots=4"):
         LlmSpec.from_config(OmegaConf.merge(CFG.llm, {"shots": 4}))
+    for bad, key in (({"decode": "sample"}, "llm.decode='sample'"), ({"decode": "score"}, "llm.decode='score'"),
+                     ({"calibrate": "N/A"}, "llm.calibrate='N/A'")):
+        with pytest.raises(ConfigError, match=key):  # the rule table's edit task: neither scored nor calibrated
+            LlmSpec.from_config(OmegaConf.create({**OmegaConf.to_container(CFG.llm, resolve=True), **bad}))
+    with pytest.raises(ConfigError, match=r"llm.decode=score: scores on a llama.cpp server"):
+        LlmSpec.from_config(OmegaConf.create({**OmegaConf.to_container(CFG.llm, resolve=True), "task": "choices",
+                                              "decode": "score"}))
     proc = run_cli("stage=control", "controller=nmpc_adaptive", "llm.task=numbers", mlflow_uri=mlflow_db,
                    out_dir=tmp_path / "job", env=offline_env())
     assert proc.returncode != 0 and error_lines(proc) == [
         "error: llm.task='numbers': one of edit, choices"], proc.stderr[-2000:]
+
+
+def test_each_candidate_is_the_answer_up_to_one_option_and_calibration_cancels_the_content_free_bias() -> None:
+    assert len(candidates()) == len(GROUPS) * len(OPTIONS)
+    for group, option, prefix in candidates():  # the prefix is how an answer with that choice begins
+        answer = {g: option if g == group else "default" for g in GROUPS}
+        assert json.dumps(answer).startswith(prefix + option + '"')
+    biased = {g: {"lower": -6.0, "default": -0.1, "raise": -7.0} for g in GROUPS}  # "default" whatever it reads
+    heard = {**biased, "speed": {"lower": -6.5, "default": -0.2, "raise": -4.0}}  # the words lift "raise"
+    assert decide(heard) == dict.fromkeys(GROUPS, "default")
+    assert decide(heard, biased) == {**dict.fromkeys(GROUPS, "default"), "speed": "raise"}
+    assert decide(biased, biased) == dict.fromkeys(GROUPS, "default")  # ties go to default
+    assert parse_scores(json.dumps(heard)) == heard
+    assert parse_scores(json.dumps({**heard, "speed": {"lower": -1.0}})) is None
+    assert parse_scores(json.dumps({**heard, "speed": {"lower": True, "default": 0, "raise": 0}})) is None
+
+
+def _scoring_regulator(tmp_path: Path, url: str, mode: str) -> LanguageRegulator:
+    job = OmegaConf.merge(CFG, {"llm": {"cache": {"mode": mode, "dir": str(tmp_path / "cache")}},
+                                "bench": {"records": str(tmp_path / "records")}})
+    overrides = {"decode": "score", "calibrate": "N/A", "shots": 2, "server": None, "base_url": url}
+    llm = answerer_spec(job, "score", OmegaConf.create({"llm": "smollm2", "overrides": overrides}))
+    return LanguageRegulator(llm, SPEC.editable, SPEC.choices, 0.1, 1.0, tmp_path)
+
+
+def test_scoring_forces_each_option_on_the_chat_prompt_calibrates_and_replays_offline(tmp_path) -> None:
+    """llm.decode=score against a real HTTP server on 127.0.0.1 speaking llama.cpp's completions: the answer is
+    the argmax of log p(option | question) − log p(option | "N/A"), each from a request whose option is forced."""
+    def scorer(prompt: str, token: str) -> float:
+        heard = "faster" in prompt.rsplit("<|im_start|>user", 1)[1] and prompt.endswith('"speed": "')
+        return -0.5 if heard and token == "raise" else -1.0 if token == "default" else -3.0
+
+    item = read_labelled(EVAL_SET)[0]
+    contexts = [{**item.context, "instruction": "Go faster."}, {**item.context, "instruction": "Go on."}]
+    with FakeLlm() as fake:
+        fake.scorer = scorer
+        regulator = _scoring_regulator(tmp_path, fake.openai_url, "record")
+        answers = [regulator.choose([c for c, *_ in map(regulator.ask, regulator.choices_requests(x))])[0]
+                   for x in contexts]
+        scored = [r["body"] for r in fake.requests]
+        state, u = np.zeros(len(STATE_NAMES)), np.array([0.2, 0.0, 0.0])[:len(INPUT_NAMES)]
+        terrain = TerrainSummary("flat", 0.0, -1.0, 0.0, [0.0])
+        _, update = regulator.update("Go faster.", 0.0, 0, state, u, np.zeros((2, 8)), terrain, LAMBDA_0)
+        regulator.close()
+    assert answers == [{**dict.fromkeys(GROUPS, "default"), "speed": "raise"}, dict.fromkeys(GROUPS, "default")]
+    # 12 candidates for each question and once for the content-free one both contexts share (a cache hit)
+    assert len(scored) == 3 * len(candidates()) and {r["path"] for r in fake.requests} == {COMPLETIONS_PATH}
+    assert all(b["max_tokens"] == 1 and b["logprobs"] == 1 and b["logit_bias_type"] == "tokens" for b in scored)
+    assert [(next(iter(b["logit_bias"])), b["prompt"].rsplit("\n", 1)[1]) for b in scored[:12]] == [
+        (option, prefix) for _, option, prefix in candidates()]
+    assert scored[0]["prompt"].startswith("<|im_start|>system\n")
+    assert scored[0]["prompt"].count("<|im_start|>user") == 3  # two worked examples, then the question
+    assert update.edits == SPEC.choices.edits(answers[0]) and update.changed["v_ref"] > LAMBDA_0.v_ref
+    assert update.calibration_key and update.calibration_key != update.key
+    assert llm_keys(write_updates(tmp_path / "job", [update]).parent) == [update.key, update.calibration_key]
+    replay = _scoring_regulator(tmp_path, "http://127.0.0.1:9/v1", "replay")  # nothing listens there
+    requests = replay.choices_requests(contexts[0])
+    assert [r.template_version for r in requests] == [CHOICES_VERSION + SCORE_SUFFIX] * 2
+    assert replay.choose([replay.ask(r)[0] for r in requests])[0] == answers[0]
+    replay.close()
+
+
+def test_an_option_that_is_not_one_token_cannot_be_scored(tmp_path) -> None:
+    item = read_labelled(EVAL_SET)[0]
+    with FakeLlm() as fake:
+        fake.tokens = {"raise": "ra"}
+        regulator = _scoring_regulator(tmp_path, fake.openai_url, "off")
+        with pytest.raises(LlmError, match=r"'raise' after '\{\"speed\": \"' is not one token \(decoded 'ra'\)"):
+            regulator.ask(regulator.choices_requests(item.context)[0])
+        regulator.close()
 
 
 def _write(path: Path, lines: list[str]) -> Path:
@@ -150,7 +230,7 @@ def test_the_rule_table_answers_in_the_choices_format_and_is_scored_through_the_
 def test_a_missing_record_is_one_line_before_anything_is_asked(tmp_path) -> None:
     items = read_labelled(EVAL_SET)[:3]
     regulator = _rules_regulator(tmp_path, "replay")
-    with pytest.raises(InputError, match=r"bench=llm_eval: 9 of 9 answers of rules are not recorded in .*records "
+    with pytest.raises(InputError, match=r"bench=llm_eval: 9 of 9 requests of rules are not recorded in .*records "
                                          r"\(first: item class-flat-01, instruction, key [0-9a-f]{64}\)"):
         evaluate(regulator, "rules", items, condition_contexts(items, 0, "N/A"))
     regulator.close()
@@ -165,13 +245,32 @@ def test_the_committed_evaluation_replays_offline_to_the_committed_numbers(mlflo
     assert got == json.loads((REPO / "reports" / "llm_eval.json").read_text())
 
 
+def test_the_best_setting_is_the_most_accurate_valid_language_model_held_against_the_bar() -> None:
+    def answerer(provider: str, valid: float, accuracy: float, shuffled: float, kinds: dict) -> dict:
+        return {"provider": provider, "valid_rate": valid, "accuracy": accuracy, "shuffled_accuracy": shuffled,
+                "changes_with_instruction": 0.5, "accuracy_per_kind": kinds}
+
+    answerers = {"rules": answerer("rules", 1.0, 0.9, 0.5, {"a": 1.0, "b": 0.5}),
+                 "broken": answerer("openai", 0.5, 0.95, 0.1, {"a": 1.0, "b": 1.0}),  # too often invalid
+                 "prompted": answerer("openai", 1.0, 0.6, 0.6, {"a": 0.5, "b": 0.5}),
+                 "trained": answerer("local", 1.0, 0.7, 0.55, {"a": 0.5, "b": 0.75})}
+    best = best_model(answerers)
+    assert best["answerer"] == "trained" and not best["meets"]
+    assert (best["short_of_accuracy"], best["shuffled_gap"], best["short_of_gap"]) == (0.1, 0.15, 0.1)
+    assert best["beats_rules_on"] == ["b"] and best["behind_rules_on"] == ["a"]
+    answerers["trained"] |= {"accuracy": 0.85, "shuffled_accuracy": 0.6}
+    assert best_model(answerers)["meets"] and best_model({"rules": answerers["rules"]}) is None
+
+
 def test_the_report_section_tabulates_each_answerer_beside_always_default(tmp_path) -> None:
     from pipeline.report.sections import llm_eval
 
     doc = json.loads((REPO / "reports" / "llm_eval.json").read_text())
     tables = [body for kind, body in llm_eval(REPO / "reports" / "llm_eval.json").blocks if kind == "table"]
     assert [row[0] for row in tables[0][1]] == list(doc["answerers"])
-    assert [row[3] for row in tables[0][1]] == [a["accuracy"] for a in doc["answerers"].values()]
+    assert [row[4] for row in tables[0][1]] == [a["accuracy"] for a in doc["answerers"].values()]
+    texts = " ".join(body for kind, body in llm_eval(REPO / "reports" / "llm_eval.json").blocks if kind == "text")
+    assert f"**{doc['best']['answerer']}**" in texts and ("clears the bar" in texts) == doc["best"]["meets"]
     assert tables[1][0][1] == "always default" and len(tables[1][1]) == len(doc["always_default"]["accuracy_per_kind"])
     missing = llm_eval(tmp_path / "none.json")
     assert missing.blocks == [("text", "Not run yet: `make llm-eval`.")]

@@ -79,17 +79,20 @@ def test_the_report_section_names_who_follows(tmp_path) -> None:
 def test_the_experiment_runs_both_preferences_and_the_stage_reads_and_commits_them(tmp_path, trained_weights,
                                                                                    mlflow_db) -> None:
     """+experiment=preferences at one pair (the rule table in the choices task, block, repeat 0), then
-    stage=preferences: the contrast of that pair and the answers it used, exported as records."""
+    stage=preferences: the contrast of that pair and the answers it used, exported as records; each episode
+    a ledger row that re-runs it (the choices task and the preference among its overrides)."""
     import json
 
+    from pipeline.stages.preferences import preference_jobs
+    from pipeline.tracking.ledger import episode_row, rerun_overrides
     from tests.conftest import run_cli
 
-    common = (f"llm.cache.dir={tmp_path / 'cache'}", f"preferences.records={tmp_path / 'records'}")
+    common = (f"llm.cache.dir={tmp_path / 'cache'}", f"llm.cache.records={tmp_path / 'records'}",
+              f"preferences.root={tmp_path / 'sweep'}")
     proc = run_cli("+experiment=preferences", "llm=rules", "terrain=block", "repeat=0", "llm.cache.mode=record",
-                   f"model.weights={trained_weights}", "controller.v0=0.3", *common,
-                   f"hydra.sweep.dir={tmp_path / 'sweep' / 'adaptive'}", mlflow_uri=mlflow_db)
+                   f"model.weights={trained_weights}", "controller.v0=0.3", *common, mlflow_uri=mlflow_db)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    jobs = sorted((tmp_path / "sweep" / "adaptive").glob("[0-9]"))
+    jobs = sorted((tmp_path / "sweep" / "nmpc_adaptive").glob("[0-9]"))
     instructions = [json.loads((job / "adaptation.jsonl").read_text().splitlines()[0])["instruction"] for job in jobs]
     assert [i.endswith(CFG.controller.guidance.preferences[p]) for i, p in zip(instructions, ("hurry", "fragile"),
                                                                                 strict=True)] == [True, True]
@@ -101,3 +104,7 @@ def test_the_experiment_runs_both_preferences_and_the_stage_reads_and_commits_th
     assert {(e["preference"], e["terrain"]) for e in doc["episodes"]} == {("hurry", "block"), ("fragile", "block")}
     keys = {json.loads(line)["key"] for job in jobs for line in (job / "adaptation.jsonl").read_text().splitlines()}
     assert {p.stem for p in (tmp_path / "records").glob("*.json")} == keys
+    rows = [episode_row(job, "preferences") for job in preference_jobs(tmp_path / "sweep")]
+    assert [json.loads(r["overrides"])["controller.guidance.preference"] for r in rows] == ["hurry", "fragile"]
+    assert all("llm.task=choices" in rerun_overrides(r) and "stage=control" in rerun_overrides(r) for r in rows)
+    assert preference_jobs(tmp_path / "none") == []

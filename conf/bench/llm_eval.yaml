@@ -15,4 +15,8 @@ bench:
     rules: {llm: rules}
     smollm2_generate_0shot: {llm: smollm2, overrides: {shots: 0, sampling: {max_tokens: 100}}}
     smollm2_generate_4shot: {llm: smollm2, overrides: {shots: 4, sampling: {max_tokens: 100}}}
+    smollm2_score_0shot: {llm: smollm2, overrides: {shots: 0, decode: score}}   # each candidate's log-likelihood
+    smollm2_score_0shot_calibrated: {llm: smollm2, overrides: {shots: 0, decode: score, calibrate: "N/A"}}
+    smollm2_score_4shot: {llm: smollm2, overrides: {shots: 4, decode: score}}
+    smollm2_score_4shot_calibrated: {llm: smollm2, overrides: {shots: 4, decode: score, calibrate: "N/A"}}
     smollm2_ft: {llm: smollm2_ft}   # trained for the task (stage=train_llm llm=smollm2_ft), answering in-process

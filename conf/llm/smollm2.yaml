@@ -7,6 +7,8 @@ model: SmolLM2-135M-Instruct-Q4_1   # in the cache key; the file behind it is pi
 task: edit               # edit: numeric edits of λ (the paper's); choices: a word per parameter group (adapt.choices)
 shots: 0                 # choices only: worked examples before the question, in order from `exemplars`
 exemplars: ${paths.root}/data/llm/exemplars.jsonl
+decode: generate         # choices only: the model writes its answer, or score: each candidate's log-likelihood
+calibrate: null          # score only: the content-free instruction the scores are calibrated against ("N/A")
 api_key_env: null
 base_url: null           # set to the managed server's address when it starts
 template: compact        # nmpc-edit-compact-v1: prefill dominates a call, so the prompt's length is the lever

@@ -2,4 +2,3 @@
 # paired contrasts between two operator preferences (keys of controller.guidance.preferences) per answerer.
 root: ${paths.root}/outputs/preferences
 contrast: [hurry, fragile]   # [the faster one, the gentler one]
-records: ${paths.root}/cache/preferences   # the committed answers of its episodes (the experiment's llm.cache.records)

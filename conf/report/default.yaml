@@ -39,7 +39,7 @@ sensitivity: ${paths.root}/reports/sensitivity
 # each from the newest `+experiment=regulators` multirun and `stage=generalize` run of that group, beside
 # the rule table's (the comparison's). The cache-hit latency beside theirs: `stage=bench bench=llm`'s
 # metrics.json, committed (`make bench-llm`).
-regulators: [smollm2]
+regulators: [smollm2, smollm2_ft]
 bench_llm: ${paths.root}/reports/bench_llm.json
 llm_eval: ${paths.root}/reports/llm_eval.json   # make llm-eval: the choices task on the labelled set
 preferences: ${paths.root}/reports/preferences.json   # make preferences: an operator preference in the closed loop

@@ -103,3 +103,36 @@ def parse(text: str) -> tuple[dict[str, str] | None, str | None]:
     if bad:
         return None, f"{bad[0]}={obj[bad[0]]!r} is not one of {', '.join(OPTIONS)}"
     return {g: obj[g] for g in GROUPS}, None
+
+
+def candidates() -> list[tuple[str, str, str]]:
+    """What ``llm.decode=score`` scores: per group and option, (group, option, the answer's text up to that
+    option), the groups before it at ``default``, spelled as ``json.dumps`` spells an answer. Each option is
+    then one token after the prefix, so its log-probability there is the candidate's log-likelihood."""
+    out = []
+    for i, group in enumerate(GROUPS):
+        prefix = "{" + "".join(f'"{g}": "default", ' for g in GROUPS[:i]) + f'"{group}": "'
+        out += [(group, option, prefix) for option in OPTIONS]
+    return out
+
+
+def parse_scores(text: str) -> dict[str, dict[str, float]] | None:
+    """A scoring answer's log-likelihoods ({group: {option: log p}}), or None when it is not one."""
+    obj = first_object(text)
+    ok = (obj is not None and set(obj) == set(GROUPS)
+          and all(isinstance(obj[g], dict) and set(obj[g]) == set(OPTIONS) for g in GROUPS)
+          and all(isinstance(v, int | float) and not isinstance(v, bool) for g in GROUPS for v in obj[g].values()))
+    return {g: {o: float(obj[g][o]) for o in OPTIONS} for g in GROUPS} if ok else None
+
+
+def decide(scores: dict[str, dict[str, float]], content_free: dict[str, dict[str, float]] | None = None
+           ) -> dict[str, str]:
+    """Per group the option of highest log-likelihood, less its log-likelihood after the content-free input
+    where one is given: argmax p(o | x) / p(o | N/A), the calibration of "Calibrate Before Use" (arXiv
+    2102.09690), which makes the content-free input itself answer ``default``. Ties go to ``default``."""
+    answer = {}
+    for g in GROUPS:
+        shift = content_free[g] if content_free is not None else dict.fromkeys(OPTIONS, 0.0)
+        score = {o: scores[g][o] - shift[o] for o in OPTIONS}
+        answer[g] = max(("default", "lower", "raise"), key=lambda o: score[o])  # max keeps the first of a tie
+    return answer

@@ -4,16 +4,20 @@ offline rule-based regulator. Every client maps an ``LlmRequest`` to a ``Complet
 the overall deadline. API keys come from the environment only and never leave this module.
 """
 
+import contextlib
 import hashlib
 import json
+import logging
 import os
 import threading
 import time
+import warnings
+from collections.abc import Iterator
 from typing import Any
 
-from pipeline.adapt.choices import ChoiceSet
+from pipeline.adapt.choices import ChoiceSet, candidates
 from pipeline.adapt.completion import Client, Completion, LlmError, LlmRequest
-from pipeline.adapt.prompt import CHOICES_VERSION, context_of
+from pipeline.adapt.prompt import CHOICES_VERSION, chatml, context_of
 from pipeline.adapt.specs import LlmSpec
 from pipeline.errors import ConfigError, environment_secrets
 from pipeline.results import canonical_json
@@ -102,6 +106,8 @@ class OpenAICompatibleClient:
     def __init__(self, llm: LlmSpec):
         import openai
 
+        for name in ("httpx", "httpx2"):  # the SDK's HTTP layer logs every request at INFO: 12 a scored answer
+            logging.getLogger(name).setLevel(logging.WARNING)
         if not llm.base_url:
             raise ConfigError("llm.base_url: an OpenAI-compatible server needs its URL (e.g. http://localhost:8000/v1)")
         self.model = llm.model
@@ -109,13 +115,13 @@ class OpenAICompatibleClient:
                                      max_retries=0)
         self._sdk = f"openai {openai.__version__}"
 
-    def __call__(self, request: LlmRequest, timeout_s: float) -> Completion:
+    @contextlib.contextmanager
+    def _errors(self, timeout_s: float) -> Iterator[None]:
+        """The SDK's failures as ``LlmError``s: timeouts, lost connections, 429 and 5xx retryable."""
         import openai
 
-        t0 = time.perf_counter()
         try:
-            rsp = self._client.chat.completions.create(model=request.model, messages=request.messages,
-                                                       timeout=timeout_s, **request.sampling)
+            yield
         except openai.APITimeoutError as exc:
             raise LlmError(f"OpenAI-compatible server: no answer within {timeout_s:.1f} s", retryable=True) from exc
         except openai.APIConnectionError as exc:
@@ -126,6 +132,14 @@ class OpenAICompatibleClient:
                            retry_after=retry_after(exc.response.headers)) from exc
         except (openai.APIResponseValidationError, ValueError) as exc:
             raise LlmError(f"OpenAI-compatible server: unreadable answer ({type(exc).__name__}: {exc})"[:200]) from exc
+
+    def __call__(self, request: LlmRequest, timeout_s: float) -> Completion:
+        if request.scoring:
+            return self._score(request, timeout_s)
+        t0 = time.perf_counter()
+        with self._errors(timeout_s):
+            rsp = self._client.chat.completions.create(model=request.model, messages=request.messages,
+                                                       timeout=timeout_s, **request.sampling)
         if not rsp.choices or rsp.choices[0].message.content is None:
             raise LlmError("OpenAI-compatible server: an answer without choices[0].message.content")
         content = rsp.choices[0].message.content
@@ -134,6 +148,37 @@ class OpenAICompatibleClient:
         counts = {"prompt_tokens", "completion_tokens", "total_tokens"}
         usage = token_counts(rsp.usage.model_dump(include=counts)) if rsp.usage else {}
         return Completion(content, str(rsp.model or request.model), str(rsp.choices[0].finish_reason or ""), usage,
+                          time.perf_counter() - t0, self._sdk)
+
+    def _score(self, request: LlmRequest, timeout_s: float) -> Completion:
+        """``llm.decode=score`` on llama.cpp's server: for each candidate (``choices.candidates``) one
+        completions request on the chat prompt (``prompt.chatml``) plus the candidate's prefix, its option
+        forced by a logit bias (``logit_bias_type: tokens``, llama.cpp's) and one token decoded. The server
+        reports that token's log-probability from the logits before the bias, so it is the model's own
+        log p(option | prompt, prefix). The answer: {group: {option: log p}} as JSON. The prompt is the same
+        in every request, so the server evaluates it once and each candidate costs a few tokens."""
+        t0, deadline = time.perf_counter(), time.monotonic() + timeout_s
+        prompt, scores, usage = chatml(request.messages), {}, {}
+        for group, option, prefix in candidates():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise LlmError(f"OpenAI-compatible server: {len(candidates())} candidates not scored within "
+                               f"{timeout_s:.1f} s", retryable=True)
+            with self._errors(left), warnings.catch_warnings():
+                warnings.simplefilter("ignore", DeprecationWarning)  # the SDK marks legacy completions so
+                rsp = self._client.completions.create(
+                    model=request.model, prompt=prompt + prefix, max_tokens=1, temperature=0, logprobs=1,
+                    timeout=left, extra_body={"logit_bias": {option: 100.0}, "logit_bias_type": "tokens"})
+            logprobs = rsp.choices[0].logprobs if rsp.choices else None
+            if not logprobs or not logprobs.tokens or logprobs.token_logprobs[0] is None:
+                raise LlmError("OpenAI-compatible server: a scoring answer without logprobs (not llama.cpp's server?)")
+            if logprobs.tokens[0] != option:
+                raise LlmError(f"OpenAI-compatible server: {option!r} after {prefix!r} is not one token "
+                               f"(decoded {logprobs.tokens[0]!r}); the model cannot be scored this way")
+            scores.setdefault(group, {})[option] = round(float(logprobs.token_logprobs[0]), 6)
+            usage = usage or token_counts(rsp.usage.model_dump(include={"prompt_tokens"}) if rsp.usage else {})
+        usage["completion_tokens"] = len(candidates())  # one forced token per candidate
+        return Completion(json.dumps(scores), str(rsp.model or request.model), "scored", usage,
                           time.perf_counter() - t0, self._sdk)
 
 

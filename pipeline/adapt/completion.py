@@ -8,6 +8,9 @@ from typing import Any, Protocol
 # Sampling parameters that reach the provider and the cache key; anything else in llm.sampling is an error,
 # so no setting can change the answer without changing the key.
 SAMPLING_KEYS = ("temperature", "seed", "top_p", "max_tokens", "response_format")
+# A scoring request's template version ends so (``llm.decode=score``): its answer is the log-likelihood of
+# each candidate answer (``choices.candidates``) after its messages, as JSON, not generated text.
+SCORE_SUFFIX = "+score-v1"
 
 
 @dataclass(frozen=True)
@@ -17,6 +20,10 @@ class LlmRequest:
     template_version: str
     messages: list[dict[str, str]]
     sampling: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def scoring(self) -> bool:
+        return self.template_version.endswith(SCORE_SUFFIX)
 
 
 @dataclass(frozen=True)

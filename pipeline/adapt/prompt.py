@@ -105,6 +105,15 @@ def choices_messages(context: dict, now: dict[str, str],
     return [*messages, {"role": "user", "content": _choices_question(context, now)}]
 
 
+def chatml(messages: list[dict[str, str]]) -> str:
+    """The prompt text llama.cpp's ``chatml`` chat format makes of ``messages``, up to the assistant's turn:
+    what a chat request would have the model read, for a completions request that scores answers after it.
+    As that format does, the first system message (empty if none) comes first and the others are dropped."""
+    system = next((m["content"] for m in messages if m["role"] == "system"), "")
+    turns = "".join(f"<|im_start|>{m['role']}\n{m['content']}<|im_end|>\n" for m in messages if m["role"] != "system")
+    return f"<|im_start|>system\n{system}<|im_end|>\n{turns}<|im_start|>assistant\n"
+
+
 def system_message(control_dt: float, terminal_scale: float) -> str:
     """The system message for this controller: its cycle Δt (``sim.control_dt``) and terminal weight
     W_e = ``controller.terminal_scale`` · W."""

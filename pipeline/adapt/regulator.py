@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.adapt.cache import LlmCache
-from pipeline.adapt.choices import ChoiceSet
+from pipeline.adapt.choices import ChoiceSet, decide, parse_scores
 from pipeline.adapt.choices import parse as parse_choices
 from pipeline.adapt.clients import CLIENTS, RulesClient, complete, model_id
-from pipeline.adapt.completion import Client, Completion, LlmError, LlmRequest
+from pipeline.adapt.completion import SCORE_SUFFIX, Client, Completion, LlmError, LlmRequest
 from pipeline.adapt.gate import EditableSet, extract_edits, guarded_update, has_json_object
 from pipeline.adapt.labelled import read_labelled
 from pipeline.adapt.prompt import (
@@ -52,7 +52,8 @@ class LanguageRegulator:
     ``log_dir``: where a managed local server writes its log (the job folder).
 
     ``llm.task`` is the answer's form: ``edit`` (numbers, in the prompt ``llm.template``, ``full`` by
-    default) or ``choices`` (a word per group of ``choices``, after ``llm.shots`` worked examples).
+    default) or ``choices`` (a word per group of ``choices``, after ``llm.shots`` worked examples), generated
+    or (``llm.decode=score``) chosen by each candidate's log-likelihood, calibrated against ``llm.calibrate``.
     ``llm.schema: true`` sends the answer's JSON Schema as ``response_format`` (a grammar on a llama.cpp
     server), which reaches the cache key with the other sampling settings."""
 
@@ -98,6 +99,26 @@ class LanguageRegulator:
         return LlmRequest(self.llm.provider, self.model, CHOICES_VERSION if system else CHOICES_BARE_VERSION,
                           messages, self.sampling)
 
+    def choices_requests(self, context: dict) -> list[LlmRequest]:
+        """What one choices answer asks: the question (``choices_request``), or with ``llm.decode=score`` the
+        scoring of it and, with ``llm.calibrate``, of the same context under the content-free instruction."""
+        question = self.choices_request(context)
+        if self.llm.decode == "generate":
+            return [question]
+        calibration = [] if self.llm.calibrate is None else [{**context, "instruction": self.llm.calibrate}]
+        contexts = [context, *calibration]
+        return [LlmRequest(question.provider, question.model, question.template_version + SCORE_SUFFIX,
+                           self.choices_request(c).messages, {"temperature": 0, "max_tokens": 1}) for c in contexts]
+
+    def choose(self, completions: list[Completion]) -> tuple[dict[str, str] | None, str | None]:
+        """(the answer, None) from the completions of ``choices_requests``, or (None, what is wrong)."""
+        if self.llm.decode == "generate":
+            return parse_choices(completions[0].text)
+        scores = [parse_scores(c.text) for c in completions]
+        if None in scores:
+            return None, "a scoring answer is not {group: {option: log-likelihood}}"
+        return decide(scores[0], scores[1] if len(scores) > 1 else None), None
+
     def ask(self, request: LlmRequest) -> tuple[Completion, str, bool]:
         """(completion, key, from the cache) through the cache; an ``LlmError`` when there is no answer."""
         return self.cache.complete(request, lambda: self._call(request), has_json_object)
@@ -112,20 +133,22 @@ class LanguageRegulator:
         before = self.editable.values(params)
         record = Update(t, cycle, instruction, terrain.as_dict(), before=before, after=before)
         if self.llm.task == "choices":
-            request = self.choices_request(choices_context(instruction, terrain.as_dict(), state, u, before))
+            requests = self.choices_requests(choices_context(instruction, terrain.as_dict(), state, u, before))
         else:
             messages = build_messages(self.system, instruction, state, u, history, terrain, params, self.editable,
                                       self.template)
-            request = LlmRequest(self.llm.provider, self.model, TEMPLATES[self.template], messages, self.sampling)
+            requests = [LlmRequest(self.llm.provider, self.model, TEMPLATES[self.template], messages, self.sampling)]
         try:
-            completion, record.key, record.cached = self.ask(request)
+            asked = [self.ask(request) for request in requests]
         except LlmError as exc:
             record.error = str(exc)
             log.warning("LLM update at t=%.1f s failed, λ kept: %s", t, exc)
             return params, record
+        (completion, record.key, record.cached), *calibration = asked
+        record.calibration_key = calibration[0][1] if calibration else ""
         record.response = completion.text
         if self.llm.task == "choices":
-            answer, why = parse_choices(completion.text)
+            answer, why = self.choose([c for c, *_ in asked])
             record.edits, record.dropped = (self.choices.edits(answer), []) if answer else ({}, [("*", why)])
         else:
             record.edits, record.dropped = extract_edits(completion.text, self.editable)

@@ -22,6 +22,7 @@ from pipeline.params import NmpcParams
 
 PROVIDERS = ("dashscope", "openai", "rules", "local")  # ``clients.CLIENTS`` and the fine-tuned ``local`` model
 TASKS = ("edit", "choices")  # llm.task: numeric edits of λ (the paper's), or a choice per group (choices.py)
+DECODES = ("generate", "score")  # llm.decode (choices): the model writes its answer, or every candidate is scored
 
 CLASSES = ("flat", "ascend", "descend")  # the terrain classes an instruction is issued for
 PREFERENCES = ("hurry", "fragile", "level", "energy")  # the operator preferences a fine-tuned model learns
@@ -201,7 +202,9 @@ class LlmSpec:
     """The regulator's LLM (eq. 15b): the provider and model, where its key lives (an environment variable's
     name, never the key), its URL, the task (``edit``: numbers, in the prompt ``template``; ``choices``: a
     word per group, ``shots`` worked examples first, taken in order from the ``exemplars`` file, after the
-    task's system message unless ``system_message`` is false), whether the answer's JSON Schema is sent, the
+    task's system message unless ``system_message`` is false; ``decode``: the answer generated, or chosen by
+    the log-likelihood of each candidate, calibrated against the instruction ``calibrate`` where one is given),
+    whether the answer's JSON Schema is sent, the
     sampling settings that reach the provider and the cache key, the per-attempt timeout, retries with
     backoff and the overall deadline, the rule table (``rules`` only), a managed local server, the
     fine-tuning that makes a ``local`` model's weights, and the cache."""
@@ -215,6 +218,8 @@ class LlmSpec:
     shots: int
     exemplars: Path | None
     system_message: bool
+    decode: str
+    calibrate: str | None
     schema: bool
     sampling: dict[str, Any]
     timeout_s: float
@@ -240,6 +245,16 @@ class LlmSpec:
             raise ConfigError(f"llm.task={task!r}: one of {', '.join(TASKS)}")
         if shots < 0 or (shots and task != "choices"):
             raise ConfigError(f"llm.shots={shots}: worked examples are a choices task's (llm.task=choices), ≥ 0")
+        decode, calibrate = str(llm.get("decode", "generate")), llm.get("calibrate")
+        if decode not in DECODES or (decode == "score" and task != "choices"):
+            raise ConfigError(f"llm.decode={decode!r}: one of {', '.join(DECODES)}; score is the choices task's")
+        chat_format = (_plain(llm.server.get("args")) or {}).get("chat_format") if llm.get("server") else None
+        if decode == "score" and (llm.provider != "openai" or chat_format not in (None, "chatml")):
+            raise ConfigError(f"llm.decode=score: scores on a llama.cpp server with the chatml chat format "
+                              f"(llm.provider=openai, llm.server.args.chat_format=chatml), not provider "
+                              f"{llm.provider} with chat format {chat_format}")
+        if calibrate is not None and decode != "score":
+            raise ConfigError(f"llm.calibrate={calibrate!r}: calibration is of scores (llm.decode=score)")
         if llm.provider == "local" and not llm.get("finetune"):
             raise ConfigError("llm.provider=local answers from fine-tuned weights: llm.finetune is missing")
         if shots and not llm.get("exemplars"):
@@ -252,7 +267,8 @@ class LlmSpec:
         return cls(str(llm.provider), str(llm.model), str(llm.api_key_env) if llm.get("api_key_env") else None,
                    str(llm.base_url) if llm.get("base_url") else None, task, str(llm.get("template", "full")),
                    shots, Path(llm.exemplars) if llm.get("exemplars") else None,
-                   bool(llm.get("system_message", True)), bool(llm.get("schema", False)), sampling,
+                   bool(llm.get("system_message", True)), decode, None if calibrate is None else str(calibrate),
+                   bool(llm.get("schema", False)), sampling,
                    float(llm.timeout_s), int(llm.max_retries), float(llm.backoff_s), float(llm.deadline_s),
                    CacheSpec.from_config(llm.cache), rules,
                    ServerSpec.from_config(llm.server) if llm.get("server") else None,

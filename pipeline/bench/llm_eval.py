@@ -22,7 +22,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 
 from pipeline import CONF_DIR
 from pipeline.adapt.cache import request_key
-from pipeline.adapt.choices import GROUPS, parse
+from pipeline.adapt.choices import GROUPS
 from pipeline.adapt.labelled import LabelledItem, read_labelled
 from pipeline.adapt.regulator import LanguageRegulator
 from pipeline.adapt.specs import AdaptationSpec, LlmSpec
@@ -32,6 +32,9 @@ from pipeline.results import atomic_path
 
 Row = tuple[str, float | int | str, str]
 CONDITIONS = ("instruction", "shuffled", "content_free")
+# The bar for a language model's best setting (#30): valid, accurate, and reading the words: its accuracy
+# under the shuffled-instruction control at least ``shuffled_gap`` below its own.
+TARGETS = {"valid_rate": 0.98, "accuracy": 0.80, "shuffled_gap": 0.25}
 
 
 def answerer_spec(cfg: DictConfig, name: str, answerer: DictConfig) -> LlmSpec:
@@ -85,30 +88,36 @@ def score(items: list[LabelledItem], answers: list[dict[str, str] | None]) -> di
 def evaluate(regulator: LanguageRegulator, name: str, items: list[LabelledItem],
              contexts: dict[str, list[dict]]) -> dict:
     """One answerer on every item under every condition."""
-    requests = {c: [regulator.choices_request(x) for x in contexts[c]] for c in CONDITIONS}
+    requests = {c: [regulator.choices_requests(x) for x in contexts[c]] for c in CONDITIONS}
     if regulator.cache.mode == "replay":
-        missing = [(c, items[k].id, request_key(r)) for c in CONDITIONS for k, r in enumerate(requests[c])
-                   if regulator.cache.get(request_key(r)) is None]
+        missing = [(c, items[k].id, request_key(r)) for c in CONDITIONS for k, rs in enumerate(requests[c])
+                   for r in rs if regulator.cache.get(request_key(r)) is None]
         if missing:
+            total = sum(len(rs) for per_item in requests.values() for rs in per_item)
             c, item, key = missing[0]
-            raise InputError(f"bench=llm_eval: {len(missing)} of {len(items) * len(CONDITIONS)} answers of {name} "
-                             f"are not recorded in {regulator.llm.cache.records} (first: item {item}, {c}, key "
-                             f"{key}); record them with llm.cache.mode=record")
-    out: dict = {"model": regulator.model, "shots": regulator.llm.shots, "items": len(items)}
+            raise InputError(f"bench=llm_eval: {len(missing)} of {total} requests of {name} are not recorded in "
+                             f"{regulator.llm.cache.records} (first: item {item}, {c}, key {key}); "
+                             "record them with llm.cache.mode=record")
+    llm = regulator.llm
+    out: dict = {"model": regulator.model, "provider": llm.provider, "shots": llm.shots, "decode": llm.decode,
+                 "calibrate": llm.calibrate, "items": len(items)}
     answers: dict[str, list[dict[str, str] | None]] = {}
-    calls = []
+    calls, keys = [], []
     with Progress(len(items) * len(CONDITIONS), f"llm_eval {name}", "answer") as progress:
         for c in CONDITIONS:
             answers[c] = []
-            for item, request in zip(items, requests[c], strict=True):
-                completion, key, _ = regulator.ask(request)
+            for item, rs in zip(items, requests[c], strict=True):
+                asked = [regulator.ask(r) for r in rs]
                 progress.update()
-                answers[c].append(parse(completion.text)[0])
-                # rounded as a record stores it: a recording run and its replay report the same latency
+                answers[c].append(regulator.choose([completion for completion, *_ in asked])[0])
+                keys += [key for _, key, _ in asked]
+                # the question's call (a calibration is one per context, shared); its latency rounded as a
+                # record stores it: a recording run and its replay report the same
+                completion, key, _ = asked[0]
                 calls.append({"condition": c, "id": item.id, "key": key,
                               "latency_s": round(completion.latency_s, 4), **completion.usage})
     if regulator.cache.mode in ("record", "refresh"):  # the answers this set used, as committed records
-        regulator.cache.export(keys=[call["key"] for call in calls])
+        regulator.cache.export(keys=keys)
     given = answers["instruction"]
     out["valid_rate"] = float(np.mean([a is not None for c in CONDITIONS for a in answers[c]]))
     out |= score(items, given)
@@ -122,6 +131,26 @@ def evaluate(regulator: LanguageRegulator, name: str, items: list[LabelledItem],
         out[f"{field}_median"] = float(np.median(values)) if values else 0.0
     out["answers"] = {item.id: {c: answers[c][k] for c in CONDITIONS} for k, item in enumerate(items)}
     return out
+
+
+def best_model(answerers: dict) -> dict | None:
+    """The language-model setting (not the rule table) of highest accuracy among those valid often enough,
+    held against ``TARGETS``: how far it falls short, and the kinds of item where it beats the rule table."""
+    models = {n: a for n, a in answerers.items()
+              if a["provider"] != "rules" and a["valid_rate"] >= TARGETS["valid_rate"]}
+    if not models:
+        return None
+    name = max(models, key=lambda n: models[n]["accuracy"])
+    a, rules = models[name], next((r for r in answerers.values() if r["provider"] == "rules"), None)
+    gap = round(a["accuracy"] - a["shuffled_accuracy"], 6)
+    kinds = a["accuracy_per_kind"]
+    return {"answerer": name, "accuracy": a["accuracy"], "shuffled_gap": gap,
+            "short_of_accuracy": round(max(0.0, TARGETS["accuracy"] - a["accuracy"]), 6),
+            "short_of_gap": round(max(0.0, TARGETS["shuffled_gap"] - gap), 6),
+            "meets": a["accuracy"] >= TARGETS["accuracy"] and gap >= TARGETS["shuffled_gap"]
+            and a["changes_with_instruction"] > 0,
+            "beats_rules_on": [k for k in kinds if rules and kinds[k] > rules["accuracy_per_kind"][k]],
+            "behind_rules_on": [k for k in kinds if rules and kinds[k] < rules["accuracy_per_kind"][k]]}
 
 
 def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int | str], list[Row]]:
@@ -139,11 +168,14 @@ def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int | str], l
             results["answerers"][name] = evaluate(regulator, name, items, contexts)
         finally:
             regulator.close()
+    results |= {"targets": TARGETS, "best": best_model(results["answerers"])}
     with atomic_path(out_dir / "llm_eval.json") as tmp:
         tmp.write_text(json.dumps(results, indent=1, sort_keys=True) + "\n")
     metrics: dict[str, float | int | str] = {"items": len(items),
                                              "always_default.accuracy": results["always_default"]["accuracy"]}
     rows: list[Row] = [("always default: accuracy", results["always_default"]["accuracy"], "")]
+    if results["best"] is not None:
+        metrics |= {f"best.{k}": results["best"][k] for k in ("answerer", "accuracy", "shuffled_gap", "meets")}
     for name, r in results["answerers"].items():
         for field in ("valid_rate", "accuracy", "shuffled_accuracy", "content_free_accuracy",
                       "changes_with_instruction", "latency_s_median", "prompt_tokens_median"):

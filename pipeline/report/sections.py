@@ -464,7 +464,7 @@ def _regulator_comparison(s: Section, runs: Any, rows_of: dict[str, str], compar
            "fixed NMPC (paper λ) and the freeze-only row (the same instructions and freezes, λ never edited). "
            "Physical aggregate, lower is better, 90 % paired-bootstrap intervals. "
            "*valid*: an answer holding one JSON object of numbers whose keys are all in S (at least one), each "
-           "inside its bounds; "
+           "inside its bounds, or in the choices task (`llm.task=choices`) one word for every group; "
            "*applied*: the gate changed λ; *rejected*: the gate refused the whole update; *dropped*: keys or "
            "values the extraction removed.")
     asked = runs[~runs.method.isin(["nmpc_fixed", "nmpc_freeze_only"])]  # the rows with a regulator
@@ -547,8 +547,9 @@ def _recorded_answers(s: Section, name: str, jobs: list[str], records: Path, ben
     tokens = [r["response"]["usage"] for r in recs]
     runtime = recs[0]["meta"].get("runtime", {})
     hit = bench["cache_hit_ms"] if bench is not None else None
-    s.text(f"`{name}`'s {len(recs)} recorded answers ({runtime.get('runtime', '?')}, model file "
-           f"`{runtime.get('model_file', '?')}`, SHA-256 `{runtime.get('model_sha256', '?')[:16]}…`): latency "
+    weights = (f"model file `{runtime['model_file']}`, SHA-256 `{runtime.get('model_sha256', '?')[:16]}…`"
+               if "model_file" in runtime else f"weights SHA-256 `{runtime.get('weights_sha256', '?')[:16]}…`")
+    s.text(f"`{name}`'s {len(recs)} recorded answers ({runtime.get('runtime', '?')}, {weights}): latency "
            f"median {np.median(lat):.1f} s (range {lat.min():.1f}–{lat.max():.1f} s), median "
            f"{np.median([t.get('prompt_tokens', 0) for t in tokens]):.0f} prompt and "
            f"{np.median([t.get('completion_tokens', 0) for t in tokens]):.0f} generated tokens; a cache hit "
@@ -564,6 +565,13 @@ def _recorded_answers(s: Section, name: str, jobs: list[str], records: Path, ben
         _quote(s, *quoted)
 
 
+def _decoding(a: dict) -> str:
+    """How an answerer's answer was made: rules, generation, or scoring (calibrated against what)."""
+    if a["provider"] == "rules":
+        return "rules"
+    return a["decode"] if a["calibrate"] is None else f"{a['decode']}, calibrated on “{a['calibrate']}”"
+
+
 def llm_eval(path: Path) -> Section:
     """The choices task on the labelled set (``bench=llm_eval``'s ``llm_eval.json``, committed): per answerer
     the valid rate, accuracy with the instruction, under a shuffled and a content-free one, how often the
@@ -577,11 +585,25 @@ def llm_eval(path: Path) -> Section:
            f"(`llm.task=choices`) with its own instruction, another item's (shuffled) and a content-free one; "
            f"accuracy over the {baseline['labelled_cells']} labelled groups, an invalid answer counting as wrong. "
            f"Answering \"default\" everywhere scores {fmt(baseline['accuracy'])}. Replayed from `cache/llm_eval/`.")
-    s.table(["answerer", "shots", "valid", "accuracy", "shuffled", "content-free", "answer changes with the "
-             "instruction", "distinct answers", "latency (s, median)", "prompt tokens (median)"],
-            [[name, a["shots"], a["valid_rate"], a["accuracy"], a["shuffled_accuracy"], a["content_free_accuracy"],
-              a["changes_with_instruction"], a["distinct_answers"], a["latency_s_median"], a["prompt_tokens_median"]]
-             for name, a in answerers.items()])
+    s.table(["answerer", "decoding", "shots", "valid", "accuracy", "shuffled", "content-free", "answer changes "
+             "with the instruction", "distinct answers", "latency (s, median)", "prompt tokens (median)"],
+            [[name, _decoding(a), a["shots"], a["valid_rate"], a["accuracy"], a["shuffled_accuracy"],
+              a["content_free_accuracy"], a["changes_with_instruction"], a["distinct_answers"], a["latency_s_median"],
+              a["prompt_tokens_median"]] for name, a in answerers.items()])
+    s.text("Scoring (`llm.decode=score`) reads the model's log-likelihood of each option with the other groups at "
+           "default; calibrated, it picks the option the instruction makes likelier than the content-free input "
+           "does, so the content-free control answers \"default\" everywhere by construction.")
+    if (best := doc.get("best")) is not None:
+        t = doc["targets"]
+        verdict = ("It clears the bar." if best["meets"] else
+                   f"It falls short: {fmt(best['short_of_accuracy'])} below the accuracy target and "
+                   f"{fmt(best['short_of_gap'])} short of the gap.")
+        s.text(f"The bar for a language model (valid ≥ {t['valid_rate']}, accuracy ≥ {t['accuracy']}, its "
+               f"shuffled-instruction accuracy at least {t['shuffled_gap']} lower): the best setting is "
+               f"**{best['answerer']}**, accuracy {fmt(best['accuracy'])}, shuffled gap {fmt(best['shuffled_gap'])}. "
+               f"{verdict} Against the rule table it does better on "
+               f"{', '.join(best['beats_rules_on']) or 'no kind of item'} and worse on "
+               f"{', '.join(best['behind_rules_on']) or 'none'}.")
     kinds = list(baseline["accuracy_per_kind"])
     s.table(["kind of item", "always default", *answerers],
             [[k, baseline["accuracy_per_kind"][k], *(a["accuracy_per_kind"][k] for a in answerers.values())]

@@ -6,8 +6,9 @@ instruction, for each answerer: the rule table and the fine-tuned SmolLM2 (``llm
 task, and the freeze-only controller, which asks no one and so cannot follow any word. This stage reads every
 multirun under ``preferences.root`` and writes ``preferences.json``: per answerer the paired contrasts of time
 to goal, shock and the physical aggregate between the two preferences (``metrics.comparison.preference_contrasts``)
-and every episode's numbers; the answers those episodes used that ``preferences.records`` lacks are exported
-there. ``make preferences`` runs it all and copies the result into ``reports/``.
+and every episode's numbers; the answers those episodes used that the committed records (``llm.cache.records``)
+lack are exported there. ``make preferences`` runs it all and copies the result into ``reports/``; the report's
+ledger holds every episode as a "preferences" row (``preference_jobs``), which ``make verify`` re-runs.
 """
 
 import json
@@ -20,7 +21,7 @@ from pipeline.adapt.cache import LlmCache
 from pipeline.errors import InputError
 from pipeline.metrics.comparison import CONTRASTS, preference_contrasts
 from pipeline.metrics.penalties import INDICATORS, finite_or_none
-from pipeline.results import Scalar, atomic_path, job_overrides, sweep_rows
+from pipeline.results import Scalar, atomic_path, job_overrides, llm_keys, sweep_rows
 from pipeline.stages.compare import compare_config
 from pipeline.tracking.mlflow import MlflowRun
 
@@ -45,13 +46,18 @@ def preference_runs(root: Path) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def preference_jobs(root: Path) -> list[Path]:
+    """The episodes' job folders, in the order of ``preference_runs`` (the ledger's "preferences" rows);
+    none where the experiment has not run (no ``root``)."""
+    return [Path(job) for job in preference_runs(root).job_dir] if Path(root).is_dir() else []
+
+
 def commit_records(cfg: DictConfig, runs: pd.DataFrame) -> int:
-    """The answers the episodes used that ``preferences.records`` lacks, exported there from the local cache
-    (a recording run's); the number written."""
-    logs = [Path(job) / "adaptation.jsonl" for job in runs.job_dir]
-    keys = {json.loads(line)["key"] for log in logs if log.exists() for line in log.read_text().splitlines()}
-    records = Path(cfg.preferences.records)
-    missing = sorted(k for k in keys if k and not (records / f"{k}.json").exists())
+    """The answers the episodes used that the committed records (``llm.cache.records``) lack, exported there
+    from the local cache (a recording run's); the number written."""
+    keys = {k for job in runs.job_dir for k in llm_keys(Path(job))}
+    records = Path(cfg.llm.cache.records)
+    missing = sorted(k for k in keys if not (records / f"{k}.json").exists())
     if missing:
         with LlmCache(Path(cfg.llm.cache.dir), "replay", records) as cache:
             cache.export(keys=missing)

@@ -25,6 +25,7 @@ from pipeline.report.page import Section, write
 from pipeline.report.sections import PaperClaims
 from pipeline.results import Scalar, iter_ledger, ledger_numbers, read_metrics, span, sweep_rows, write_ledger
 from pipeline.stages.compare import compare_config
+from pipeline.stages.preferences import preference_jobs
 from pipeline.tracking.discovery import Source, latest_comparison, latest_regulator_sweep, latest_stage, sweeps
 from pipeline.tracking.ledger import episode_row
 from pipeline.tracking.mlflow import MlflowRun, TrackingSpec, ensure_experiment, git_state
@@ -40,9 +41,10 @@ def comparison_jobs(src: Source) -> list[Path]:
 
 
 def ledger_rows(sources: dict[str, Source | None], found_sweeps: list[Source], regulators: dict[str, Source | None],
-                courses: dict[str, Source | None]) -> list[dict]:
+                courses: dict[str, Source | None], preferences: list[Path]) -> list[dict]:
     """One row per episode behind the report: the comparison's, the generalisation course's, each terrain's
-    best sweep trial, then every other regulator's episodes and courses (``regulators``, ``courses``)."""
+    best sweep trial, then every other regulator's episodes and courses (``regulators``, ``courses``), then
+    the preference experiment's episodes (``preferences``, their job folders)."""
     rows = [episode_row(job, "comparison") for job in comparison_jobs(sources["compare"])] if sources["compare"] \
         else []
     if sources["generalize"] is not None:
@@ -53,7 +55,7 @@ def ledger_rows(sources: dict[str, Source | None], found_sweeps: list[Source], r
         if src is not None:
             rows += [episode_row(src.directory / str(job), "regulators") for job in sweep_jobs(src.directory)]
     rows += [episode_row(src.directory, "generalization") for src in courses.values() if src is not None]
-    return rows
+    return rows + [episode_row(job, "preferences") for job in preferences]
 
 
 def sweep_jobs(sweep_dir: Path) -> list[str]:
@@ -136,7 +138,7 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     found_sweeps = sweeps(client, exp_id)
     found_regulators = {name: latest_regulator_sweep(client, exp_id, name) for name in others}
     courses = {name: latest_stage(client, exp_id, "generalize", "per_height.json", llm_tag(name)) for name in others}
-    rows = ledger_rows(sources, found_sweeps, found_regulators, courses)
+    rows = ledger_rows(sources, found_sweeps, found_regulators, courses, preference_jobs(Path(cfg.preferences.root)))
     report_dir = Path(cfg.report.dir)
     if not cfg.report.force and (why := shrinkage(rows, report_dir / "runs.csv", sources)):
         raise InputError(why)

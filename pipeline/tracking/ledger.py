@@ -15,7 +15,8 @@ from pipeline import CONF_DIR
 from pipeline.errors import InputError
 from pipeline.results import llm_keys, read_metrics
 
-SECTION_STAGE = {"comparison": "control", "sweep": "control", "generalization": "generalize", "regulators": "control"}
+SECTION_STAGE = {"comparison": "control", "sweep": "control", "generalization": "generalize", "regulators": "control",
+                 "preferences": "control"}
 # Overrides the ledger's own columns carry, and those that only say where things are stored, logged or served.
 _COLUMN_KEYS = {"stage", "terrain", "controller", "llm", "repeat", "seed"}
 _NOT_RESULTS = ("llm.cache.", "llm.server.", "tracking.", "hydra.")  # llm.server.: how a recording ran, not what
