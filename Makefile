@@ -34,16 +34,15 @@ $(STAMP): pyproject.toml
 run: $(STAMP)
 	$(PY) -m pipeline stage=all llm.cache.mode=record $(XARG)
 	$(PY) -m pipeline +experiment=[compare$(PLUS)] hydra/launcher=local_parallel llm.cache.mode=record $(REPEATS)
-	$(PY) -m pipeline +experiment=[regulators$(PLUS)] hydra/launcher=local_parallel llm.cache.mode=record $(REPEATS) \
-	  llm.server.args.n_threads=1
+	$(PY) -m pipeline +experiment=[regulators$(PLUS)] hydra/launcher=local_parallel llm.cache.mode=record $(REPEATS)
 	$(PY) -m pipeline stage=generalize llm=smollm2 llm.cache.mode=record $(XARG)
-	$(if $(EXP),,$(PY) -m pipeline +experiment=regulators llm=smollm2_ft hydra/launcher=local_parallel llm.cache.mode=record)
+	$(if $(EXP),,$(PY) -m pipeline +experiment=regulators_ft hydra/launcher=local_parallel llm.cache.mode=record)
 	$(if $(EXP),,$(PY) -m pipeline stage=generalize llm=smollm2_ft llm.cache.mode=record)
 	for t in $(SWEEP_TERRAINS); do \
 	  $(PY) -m pipeline +experiment=[sweep_optuna$(PLUS)] terrain=$$t hydra.sweeper.n_trials=$(TRIALS) || exit 1; done
 	$(if $(EXP),,$(MAKE) llm-eval LLM_EVAL_MODE=record && $(MAKE) preferences PREF_MODE=record)
 	$(if $(EXP),$(PY) -m pipeline +experiment=[preferences$(PLUS)] llm=smollm2_ft controller.guidance.preference=hurry \
-	  terrain=block $(REPEATS) llm.cache.mode=record,)
+	  terrain=stairs_down $(REPEATS) llm.cache.mode=record,)
 	$(PY) -m pipeline stage=report $(XARG)
 
 # Re-run every row of the committed ledger offline in strict replay; exit 2 unless every metric is identical. Then the

@@ -46,7 +46,7 @@ def test_the_smoke_chain_end_to_end(tmp_path) -> None:
     assert proc.returncode == 0, proc.stderr[-3000:]
     prefs = f"preferences.root={tmp_path / 'prefs'}"  # the chain's one preference episode, the fine-tuned model's
     proc = run_cli("+experiment=[preferences,smoke]", "llm=smollm2_ft", "controller.guidance.preference=hurry",
-                   "terrain=block", "repeat=0", *golden, prefs, mlflow_uri=db)
+                   "terrain=stairs_down", "repeat=0", *golden, prefs, mlflow_uri=db)
     assert proc.returncode == 0, proc.stderr[-3000:]
     proc = run_cli("stage=report", "+experiment=smoke", f"report.dir={tmp_path / 'report'}", prefs,
                    f"llm.cache.dir={tmp_path / 'cache'}", mlflow_uri=db, out_dir=tmp_path / "rep")
@@ -163,6 +163,27 @@ def test_the_committed_report_compares_the_regulators_with_real_smollm2_answers(
     page = (REPO / "reports" / "report.md").read_text()
     section = page[page.index("## Regulators side by side"):]
     assert "SmolLM2-135M-Instruct-Q4_1" in section and "Gate outcome:" in section and "× faster" in section
+
+
+def test_the_committed_report_sets_the_fine_tuned_model_beside_the_rules_and_names_who_follows() -> None:
+    """The fine-tuned SmolLM2's regulator episodes (every terrain × 10 repeats, and its course) and the
+    preference experiment's episodes are ledger rows; the report says how far the best language-model setting
+    falls short of the labelled set's bar and which answerers follow the operator's words."""
+    ledger = read_ledger(REPO / "reports" / "runs.csv")
+    ft = [r for r in ledger if r["llm"] == "smollm2_ft" and r["section"] == "regulators"]
+    assert sorted((r["terrain"], r["repeat"]) for r in ft) == sorted(
+        itertools.product(["block", "stairs_down", "stairs_up"], [str(i) for i in range(10)]))
+    assert any(r["llm"] == "smollm2_ft" and r["section"] == "generalization" for r in ledger)
+    doc = json.loads((REPO / "reports" / "preferences.json").read_text())
+    rows = [r for r in ledger if r["section"] == "preferences"]
+    assert len(rows) == len(doc["episodes"]) == 180
+    assert {json.loads(r["overrides"])["controller.guidance.preference"] for r in rows} == set(doc["contrast"])
+    page = (REPO / "reports" / "report.md").read_text()
+    best = json.loads((REPO / "reports" / "llm_eval.json").read_text())["best"]
+    labelled = page[page.index("## The language model on a labelled set"):]
+    assert f"**{best['answerer']}**" in labelled and ("It falls short" in labelled) == (not best["meets"])
+    closed_loop = page[page.index("## An operator preference in the closed loop"):]
+    assert all(f"| {name} |" in closed_loop for name in doc["answerers"])
 
 
 def test_course_segments_split_at_the_gaps() -> None:

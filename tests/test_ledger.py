@@ -42,21 +42,27 @@ def verify(*overrides: str, mlflow_uri: str, out: Path) -> subprocess.CompletedP
 
 @pytest.mark.long(seconds=170)
 def test_the_golden_replays_offline_bit_for_bit(tmp_path, mlflow_db) -> None:
-    """Every golden row (comparison, generalisation course, best sweep trial) re-run in strict replay: the
+    """Every golden row (comparison, generalisation course, best sweep trial, SmolLM2's regulator episodes and
+    course, a preference episode of the fine-tuned model) re-run in strict replay: the
     models, data and policy rebuilt from config (into a root of its own, as in a fresh clone: the checkout's
     stores are neither read nor written), no network namespace, every metric identical."""
     rows = read_ledger(GOLDEN / "runs.csv")
+    (tmp_path / "root").mkdir()
+    (tmp_path / "root" / "data").symlink_to(REPO / "data")  # a clone's committed inputs, without its stores
     proc = verify(f"verify.ledger={GOLDEN / 'runs.csv'}", f"verify.records={GOLDEN / 'llm'}",
                   f"paths.root={tmp_path / 'root'}", mlflow_uri=mlflow_db, out=tmp_path)
     assert proc.returncode == 0, "the golden no longer replays; if the change is intended, run `make golden` and " \
         f"commit tests/golden/:\n{proc.stdout[-3000:]}\n{proc.stderr[-2000:]}"
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert metrics["rows_checked"] == metrics["rows_identical"] == len(rows) >= 14 and metrics["cache_misses"] == 0
-    assert {r["section"] for r in rows} == {"comparison", "generalization", "sweep", "regulators"}
+    assert {r["section"] for r in rows} == {"comparison", "generalization", "sweep", "regulators", "preferences"}
     assert "| identical |" in proc.stdout
     # SmolLM2's recorded answers replay with the default install: no llama-cpp, no server, no network
     smol = [r for r in rows if r["llm"] == "smollm2"]
     assert len(smol) == 4 and all(r["llm_keys"] for r in smol)
+    # and the fine-tuned model's, which replays without transformers (not in the CI install) or its weights
+    [preference] = [r for r in rows if r["section"] == "preferences"]
+    assert preference["llm"] == "smollm2_ft" and preference["llm_keys"]
     assert not list(tmp_path.rglob("llm_server.log"))
     assert (tmp_path / "rows" / "001" / "datagen" / "metrics.json").exists()  # rebuilt, not found in the checkout
 

@@ -322,6 +322,9 @@ def test_a_local_model_is_keyed_on_its_fine_tuning_and_needs_its_weights(tmp_pat
     assert model_id(faster) != model_id(llm)
     with pytest.raises(ConfigError, match=r"llm.provider=local .* llm.finetune is missing"):
         LlmSpec.from_config(OmegaConf.merge(CFG.llm, {"provider": "local"}))
+    elsewhere = LlmSpec.from_config(OmegaConf.merge(FT.llm, {"finetune": {"contexts": str(tmp_path / "no.json")}}))
+    with pytest.raises(ConfigError, match=r"llm.finetune.contexts: no file at .*no.json"):
+        model_id(elsewhere)  # the hash covers the contexts: a root without the checkout's data/ cannot name it
     empty = LlmSpec.from_config(OmegaConf.merge(FT.llm, {"finetune": {"store": str(tmp_path)}}))
     with pytest.raises(ConfigError, match=r"no trained weights in .* stage=train_llm llm=smollm2_ft"):
         make_client(empty)  # the provider's client: the fine-tuned weights, in-process

@@ -174,6 +174,9 @@ class FinetuneSpec:
 
     def key(self) -> str:
         """The hash of what makes the weights: the base file, the data, the optimisation (not the store)."""
+        if not self.contexts.is_file():
+            raise ConfigError(f"llm.finetune.contexts: no file at {self.contexts} (committed as "
+                              "data/llm/train_contexts.json; paths.root must hold the checkout's data/)")
         doc = {k: v for k, v in asdict(self).items() if k not in ("store", "base", "contexts")}
         doc |= {"base_sha256": self.base.sha256, "contexts": json.loads(self.contexts.read_text())}
         return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()

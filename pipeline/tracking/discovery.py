@@ -80,11 +80,12 @@ def _summary_overrides(sweep_dir: Path) -> list[dict[str, str]]:
 
 
 def latest_regulator_sweep(client: Any, exp_id: str, llm: str) -> Source | None:
-    """The newest ``+experiment=regulators`` multirun whose jobs ran ``llm=<llm>`` (a config group name)."""
+    """The newest ``+experiment=regulators`` multirun whose jobs ran ``llm=<llm>`` (a config group name) on
+    the class instructions alone: one whose jobs add an operator preference is the preference experiment's."""
     for r in control_multiruns(client, exp_id):
         sweep_dir = Path(r.data.tags.get("hydra.sweep_dir", ""))
         overrides = _summary_overrides(sweep_dir)
-        if overrides and all(o.get("llm") == llm for o in overrides):
+        if overrides and all(o.get("llm") == llm and "controller.guidance.preference" not in o for o in overrides):
             return Source(r.info.run_id, r.data.tags.get("config_hash", "?"), sweep_dir, r.info.start_time)
     return None
 
