@@ -162,6 +162,7 @@ class LocalModelClient:
         import transformers
 
         torch.set_num_threads(spec.threads)
+        transformers.utils.logging.disable_progress_bar()  # a bar per load in every episode's log
         self.model, self._torch = model, torch
         self.tokenizer, self._model = _load(spec.entry / "weights")
         self._model.eval()

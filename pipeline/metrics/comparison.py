@@ -232,7 +232,12 @@ def regulator_statistics(runs: pd.DataFrame, scales: dict[str, float], resamples
     ``nmpc_fixed`` and ``nmpc_freeze_only``): ``statistics`` on the same paired seeds, improvements over
     ``reference`` and of the other regulator over every row."""
     others = [m for m in dict.fromkeys(runs.method) if m not in (reference, "nmpc_fixed", "nmpc_freeze_only")]
-    return statistics(runs, scales, resamples, seed, ours=others[0] if others else reference, reference=reference)
+    cells, block = statistics(runs, scales, resamples, seed, ours=others[0] if others else reference,
+                              reference=reference)
+    for other in others[1:]:  # each further regulator over every row too (the same resamples: the same numbers)
+        block["improvement_physical_pct"] |= statistics(runs, scales, resamples, seed, ours=other,
+                                                        reference=reference)[1]["improvement_physical_pct"]
+    return cells, block
 
 
 CONTRASTS = {"time_to_goal_s": "time to goal (s)", "shock_physical": "shock (physical)",

@@ -489,17 +489,19 @@ def _regulator_comparison(s: Section, runs: Any, rows_of: dict[str, str], compar
                f"{_interval(imp.get(f'{name}_vs_nmpc_fixed'), ' %')}; against freeze-only "
                f"{_interval(imp.get(f'{name}_vs_nmpc_freeze_only'), ' %')}.")
         counts = pd.DataFrame([counts_of[j] for j in runs[runs.method == name].job_dir]).sum()
-        verdicts = []
-        if counts["valid"] < counts["asked"] / 2:
-            verdicts.append(f"most of its answers are not valid ({int(counts['valid'])} of {int(counts['asked'])})")
-        if counts["applied"] < counts["asked"] / 2:
-            verdicts.append(f"most of its answers change nothing ({int(counts['applied'])} of "
-                            f"{int(counts['asked'])} applied)")
-        if got["ci90"][0] <= 0:
-            verdicts.append("its edits do not measurably help against the rule table (the interval includes 0 "
-                            "or lies below it)")
-        if verdicts:
-            s.text(f"**Said plainly**: with `{name}`, " + "; ".join(verdicts) + ".")
+        asked, valid, applied = (int(counts[k]) for k in ("asked", "valid", "applied"))
+        verdicts = [f"all of its answers are valid ({valid} of {asked})" if valid == asked else
+                    f"most of its answers are not valid ({valid} of {asked})" if valid < asked / 2 else
+                    f"{valid} of its {asked} answers are valid",
+                    f"most of its answers change nothing ({applied} of {asked} applied)" if applied < asked / 2
+                    else f"{applied} of them changed λ"]
+        reached, rules = runs[runs.method == name].success, runs[runs.method == "rules"].success
+        if reached.sum() < rules.sum():
+            verdicts.append(f"it reaches the goal in {int(reached.sum())} of {len(reached)} episodes, the rule "
+                            f"table in {int(rules.sum())} of {len(rules)}")
+        verdicts.append("its edits do not measurably help against the rule table (the interval includes 0 or lies "
+                        "below it)" if got["ci90"][0] <= 0 else "it does measurably better than the rule table")
+        s.text(f"**Said plainly**: with `{name}`, " + "; ".join(verdicts) + ".")
 
 
 def _regulator_courses(s: Section, course: dict[str, Source | None]) -> None:
