@@ -95,7 +95,7 @@ def test_a_tampered_record_is_refused_with_its_file_name(tmp_path, tamper: str) 
     path, text = records / source.name, source.read_text()
     entry = json.loads(text)
     if tamper == "answer":
-        entry["response"]["text"] = entry["response"]["text"].replace("0", "9", 1)
+        entry["response"]["text"] += " "  # any answer, numbers or words
     elif tamper == "prompt":
         entry["request"]["messages"][-1]["content"] += " "
     elif tamper == "schema":
