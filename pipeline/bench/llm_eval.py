@@ -9,8 +9,11 @@ answer matches; a wrong or invalid answer counts as wrong. Reported per answerer
 per group, overall (labelled cells) and per kind of item (the id's prefix); the same accuracy under both
 controls; how often the answer changes when only the instruction does; the distinct answers; median latency
 and prompt and generated tokens as recorded. "Always default" is scored beside them as the baseline a model
-that ignores its input reaches. In ``replay`` mode every answer must be recorded: the missing ones are named
-in one line before anything is asked; ``record`` asks for them and writes the records this set used.
+that ignores its input reaches, and the best language-model setting is held against ``TARGETS`` (``best``).
+An answerer with ``llm.decode=score`` answers through its scoring requests (``choices_requests``); the latency
+reported is its question's, a calibration being one per context. In ``replay`` mode every answer must be
+recorded: the missing ones are named in one line before anything is asked; ``record`` asks for them and writes
+the records this set used.
 """
 
 import json
