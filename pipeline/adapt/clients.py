@@ -158,11 +158,11 @@ class OpenAICompatibleClient:
         log p(option | prompt, prefix). The answer: {group: {option: log p}} as JSON. The prompt is the same
         in every request, so the server evaluates it once and each candidate costs a few tokens."""
         t0, deadline = time.perf_counter(), time.monotonic() + timeout_s
-        prompt, scores, usage = chatml(request.messages), {}, {}
-        for group, option, prefix in candidates():
+        prompt, scores, usage, todo = chatml(request.messages), {}, {}, candidates()
+        for group, option, prefix in todo:
             left = deadline - time.monotonic()
             if left <= 0:
-                raise LlmError(f"OpenAI-compatible server: {len(candidates())} candidates not scored within "
+                raise LlmError(f"OpenAI-compatible server: {len(todo)} candidates not scored within "
                                f"{timeout_s:.1f} s", retryable=True)
             with self._errors(left), warnings.catch_warnings():
                 warnings.simplefilter("ignore", DeprecationWarning)  # the SDK marks legacy completions so
@@ -177,7 +177,7 @@ class OpenAICompatibleClient:
                                f"(decoded {logprobs.tokens[0]!r}); the model cannot be scored this way")
             scores.setdefault(group, {})[option] = round(float(logprobs.token_logprobs[0]), 6)
             usage = usage or token_counts(rsp.usage.model_dump(include={"prompt_tokens"}) if rsp.usage else {})
-        usage["completion_tokens"] = len(candidates())  # one forced token per candidate
+        usage["completion_tokens"] = len(todo)  # one forced token per candidate
         return Completion(json.dumps(scores), str(rsp.model or request.model), "scored", usage,
                           time.perf_counter() - t0, self._sdk)
 

@@ -105,10 +105,10 @@ class LanguageRegulator:
         question = self.choices_request(context)
         if self.llm.decode == "generate":
             return [question]
-        calibration = [] if self.llm.calibrate is None else [{**context, "instruction": self.llm.calibrate}]
-        contexts = [context, *calibration]
-        return [LlmRequest(question.provider, question.model, question.template_version + SCORE_SUFFIX,
-                           self.choices_request(c).messages, {"temperature": 0, "max_tokens": 1}) for c in contexts]
+        calibration = [] if self.llm.calibrate is None else [
+            self.choices_request({**context, "instruction": self.llm.calibrate})]
+        return [LlmRequest(r.provider, r.model, r.template_version + SCORE_SUFFIX, r.messages,
+                           {"temperature": 0, "max_tokens": 1}) for r in (question, *calibration)]
 
     def choose(self, completions: list[Completion]) -> tuple[dict[str, str] | None, str | None]:
         """(the answer, None) from the completions of ``choices_requests``, or (None, what is wrong)."""

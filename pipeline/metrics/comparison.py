@@ -67,11 +67,11 @@ def paired_runs(runs: pd.DataFrame, scales: dict[str, float]) -> pd.DataFrame:
     return runs[complete].sort_values(["terrain", "repeat", "method"], kind="stable")
 
 
-def statistics(runs: pd.DataFrame, scales: dict[str, float], resamples: int, seed: int, ours: str = "nmpc_adaptive",
-               reference: str = "nmpc_fixed") -> tuple[dict, dict]:
+def statistics(runs: pd.DataFrame, scales: dict[str, float], resamples: int, seed: int,
+               ours: str | tuple[str, ...] = "nmpc_adaptive", reference: str = "nmpc_fixed") -> tuple[dict, dict]:
     """(intervals per terrain, method and column; the ``statistics`` block): 90 % paired-bootstrap
     intervals over the pairs (terrain, repeat), terrains as strata, the same resamples for every method;
-    improvements of every method over ``reference`` and of ``ours`` over every other."""
+    improvements of every method over ``reference`` and of ``ours`` (one method or several) over every other."""
     pairs = paired_runs(runs, scales)
     first = pairs.method.iloc[0] if len(pairs) else None
     keys = pairs[pairs.method == first][["terrain", "repeat"]]
@@ -88,7 +88,7 @@ def statistics(runs: pd.DataFrame, scales: dict[str, float], resamples: int, see
                                                 for c in [*INDICATORS, *PHYSICAL]}
     agg = {m: r["aggregate_physical"].to_numpy() for m, r in column.items()}
     wanted = [(m, reference) for m in agg if m != reference] + \
-             [(ours, m) for m in agg if m not in (ours, reference)]
+             [(o, m) for o in ((ours,) if isinstance(ours, str) else ours) for m in agg if m not in (o, reference)]
     block = {"repeats_per_cell": int(keys.groupby("terrain").size().min()) if len(keys) else 0,
              "pairs": "episodes of each method on the same seed (terrain, repeat), every method finished",
              "interval": f"90 % percentile bootstrap over pairs, terrains as strata ({resamples} resamples)",
@@ -230,14 +230,9 @@ def regulator_statistics(runs: pd.DataFrame, scales: dict[str, float], resamples
                          reference: str = "rules") -> tuple[dict, dict]:
     """The adaptive controller under each regulator (``runs.method`` = the regulator's name, beside
     ``nmpc_fixed`` and ``nmpc_freeze_only``): ``statistics`` on the same paired seeds, improvements over
-    ``reference`` and of the other regulator over every row."""
-    others = [m for m in dict.fromkeys(runs.method) if m not in (reference, "nmpc_fixed", "nmpc_freeze_only")]
-    cells, block = statistics(runs, scales, resamples, seed, ours=others[0] if others else reference,
-                              reference=reference)
-    for other in others[1:]:  # each further regulator over every row too (the same resamples: the same numbers)
-        block["improvement_physical_pct"] |= statistics(runs, scales, resamples, seed, ours=other,
-                                                        reference=reference)[1]["improvement_physical_pct"]
-    return cells, block
+    ``reference`` and of every other regulator over every row."""
+    others = tuple(m for m in dict.fromkeys(runs.method) if m not in (reference, "nmpc_fixed", "nmpc_freeze_only"))
+    return statistics(runs, scales, resamples, seed, ours=others or reference, reference=reference)
 
 
 CONTRASTS = {"time_to_goal_s": "time to goal (s)", "shock_physical": "shock (physical)",
