@@ -182,6 +182,8 @@ def test_the_committed_report_sets_the_fine_tuned_model_beside_the_rules_and_nam
     best = json.loads((REPO / "reports" / "llm_eval.json").read_text())["best"]
     labelled = page[page.index("## The language model on a labelled set"):]
     assert f"**{best['answerer']}**" in labelled and ("It falls short" in labelled) == (not best["meets"])
+    # the comparison's regulator is named once: the preference experiment's rule table (choices) is not it
+    assert "not a language model; `llm=rules`" not in page
     closed_loop = page[page.index("## An operator preference in the closed loop"):]
     assert all(f"| {name} |" in closed_loop for name in doc["answerers"])
 

@@ -143,7 +143,8 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     if not cfg.report.force and (why := shrinkage(rows, report_dir / "runs.csv", sources)):
         raise InputError(why)
     exported, pruned = commit_records(cfg, rows)  # first: the regulators section reads the records
-    regulator = regulator_words([r for r in rows if r["llm"] not in others])
+    # the comparison's regulator: neither the others beside it nor the preference experiment's answerers
+    regulator = regulator_words([r for r in rows if r["llm"] not in others and r["section"] != "preferences"])
     compare_section, summary = report_sections.comparison(sources["compare"], paper, regulator,
                                                           span(ledger_numbers(rows, section="comparison")))
     generalize_row = next(iter(ledger_numbers(rows, section="generalization")), 0)  # the comparison regulator's
