@@ -14,6 +14,7 @@ model:
 ablation:
   seeds: [0, 1]
   leave_one_out: [over]
+  flippers: [kinematic]
   test:
     samples: 300
   bootstrap:

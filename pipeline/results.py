@@ -30,6 +30,7 @@ METRICS_FILE = "metrics.json"
 TIMING_FILE = "timing.json"  # where the job's wall time went (``pipeline.timing``): never compared
 ADAPTATION_FILE = "adaptation.jsonl"  # the adaptive controller's regulator passes, one ``Update`` a line
 INDICATORS_FILE = "indicators.npz"  # an episode's indicator signals (eqs. 20–24) against time and x
+EPISODE_FILE = "episode.npz"  # an episode's control-rate log: t, state, command, height sequence, history, rates
 OVERRIDES_FILE = ".hydra/overrides.yaml"  # the job's command-line overrides (Hydra's)
 
 

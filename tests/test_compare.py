@@ -7,10 +7,17 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from pipeline.errors import InputError
+from pipeline.metrics.breakdown import PHASES, phase_masks, reference_gap
+from pipeline.metrics.comparison import write_tuning
 from pipeline.metrics.penalties import INDICATORS, aggregate, improvements, penalties
+from pipeline.sim.specs import TerrainSpec
+from pipeline.sim.terrain import build_terrain
+from pipeline.stages.compare import tuning_runs
 from pipeline.tracking.mlflow import parent_run_id_for
 from pipeline.tracking.rerun import entity_paths
 from tests.conftest import SHORT_EPISODE, error_lines, layout_gaps, mlflow_runs, run_cli
+from tests.test_sim import D_M, config
 
 SCALES = dict.fromkeys(INDICATORS, 2.0)
 
@@ -118,6 +125,10 @@ def test_a_tiny_comparison_multirun_writes_the_table_and_json(tmp_path, mlflow_d
     lo, hi = summary["terrains"]["block"]["nmpc_fixed"]["ci90"]["aggregate_physical"]
     assert lo <= summary["terrains"]["block"]["nmpc_fixed"]["aggregate_physical"] <= hi
     assert summary["events"]["block"] and all(e["instructions"] >= 1 for e in summary["events"]["block"].values())
+    gap = summary["reference_gap"]["by_terrain"]["block"]  # geometric − nmpc_fixed, from the jobs' own logs
+    assert gap["aggregate_physical"]["pairs"] == 2 and gap["approach_physical"]["pairs"] == 2
+    assert all(0 < gap[f"tracking_{pair}_rms"][who] < 1 for pair in ("front", "rear")
+               for who in ("reference", "method"))
     assert "| block | nmpc_fixed |" in (out / "comparison.md").read_text()
     assert all((out / f).stat().st_size > 0 for f in ("penalties_paper.png", "penalties_physical.png",
                                                        "raw_indicators.png", "comparison.csv"))
@@ -132,6 +143,67 @@ def test_a_tiny_comparison_multirun_writes_the_table_and_json(tmp_path, mlflow_d
     metrics = json.loads((tmp_path / "c" / "metrics.json").read_text())
     assert metrics["aggregate_physical.geometric"] == pytest.approx(summary["aggregate_physical"]["geometric"])
     assert metrics["aggregate.nmpc_fixed"] == pytest.approx(summary["aggregate"]["nmpc_fixed"])
+
+
+def test_the_reference_gap_splits_a_course_into_phases_and_pairs_the_repeats() -> None:
+    """Phases from the course's own edges and the robot's half length; a gap placed in one phase shows
+    there, and only there, with the sign of geometric − NMPC."""
+    spec = TerrainSpec.from_config(config("terrain=stairs_up").terrain)
+    first, last = build_terrain(spec, D_M).feature_span
+    assert (first, last) == pytest.approx((spec.feature_x, spec.feature_x + 4 * spec.tread))
+    x = np.linspace(-1.0, 4.0, 501)
+    masks = phase_masks(x, (first, last), 0.66)
+    assert np.array_equal(masks["approach"] | masks["feature"] | masks["level_off"], np.ones_like(x, bool))
+    assert x[masks["approach"]].max() < first - 0.66 < x[masks["feature"]].min() and x[masks["level_off"]].min() > last
+    scales = dict.fromkeys(INDICATORS, 1.0)
+    rows = []
+    for repeat in range(6):
+        for method, extra in (("geometric", 0.0), ("nmpc_fixed", 0.2 + 0.01 * repeat)):
+            base = {name: 0.5 for name in INDICATORS}
+            phases = {f"{p}.{name}": 0.3 + (extra if p == "level_off" and name == "max_abs_az" else 0.0)
+                      for p in PHASES for name in INDICATORS}
+            rows.append({"terrain": "stairs_up", "method": method, "repeat": repeat, **base, **phases,
+                         "tracking_front_rms": 0.1 + extra, "tracking_rear_rms": 0.1})
+    by = reference_gap(pd.DataFrame(rows), scales, 500, 0)["by_terrain"]["stairs_up"]
+    level_off = by["level_off_physical"]
+    assert level_off["pairs"] == 6 and level_off["mean"] == pytest.approx(-(0.2 + 0.025) / 6)
+    assert level_off["ci90"][1] < 0 and by["approach_physical"]["mean"] == by["feature_physical"]["mean"] == 0
+    assert by["tracking_front_rms"]["mean"] == pytest.approx(-0.225) and by["tracking_rear_rms"]["mean"] == 0
+
+
+def test_tuning_ranks_each_configuration_by_its_paired_gap_and_marks_fewer_successes(tmp_path) -> None:
+    """Three configurations on the reference's seeds: level with it, worse by a constant, and better but
+    finishing fewer episodes — ranked by geometric − configuration, the last one marked."""
+    scales = dict.fromkeys(INDICATORS, 1.0)
+    rows = []
+    for terrain in ("block", "stairs_up"):
+        for repeat in range(5):
+            for method, configuration, offset, success in (
+                    ("geometric", "", 0.0, True), ("nmpc_fixed", "model.flippers=learned", 0.0, True),
+                    ("nmpc_fixed", "model.flippers=kinematic", 0.1, True),
+                    ("nmpc_fixed", "model.flippers=residual", -0.1, repeat < 3)):
+                rows.append({"terrain": terrain, "repeat": repeat, "method": method, "configuration": configuration,
+                             "success": float(success), "time_to_goal_s": 9.0 + offset if success else np.nan,
+                             **{name: 0.5 + 0.01 * repeat + offset for name in INDICATORS}})
+    ranking, paths = write_tuning(pd.DataFrame(rows), scales, 300, 0, tmp_path / "tuning")
+    assert [r["configuration"] for r in ranking] == ["model.flippers=residual", "model.flippers=learned",
+                                                     "model.flippers=kinematic"]
+    level, worse = ranking[1], ranking[2]
+    assert level["aggregate"]["mean"] == 0 and level["aggregate"]["pairs"] == 10
+    assert worse["aggregate"]["mean"] == pytest.approx(-0.1) and worse["aggregate"]["ci90"][1] < 0
+    assert set(worse["by_terrain"]) == {"block", "stairs_up"}
+    assert worse["time_to_goal_s"]["method"] == pytest.approx(9.1)
+    assert ranking[0]["fewer_successes"] and ranking[0]["success_rate"] == {"method": 0.6, "reference": 1.0}
+    assert not level["fewer_successes"]
+    table = paths[1].read_text()
+    assert "| model.flippers=residual | +0.100 [" in table and "0.60 (fewer successes)" in table
+    assert json.loads(paths[0].read_text()) == json.loads(json.dumps(ranking))
+
+
+def test_tuning_without_its_reference_sweep_names_the_command(tmp_path) -> None:
+    with pytest.raises(InputError, match=r"reference sweep .*missing holds no finished job \(run python -m "
+                                         r"pipeline \+experiment=tuning_reference first\)"):
+        tuning_runs(tmp_path, tmp_path / "missing")
 
 
 @pytest.mark.long(seconds=40)

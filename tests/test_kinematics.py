@@ -201,17 +201,20 @@ def test_ablation_smoke_end_to_end(tmp_path, mlflow_db) -> None:
     assert gen.returncode == 0, gen.stderr
     out = tmp_path / "ablation"
     proc = run_cli("stage=ablation", "+experiment=smoke", store, "model.train.max_epochs=150", "ablation.seeds=[0]",
-                   mlflow_uri=mlflow_db, out_dir=out)  # 4 models of 150 epochs, 1 seed: the structure, not the numbers
+                   mlflow_uri=mlflow_db, out_dir=out)  # 5 models of 150 epochs, 1 seed: the structure, not the numbers
     assert proc.returncode == 0, proc.stderr
     m = json.loads((out / "metrics.json").read_text())
     for c in ("x", "z", "pitch", "front_flipper", "rear_flipper"):
-        for suffix in ("type1", "type2", "type3", "type3_std", "type3-over", "kinematic"):
+        for suffix in ("type1", "type2", "type3", "type3_std", "type3-over", "type3_kinematic_flippers", "kinematic"):
             assert f"rmse_{c}_step10_{suffix}" in m
         assert m[f"rmse_{c}_step10_type3"] >= m[f"rmse_{c}_step1_type3"] * 0.999  # open-loop error grows
     assert m["rmse_x_step10_type1"] < 0.2  # metres after 1 s open loop: a model, not noise
-    assert (out / "rmse_per_step.csv").read_text().count("\n") == 1 + 5 * 5 * 10
+    assert (out / "rmse_per_step.csv").read_text().count("\n") == 1 + 6 * 5 * 10
     a = json.loads((out / "ablation.json").read_text())
-    assert a["variants"] == ["1", "2", "3", "3-over"] and a["test_windows"] == m["test_windows"] > 10
+    assert a["variants"] == ["1", "2", "3", "3-over", "3+kinematic"] and a["test_windows"] == m["test_windows"] > 10
+    for c in ("front_flipper", "rear_flipper"):  # kinematic flippers: the commanded integration, within the limits
+        hybrid, commanded = (np.array(a["rmse"][v][c]["mean"]) for v in ("3+kinematic", "kinematic"))
+        assert np.all(hybrid <= commanded * 1.001) and hybrid[-1] > 0.5 * commanded[-1]
     # the test episodes are a dataset of their own: another seed, another hash than train/validation
     assert a["splits"]["test"]["dataset_hash"] != a["splits"]["train_validation_dataset_hash"]
     assert a["splits"]["train"]["episodes"] > a["splits"]["validation"]["episodes"] >= 1
@@ -220,7 +223,7 @@ def test_ablation_smoke_end_to_end(tmp_path, mlflow_db) -> None:
             assert len(r["mean"]) == len(r["ci90"]) == 10
             if variant != "kinematic":  # the bootstrap interval of the mean over seeds brackets it
                 assert all(lo <= mu <= hi for mu, (lo, hi) in zip(r["mean"], r["ci90"], strict=True))
-    assert set(a["step_h_vs_type3"]) == {"1", "2", "3-over", "kinematic"}
+    assert set(a["step_h_vs_type3"]) == {"1", "2", "3-over", "3+kinematic", "kinematic"}
     assert (out / "rmse_per_step.png").stat().st_size > 20_000 and (out / "trajectories_3x3.png").exists()
     [run] = [r for r in mlflow_runs(mlflow_db) if r.data.tags.get("hydra.output_dir") == str(out)]
     assert run.info.status == "FINISHED" and "rmse_x_step10_type3" in run.data.metrics

@@ -8,6 +8,7 @@ import subprocess
 import sys
 
 import pytest
+from omegaconf import OmegaConf
 
 from pipeline.baselines.ppo import PolicyStore
 from pipeline.kinematics.dataset import DataSpec
@@ -96,6 +97,19 @@ def test_moving_the_checkout_or_changing_workers_keeps_the_hash(digest) -> None:
     assert digest(config("paths.root=/somewhere/else/lgnmpc")) == here
     assert digest(config("data.workers=1", "model.train.threads=1")) == here
     assert digest(config("seed=1")) != here  # it does hash what determines the result
+
+
+def test_the_papers_learned_model_keeps_its_hash_and_each_flipper_mode_has_its_own() -> None:
+    """The hybrid flipper modes (``model.flippers``) came after the committed models: ``learned`` must
+    hash as before (its servo limits are the robot's, hashed there), each other mode apart."""
+    learned = model_hash(config())
+    before = config()
+    OmegaConf.set_struct(before, False)
+    del before.model["flippers"], before.model["flipper_limits"]  # the model config as it was
+    assert learned == model_hash(before)
+    modes = {mode: model_hash(config(f"model.flippers={mode}")) for mode in ("kinematic", "residual")}
+    assert len({learned, *modes.values()}) == 3
+    assert model_hash(config("model.flippers=kinematic", "robot.limits.flipper_rate=0.8")) != modes["kinematic"]
 
 
 _COUNT_COMPOSES = """

@@ -17,7 +17,8 @@ from pipeline.control.specs import NmpcSpec
 from pipeline.control.sqp import l1_merit, sqp_iteration
 from pipeline.errors import ConfigError, InputError
 from pipeline.kinematics.features import absolute_history, make_inputs, n_inputs, plan_columns, push_history
-from pipeline.kinematics.model import ResidualMLP, export
+from pipeline.kinematics.flippers import FlipperKinematics
+from pipeline.kinematics.model import ResidualMLP, export, load_checkpoint
 from pipeline.params import NmpcParams
 from pipeline.sim.episode import Episode
 from pipeline.sim.loop import drive
@@ -257,6 +258,58 @@ def test_an_infeasible_qp_is_a_failure_and_a_safe_stop() -> None:
         _, u, _ = run_closed_loop(cfg, mpc, steps=3)
         assert mpc.stats.status == ["qp_failed"] * 3 and mpc.stats.safe_stops == 3, lower
         np.testing.assert_allclose(u, 0.0)
+
+
+def hybrid_model(mode: str, out: Path) -> tuple[ResidualMLP, Path]:
+    """A random f_θ whose flipper channels compose as ``model.flippers=mode`` (Δt 0.1, ±1 rad/s, ±1.0472 rad)."""
+    flippers = FlipperKinematics.build(mode, 0.1, 1.0, 1.0472, 32, 4)
+    torch.manual_seed(1)
+    model = ResidualMLP(n_inputs(32, 4), 32, 2, flippers=flippers)
+    rng = np.random.default_rng(3)
+    model.set_normalisation(rng.normal(size=(50, n_inputs(32, 4))), rng.normal(size=(50, 5)) * 0.05)
+    meta = {"n_in": n_inputs(32, 4), "n_m": 32, "k": 4, "hidden": 32, "blocks": 2,
+            **({} if flippers is None else {"flippers": flippers.to_meta()})}
+    export(model, meta, out)
+    return model, out / "weights.npz"
+
+
+def flipper_inputs(rng: np.random.Generator) -> np.ndarray:
+    """12 stage inputs whose flipper angles and rates cross every limit of κ, bounds themselves included."""
+    X = rng.normal(size=(n_inputs(32, 4), 12)) * 0.3
+    newest = 65 + 8 * 3
+    X[newest + 3], X[newest + 4] = rng.uniform(-1.1, 1.1, 12), [1.0472, -1.0472, 1.0, 0.99, *rng.uniform(-1, 1, 8)]
+    X[-2], X[-1] = rng.uniform(-1.5, 1.5, 12), [1.0, -1.0, 0.3, -0.3, 1.0, 2.0, *rng.uniform(-1, 1, 6)]
+    return X
+
+
+@pytest.mark.parametrize("mode", ["learned", "kinematic", "residual"])
+def test_every_flipper_mode_is_the_same_model_in_every_backend(mode, tmp_path) -> None:
+    """model.flippers: the generated C, CasADi's VM and torch agree on F and J; in kinematic mode the
+    flipper increments are the commanded integration within the servo's limits, to the bit."""
+    model, weights = hybrid_model(mode, tmp_path / "model")
+    f, jac, _ = learned_model(weights)
+    columns = plan_columns(32, 4)
+    compiled, _ = compiled_model.build(weights, 12, columns, tmp_path / "build")
+    X = flipper_inputs(np.random.default_rng(4))
+    (F, J), (F_ref, J_ref) = compiled(X), vm_linearisation(f, jac, 12, columns)(X)
+    F, F_ref = np.asarray(F), np.asarray(F_ref)
+    np.testing.assert_allclose(F, F_ref, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(F.T, model.predict(X.T), rtol=1e-4, atol=1e-6)
+    loaded, _ = load_checkpoint(weights.parent / "model.pt")  # the checkpoint (L4CasADi's path) composes alike
+    np.testing.assert_array_equal(loaded.predict(X.T), model.predict(X.T))
+    J, J_ref = np.asarray(ca.densify(J)), np.asarray(ca.densify(J_ref))
+    np.testing.assert_allclose(J, J_ref, rtol=1e-5, atol=1e-6 * np.abs(J_ref).max())
+    theta, omega = X[[89 + 3, 89 + 4]], X[[-2, -1]]
+    commanded = np.clip(theta + np.clip(omega, -1.0, 1.0) * 0.1, -1.0472, 1.0472) - theta
+    if mode == "kinematic":
+        np.testing.assert_array_equal(F[3:], commanded)
+        np.testing.assert_array_equal(F_ref[3:], commanded)
+        # no input but the pair's own θ and ω moves its increment (stage 0's block of J)
+        v_theta, v_omega = 89 + 3 - 65, n_inputs(32, 4) - 2 - 65
+        for pair in (0, 1):
+            assert set(np.flatnonzero(J[3 + pair, :len(columns)])) <= {v_theta + pair, v_omega + pair}
+    else:
+        assert not np.allclose(F[3:], commanded, atol=1e-3)  # the network's output reaches the flippers
 
 
 TARGETS = ("native", "x86-64-v3", "x86-64")  # this CPU (AVX-512 or AVX2), AVX2 + FMA, SSE2 only

@@ -1,7 +1,8 @@
-# Loss ablation (Sec. V-C): Types 1–3 and Type 3 without each of leave_one_out, × seeds, window protocol
+# Loss ablation (Sec. V-C): Types 1–3, Type 3 without each of leave_one_out and with each flipper mode, × seeds, window protocol
 # with H = 10, scored on test episodes generated apart from the training/validation dataset.
 types: [1, 2, 3]
 leave_one_out: [over, mag, reg]   # Type 3 without L_over / L_mag / L_reg (Type 2 is Type 3 without L_sm)
+flippers: [kinematic, residual]   # model.loss_type with each of these model.flippers (pipeline/kinematics/flippers.py)
 seeds: [0, 1, 2]
 horizon: 10
 test:

@@ -2,6 +2,12 @@
 name: residual_mlp
 hidden: 128
 blocks: 3
+flippers: learned        # the flipper increments: learned (the paper's, all five from the network) | kinematic
+                         # (commanded rate × Δt within the servo's limits; only x, z, θ_p learned) | residual
+                         # (that plus a learned correction); pipeline/kinematics/flippers.py
+flipper_limits:          # the servo's limits those apply: the robot's
+  rate: ${robot.limits.flipper_rate}
+  angle: ${robot.limits.flipper_angle}
 loss_type: 3             # Table I: 1 = L_fit, 2 = + L_over + L_mag + L_reg, 3 = 2 + L_sm
 loss:
   w_fit: [1.0, 1.0, 1.0, 1.0, 1.0]   # diagonal W_fit over [x, z, θ_p, θ_f, θ_r] (normalised units)

@@ -1,10 +1,13 @@
-"""bench=nmpc: the NMPC's control cycle on recorded problems (target: median ≤ 1 ms, p99 ≤ 3 ms).
+"""bench=nmpc: the NMPC's control cycle on recorded problems (targets on a 2-core AVX2 machine: median
+≤ 1 ms, p99 ≤ 2× the median, ≥ 25× faster than the model in CasADi's VM, plans bit-identical across
+``-march`` targets).
 
 Problems are recorded from a closed loop of the fast path (compiled model, the configured
 ``controller.solver.rti_iterations`` SQP iterations with their line search per cycle) on
 ``stairs_up`` with the trained model (model store). Then, on the same observations and controller
 states (warm starts), per backend:
-- ``rti_compiled``: the fast path, a full cycle (references, feedforward, solve, post-processing);
+- ``rti_compiled``: the fast path, a full cycle (references, feedforward, solve, post-processing),
+  and where its time goes (``cycle_split``: model, plan maps, QP, glue);
 - ``rti_casadi``: the same cycle with the model linearised in CasADi's virtual machine;
 - ``sqp_converged``: the same SQP (line search on the ℓ1 merit) iterated until max |Δw| ≤
   ``bench.converged_tol``, with ``bench.converged_halvings`` (full Gauss–Newton steps cycle here);
@@ -35,10 +38,12 @@ import numpy as np
 import torch
 from omegaconf import DictConfig
 
-from pipeline.control.model import learned_model
+from pipeline.control import compiled_model
+from pipeline.control.model import learned_model, model_functions
 from pipeline.control.nmpc import NeuralMpc, neural_mpc
 from pipeline.control.ocp import stacked_references
 from pipeline.control.specs import NmpcSpec
+from pipeline.control.sqp import InPlaceCall, condensed_qp, qp_solver
 from pipeline.kinematics.features import absolute_history, n_inputs
 from pipeline.kinematics.model import ResidualMLP, export
 from pipeline.kinematics.weights import ModelStore
@@ -154,6 +159,68 @@ def replay(mpc: NeuralMpc, problems: list[Problem], desc: str) -> tuple[np.ndarr
     return np.array(times), np.array(costs)
 
 
+def cycle_split(mpc: NeuralMpc, weights: Path, problems: list[Problem], cycle_ms: np.ndarray) -> tuple[dict, list[Row]]:
+    """Where a fast-path cycle's time goes. Each cycle is re-run iteration by iteration, and every part
+    it calls is timed alone on that iteration's inputs: the model (the linearisation at the iterate,
+    a forward pass per line-search trial), the plan maps (stage inputs per model call, condensing) and
+    the QP (the conic alone on the iteration's condensed QP). Per cycle the parts' sums; the glue
+    (Python, CasADi's VM between the parts) is the measured cycle less them; medians over the problems.
+    Parts timed alone run in a warm cache, so they are a lower bound and the glue an upper one."""
+    spec, problem, H = mpc.spec, mpc.problem, mpc.H
+    model = model_functions(spec.model(weights))
+    plan = compiled_model.plan_functions(problem.T, problem.L, problem.plan_sources, spec.solver.build_dir,
+                                         spec.solver.march)
+    (linearisation, forward), (stage_inputs, condensing) = ([InPlaceCall(f) for f in fs] for fs in (model, plan))
+    symbols = [ca.MX.sym(n, k) for n, k in (("w", problem.n_w), ("m", problem.L.shape[1]), ("w_ref", problem.n_w),
+                                              ("weights", problem.n_w), ("lbw", problem.n_w), ("ubw", problem.n_w))]
+    *_, qp_args = condensed_qp(problem, model[0], plan, spec.state_bounds.bounded, *symbols)
+    qp_inputs = InPlaceCall(ca.Function("qp_inputs", symbols, list(qp_args.values())))
+    qp = qp_solver(spec.solver.qp, qp_args)
+    conic, slots = InPlaceCall(qp), [qp.name_in().index(name) for name in qp_args]
+
+    def timed(call: InPlaceCall, *args: np.ndarray) -> float:
+        t0 = time.perf_counter()
+        call(*args)
+        return 1e3 * (time.perf_counter() - t0)
+
+    parts: dict[str, list[float]] = {"model": [], "plan maps": [], "QP": []}
+    for obs, state in problems:
+        restore(mpc, state)
+        s_ref, u_ff = mpc.references(obs)
+        history_abs = absolute_history(obs.history[None], obs.state[None])[0]
+        args = (obs.state, history_abs, obs.height_sequence)
+        cost_weights, lbw, ubw = mpc.solver_vectors()
+        w_ref, m = stacked_references(s_ref, u_ff), problem.measurement(*args)
+        w = np.clip(mpc.warm_start(*args), lbw, ubw)
+        cycle = dict.fromkeys(parts, 0.0)
+        for i in range(mpc.rti_iterations):
+            t_inputs = timed(stage_inputs, w, m)
+            X = stage_inputs.outputs[0].copy()
+            forward(X + (1.0 if i == 0 else 0.0))  # the kept pass as the cycle finds it: another X's at the warm
+            cycle["model"] += timed(linearisation, X)  # start, then the accepted trial's (the reverse pass alone)
+            cycle["plan maps"] += t_inputs + timed(condensing, linearisation.outputs[1], np.zeros(5 * H),
+                                                   cost_weights[: 5 * H])
+            values = [np.zeros(qp.nnz_in(j)) for j in range(qp.n_in())]
+            for slot, value in zip(slots, qp_inputs(w, m, w_ref, cost_weights, lbw, ubw), strict=True):
+                values[slot] = value.copy()
+            cycle["QP"] += timed(conic, *values)
+            w_next, _, alpha = mpc.iteration(w, m, w_ref, cost_weights, lbw, ubw, mpc.merit_penalty)
+            trials = min(round(-np.log2(alpha[0])) + 1, mpc.spec.solver.halvings)  # the last step is not tried
+            cycle["model"] += trials * timed(forward, X + 1e-9)
+            cycle["plan maps"] += trials * t_inputs
+            w = w_next.copy()
+        for name, value in cycle.items():
+            parts[name].append(value)
+    medians = {name: float(np.median(v)) for name, v in parts.items()}
+    glue = float(np.median(cycle_ms)) - sum(medians.values())
+    metrics = {f"wall_split_{name.replace(' ', '_').lower()}_ms": v for name, v in medians.items()}
+    metrics["wall_split_glue_ms"] = glue
+    rows = [(f"rti_compiled split: {name} (median per cycle, timed alone)", f"{v:.3f}", "ms")
+            for name, v in medians.items()]
+    rows.append(("rti_compiled split: glue (the cycle's median less the parts)", f"{glue:.3f}", "ms"))
+    return metrics, rows
+
+
 def identical_plans(a: NeuralMpc, b: NeuralMpc, problems: list[Problem]) -> int:
     """On how many recorded problems two builds of the controller plan the same bits."""
     same = 0
@@ -228,7 +295,10 @@ def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int | bool], 
         float(np.percentile(rti_ms, 99))
     metrics["rti_failures"] = int(np.sum(~np.isfinite(rti_cost)))
     rows.append((f"rti_compiled: full cycle, hidden {meta['hidden']} (median / p99)",
-                 f"{np.median(rti_ms):.3f} / {np.percentile(rti_ms, 99):.3f}", "ms (target ≤ 1 / ≤ 3)"))
+                 f"{np.median(rti_ms):.3f} / {np.percentile(rti_ms, 99):.3f}", "ms (target ≤ 1 / ≤ 2× median)"))
+    split_metrics, split_rows = cycle_split(mpc, weights, problems, rti_ms)
+    metrics.update(split_metrics)
+    rows += split_rows
     portable = fast_path(cfg, weights, march="x86-64-v3")
     v3_ms, _ = replay(portable, problems, "rti_x86-64-v3")
     timing(metrics, rows, "cycle_x86_64_v3", "rti_x86-64-v3: full cycle, built for AVX2 + FMA", v3_ms)
@@ -237,6 +307,9 @@ def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int | bool], 
                  f"{metrics['x86_64_v3_identical_plans']} / {len(problems)}", "problems"))
     vm_ms, _ = replay(fast_path(cfg, weights, "casadi"), problems, "rti_casadi")
     timing(metrics, rows, "cycle_casadi", "rti_casadi: full cycle, model in CasADi's VM", vm_ms)
+    metrics["fast_path_speedup"] = float(np.median(vm_ms) / np.median(rti_ms))
+    rows.append(("rti_compiled against rti_casadi (median cycle)", f"{metrics['fast_path_speedup']:.1f}",
+                 "× faster (target ≥ 25)"))
     conv_ms, conv_cost = replay(converged, problems, "sqp_converged")
     timing(metrics, rows, "cycle_converged", "sqp_converged: full cycle", conv_ms)
     metrics["converged_failures"] = int(np.sum(~np.isfinite(conv_cost)))

@@ -14,7 +14,9 @@ and hands CasADi the functions
     f_theta_fwd(X) → F         the forward pass alone
 
 where x_v are the n_v inputs that vary with the plan (history buffer and input: the heights and the
-anchor are constants of the horizon, eq. 5b) — only those columns are ever needed. Gradients of the
+anchor are constants of the horizon, eq. 5b) — only those columns are ever needed. A model whose
+flipper channels compose with the servo's kinematics (``model.flippers``: Δŝ = m ⊙ N(x) + κ(x)) has
+m folded into the head and κ, with its two partials, added in C. Gradients of the
 tanh layers run in reverse mode from the 5 outputs, all stages in one product per layer. The last
 forward pass is kept: the line search's accepted trial point (``f_theta_fwd``) is where the next
 SQP iteration linearises, so ``f_theta_lin`` on the same X only runs the reverse pass.
@@ -45,9 +47,10 @@ import casadi as ca
 import numpy as np
 
 from pipeline.errors import InputError
+from pipeline.kinematics.flippers import FlipperKinematics
 from pipeline.kinematics.weights import read_weights
 
-SOURCE_VERSION = "f_theta_lin-v7"
+SOURCE_VERSION = "f_theta_lin-v8"
 
 
 def cflags(march: str) -> list[str]:
@@ -88,21 +91,30 @@ def _array(name: str, stack: list[np.ndarray], ctype: str = "double") -> str:
 def source(weights: dict[str, np.ndarray], meta: dict, horizon: int, varying: np.ndarray) -> str:
     """The C source of ``f_theta_lin`` for these weights, horizon and plan-dependent input columns."""
     n_in, hidden, blocks = int(meta["n_in"]), int(meta["hidden"]), int(meta["blocks"])
-    if hidden % 16:
-        raise InputError(f"compiled model: hidden width {hidden} must be a multiple of 16")
+    if hidden % 32:
+        raise InputError(f"compiled model: hidden width {hidden} must be a multiple of 32")
     n_v = len(varying)
-    # padding: n_v to whole vectors, H rows to the double blocks (4), 5H rows to the float blocks (ROWS_F | 12)
-    n_v_pad, h_pad, m_pad = -(-n_v // 16) * 16, -(-horizon // 4) * 4, -(-5 * horizon // 12) * 12
+    # padding: n_v to whole vectors, H rows to the double blocks (6), 5H rows to the float blocks (ROWS_F | 12)
+    n_v_pad, h_pad, m_pad = -(-n_v // 16) * 16, -(-horizon // 6) * 6, -(-5 * horizon // 12) * 12
     W0 = weights["W0"].astype(float) / weights["in_std"].astype(float)[None, :]  # x ↦ W0 (x − μ)/σ + b0
     b0 = weights["b0"] - W0 @ weights["in_mean"]
     W0V = np.zeros((hidden, n_v_pad))
     W0V[:, :n_v] = W0[:, varying]
     out_std = weights["out_std"].astype(float)
-    head_weights = out_std[:, None] * weights["W_head"]
-    head = "\n".join(f"#define {k} {v}" for k, v in {
-        "NIN": n_in, "NH": hidden, "NB": blocks, "NO": 5, "NV": n_v, "NVP": n_v_pad, "H": horizon,
-        "HP": h_pad, "MP": m_pad}.items())
-    kernels = _c("f_theta.c").replace("@GEMM_DOUBLE@", _gemm("gemm_d", "double", "vd", "VW", "4", "NQ")).replace(
+    head_weights, head_bias = out_std[:, None] * weights["W_head"], out_std * weights["b_head"] + weights["out_mean"]
+    defines = {"NIN": n_in, "NH": hidden, "NB": blocks, "NO": 5, "NV": n_v, "NVP": n_v_pad, "H": horizon,
+               "HP": h_pad, "MP": m_pad}
+    flippers = FlipperKinematics.from_meta(meta)
+    if flippers is not None:  # Δŝ = m ⊙ N(x) + κ(x): m folded into the head, κ added in C
+        mask = np.asarray(flippers.mask)
+        head_weights, head_bias = mask[:, None] * head_weights, mask * head_bias
+        defines |= {"KAPPA": 1, "KDT": flippers.dt.hex(), "KRATE": flippers.rate_limit.hex(),
+                    "KANGLE": flippers.angle_limit.hex()}
+        for name, (front, rear) in (("THETA", flippers.theta), ("OMEGA", flippers.omega)):
+            defines |= {f"K{name}_F": front, f"K{name}_R": rear,
+                        f"KV{name}_F": _plan_index(varying, front), f"KV{name}_R": _plan_index(varying, rear)}
+    head = "\n".join(f"#define {k} {v}" for k, v in defines.items())
+    kernels = _c("f_theta.c").replace("@GEMM_DOUBLE@", _gemm("gemm_d", "double", "vd", "VW", "6", "NQ")).replace(
         "@GEMM_FLOAT@", _gemm("gemm_f", "float", "vf", "VWF", "ROWS_F", "2"))
     blocks_range = range(1, blocks + 1)
     return "".join([
@@ -110,11 +122,20 @@ def source(weights: dict[str, np.ndarray], meta: dict, horizon: int, varying: np
         # forward pass (double): input layer transposed, block weights transposed, biases, head
         _array("W0T", [W0.T]), _array("B0", [b0]), _array("WT", [weights[f"W{i}"].T for i in blocks_range]),
         _array("BB", [weights[f"b{i}"] for i in blocks_range]), _array("WH", [head_weights]),
-        _array("BH", [out_std * weights["b_head"] + weights["out_mean"]]),
+        _array("BH", [head_bias]),
         # reverse pass (float): head, block weights, the input layer's plan-dependent columns
         _array("WHF", [head_weights], "float"), _array("WF", [weights[f"W{i}"] for i in blocks_range], "float"),
         _array("W0VF", [W0V], "float"),
         _block_diagonal_pattern(horizon, n_v), kernels])
+
+
+def _plan_index(varying: np.ndarray, column: int) -> int:
+    """Where input ``column`` sits among the plan-dependent ones (the Jacobian's columns)."""
+    where = np.flatnonzero(varying == column)
+    if not len(where):
+        raise InputError(f"compiled model: the flippers' kinematics read input {column}, which does not vary "
+                         "with the plan")
+    return int(where[0])
 
 
 def _cpu_key() -> str:

@@ -12,12 +12,14 @@ import numpy as np
 from pipeline.control.specs import ModelSpec
 from pipeline.errors import ConfigError
 from pipeline.kinematics.features import n_inputs, plan_columns
+from pipeline.kinematics.flippers import FlipperKinematics
 from pipeline.kinematics.weights import read_weights
 
 
 def learned_model(weights_path: Path) -> tuple[ca.Function, ca.Function, dict]:
     """f_θ from ``weights.npz`` (format: ``pipeline.kinematics.model``) as dense MX matrix operations,
-    with its Jacobian accumulated from the 5 outputs backwards (cheaper than ``ca.jacobian``'s)."""
+    with its Jacobian accumulated from the 5 outputs backwards (cheaper than ``ca.jacobian``'s), and
+    composed with the flippers' kinematics κ where the file says so (``kinematics.flippers``)."""
     w, meta = read_weights(weights_path)
     x = ca.MX.sym("x", meta["n_in"])
     h = ca.tanh(ca.mtimes(ca.DM(w["W0"]), (x - ca.DM(w["in_mean"])) / ca.DM(w["in_std"])) + ca.DM(w["b0"]))
@@ -31,7 +33,21 @@ def learned_model(weights_path: Path) -> tuple[ca.Function, ca.Function, dict]:
     for i in range(meta["blocks"], 0, -1):
         J = J + ca.mtimes(J * ca.repmat(slopes[i].T, 5, 1), ca.DM(w[f"W{i}"]))
     J = ca.mtimes(J * ca.repmat(slopes[0].T, 5, 1), ca.DM(w["W0"] / w["in_std"][None, :]))
+    flippers = FlipperKinematics.from_meta(meta)
+    if flippers is not None:
+        mask, kappa = ca.DM(flippers.mask), kinematic_increments(x, flippers)
+        y, J = y * mask + kappa, J * ca.repmat(mask, 1, meta["n_in"]) + ca.jacobian(kappa, x)
     return ca.Function("f_theta", [x], [y]), ca.Function("f_theta_jacobian", [x], [J]), meta
+
+
+def kinematic_increments(x: ca.MX, flippers: FlipperKinematics) -> ca.MX:
+    """κ(x), 5 × 1: clip(θ + clip(ω, ±ω_max)·Δt, ±θ_max) − θ on the flipper channels, zero elsewhere."""
+    steps = []
+    for theta, omega in zip(flippers.theta, flippers.omega, strict=True):
+        rate = ca.fmin(ca.fmax(x[omega], -flippers.rate_limit), flippers.rate_limit)
+        steps.append(ca.fmin(ca.fmax(x[theta] + rate * flippers.dt, -flippers.angle_limit), flippers.angle_limit)
+                     - x[theta])
+    return ca.vertcat(0, 0, 0, *steps)
 
 
 def analytic_model(n_m: int, k: int, dt: float) -> ca.Function:

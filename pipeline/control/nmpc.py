@@ -81,8 +81,6 @@ def _limited(targets: list[float], prev: float, lo: float, hi: float, du_max: fl
 @dataclass
 class SolveStats:
     solve_ms: list[float] = field(default_factory=list)
-    cost: list[float] = field(default_factory=list)
-    cost_terms: list[dict[str, float]] = field(default_factory=list)  # per cycle, by COST_TERMS
     step_sizes: list[float] = field(default_factory=list)  # α of every SQP iteration
     status: list[str] = field(default_factory=list)
     failures: int = 0
@@ -132,6 +130,7 @@ class NeuralMpc(Controller):
         self.plan: np.ndarray | None = None       # U of the last good solve (H × 3)
         self.predicted: np.ndarray | None = None  # ŝ_1..H of the last good solve
         self.s_ref: np.ndarray | None = None      # s_ref,0..H of the last cycle (eq. 14), for the recording
+        self.weighted_squares: np.ndarray | None = None  # W (ŵ − w_ref)² of the last solve: its cost terms
         self.stats = SolveStats()
         self._vectors_for: NmpcParams | None = None  # the λ that solver_vectors() last built for
 
@@ -186,16 +185,17 @@ class NeuralMpc(Controller):
         return self._vectors
 
     def solve(self, w0: np.ndarray, s0: np.ndarray, history_abs: np.ndarray, heights: np.ndarray,
-              s_ref: np.ndarray, u_ff: np.ndarray, iterations: int, tol: float = 0.0) -> tuple[np.ndarray, dict]:
-        """SQP from w0, ``iterations`` at most (stopping once max |Δw| ≤ ``tol``): (w, the cost terms of w).
-        Raises QpFailure when the QP fails or its solution breaks a bound, RuntimeError
-        on other CasADi errors."""
+              s_ref: np.ndarray, u_ff: np.ndarray, iterations: int, tol: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """SQP from w0, ``iterations`` at most (stopping once max |Δw| ≤ ``tol``): (w, the weighted squared
+        errors of w, whose sums are the cost terms). Raises QpFailure when the QP fails or its solution
+        breaks a bound, RuntimeError on other CasADi errors."""
         weights, lbw, ubw = self.solver_vectors()
         w_ref = ocp.stacked_references(s_ref, u_ff)
         m = self.problem.measurement(s0, history_abs, heights)
         w = np.clip(w0, lbw, ubw)
-        for _ in range(iterations):
-            w_next, violation, alpha = self.iteration(w, m, w_ref, weights, lbw, ubw, self.merit_penalty)
+        for i in range(iterations):
+            w_next, violation, alpha = self.iteration(w, m, w_ref, weights, lbw, ubw, self.merit_penalty) if i == 0 \
+                else self.iteration.again(w)  # only w changes within a cycle
             if violation[0] > BOUND_TOLERANCE:
                 raise QpFailure(f"the QP's solution violates a bound by {violation[0]:.3g}")
             self.stats.step_sizes.append(float(alpha[0]))
@@ -203,7 +203,7 @@ class NeuralMpc(Controller):
             w, step = w_next, np.max(np.abs(w_next - w))
             if step <= tol:
                 break
-        return w, ocp.cost_terms(weights * (w - w_ref) ** 2, self.H)
+        return w, weights * (w - w_ref) ** 2
 
     def warm_start(self, s0: np.ndarray, history_abs: np.ndarray, heights: np.ndarray) -> np.ndarray:
         """The previous solution shifted by one stage (last stage repeated); else a rollout holding u_{t−1}."""
@@ -222,10 +222,11 @@ class NeuralMpc(Controller):
         history_abs = absolute_history(obs.history[None], obs.state[None])[0]
         args = (obs.state, history_abs, obs.height_sequence)
         try:
-            w, terms = self.solve(self.warm_start(*args), *args, s_ref, u_ff, self.rti_iterations, self.step_tol)
+            w, self.weighted_squares = self.solve(self.warm_start(*args), *args, s_ref, u_ff, self.rti_iterations,
+                                                  self.step_tol)
             status = "success"
         except RuntimeError as exc:  # the QP failed, or another CasADi evaluation error
-            w, terms = None, dict.fromkeys(COST_TERMS, float("nan"))
+            w, self.weighted_squares = None, None
             failed_qp = isinstance(exc, QpFailure) or "conic process failed" in str(exc)
             status = "qp_failed" if failed_qp else f"error: {exc}"[:200]
         elapsed = (time.perf_counter() - t0) * 1e3
@@ -244,8 +245,6 @@ class NeuralMpc(Controller):
             u = np.zeros(3)
         self.u_prev = u
         self.stats.solve_ms.append(elapsed)
-        self.stats.cost.append(sum(terms.values()))
-        self.stats.cost_terms.append(terms)
         self.stats.status.append(status)
         return u
 
@@ -283,8 +282,10 @@ class NeuralMpc(Controller):
             for name, value in zip(STATE_NAMES, ref[1], strict=True):
                 cols.scalar(f"reference/{name}", value)
         self.log_params(cols)
-        cols.scalar("nmpc/cost", self.stats.cost[-1])
-        for name, value in self.stats.cost_terms[-1].items():
+        terms = dict.fromkeys(COST_TERMS, float("nan")) if self.weighted_squares is None else \
+            ocp.cost_terms(self.weighted_squares, self.H)
+        cols.scalar("nmpc/cost", sum(terms.values()))
+        for name, value in terms.items():
             cols.scalar(f"nmpc/cost_terms/{name}", value)
         cols.scalar("wall/nmpc_solve_ms", self.stats.solve_ms[-1])  # /wall/*: the only non-reproducible entities
         cols.text("nmpc/status", self.stats.status[-1])

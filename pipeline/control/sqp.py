@@ -27,11 +27,26 @@ def sqp_iteration(problem: Problem, linearisation: ca.Function, forward: ca.Func
     merit at w (else the last): a full Gauss–Newton step overshoots where the learned model bends.
     Each trial is a forward pass of the model only, evaluated only when the longer step failed.
     """
-    H, n_w = problem.horizon, problem.n_w
-    ns, nu = 5 * H, 3 * H
-    w, m = ca.MX.sym("w", n_w), ca.MX.sym("m", problem.L.shape[1])
-    w_ref, weights, lbw, ubw = (ca.MX.sym(name, n_w) for name in ("w_ref", "weights", "lbw", "ubw"))
+    w, m = ca.MX.sym("w", problem.n_w), ca.MX.sym("m", problem.L.shape[1])
+    w_ref, weights, lbw, ubw = (ca.MX.sym(name, problem.n_w) for name in ("w_ref", "weights", "lbw", "ubw"))
     rho = ca.MX.sym("rho")
+    d, G, g, qp_args = condensed_qp(problem, linearisation, plan, bounded_states, w, m, w_ref, weights, lbw, ubw)
+    sol = qp_solver(qp, qp_args)(**qp_args)
+    step = ca.vertcat(ca.mtimes(G, sol["x"]) + g, sol["x"])
+    # DAQP reports success on a bound no input can move (a zero row of G): the violation says so
+    violation = ca.mmax(ca.fmax(ca.fmax(lbw - w - step, w + step - ubw), 0))
+    search = line_search(problem, l1_merit(problem, plan[0], forward), halvings)
+    w_next, alpha = search(w, step, m, w_ref, weights, rho, _l1_merit(w, w_ref, weights, rho, d))
+    return ca.Function("sqp_iteration", [w, m, w_ref, weights, lbw, ubw, rho], [w_next, violation, alpha],
+                       ["w", "m", "w_ref", "weights", "lbw", "ubw", "rho"], ["w_next", "violation", "alpha"])
+
+
+def condensed_qp(problem: Problem, linearisation: ca.Function, plan: tuple[ca.Function, ca.Function],
+                 bounded_states: tuple[int, ...], w: ca.MX, m: ca.MX, w_ref: ca.MX, weights: ca.MX, lbw: ca.MX,
+                 ubw: ca.MX) -> tuple[ca.MX, ca.MX, ca.MX, dict[str, ca.MX]]:
+    """The iteration's QP at w, symbolic: (gaps d, G, g, the conic's arguments h, g, a, lba, uba, lbx, ubx)."""
+    H = problem.horizon
+    ns = 5 * H
     stage_inputs, condensing = plan
     F, J = linearisation(stage_inputs(w, m))
     d = problem.gap_vector(w, m, F)
@@ -39,20 +54,17 @@ def sqp_iteration(problem: Problem, linearisation: ca.Function, forward: ca.Func
     G, g, Hs = condensing(J, d, Ws)
     hessian = Hs + ca.diag(Wu)
     gradient = ca.mtimes(G.T, Ws * (w[:ns] + g - w_ref[:ns])) + Wu * (w[ns:] - w_ref[ns:])
+    rows = [5 * j + i for j in range(H) for i in sorted(bounded_states)]
+    return d, G, g, {"h": hessian, "g": gradient, "a": G[rows, :], "lba": (lbw[:ns] - w[:ns] - g)[rows],
+                     "uba": (ubw[:ns] - w[:ns] - g)[rows], "lbx": lbw[ns:] - w[ns:], "ubx": ubw[ns:] - w[ns:]}
+
+
+def qp_solver(qp: str, args: dict[str, ca.MX]) -> ca.Function:
+    """The ``qp`` conic plugin for the condensed QP of ``condensed_qp``'s arguments (dense), raising on failure."""
     quiet = {"qrqp": {"print_iter": False, "print_header": False, "print_info": False},
              "qpoases": {"printLevel": "none"}, "osqp": {"osqp": {"verbose": False}}}
-    rows = [5 * j + i for j in range(H) for i in sorted(bounded_states)]
-    solver = ca.conic("nmpc_qp", qp, {"h": ca.Sparsity.dense(nu, nu), "a": ca.Sparsity.dense(len(rows), nu)},
-                      {**quiet.get(qp, {}), "error_on_fail": True})
-    sol = solver(h=hessian, g=gradient, a=G[rows, :], lba=(lbw[:ns] - w[:ns] - g)[rows],
-                 uba=(ubw[:ns] - w[:ns] - g)[rows], lbx=lbw[ns:] - w[ns:], ubx=ubw[ns:] - w[ns:])
-    step = ca.vertcat(ca.mtimes(G, sol["x"]) + g, sol["x"])
-    # DAQP reports success on a bound no input can move (a zero row of G): the violation says so
-    violation = ca.mmax(ca.fmax(ca.fmax(lbw - w - step, w + step - ubw), 0))
-    search = line_search(problem, l1_merit(problem, stage_inputs, forward), halvings)
-    w_next, alpha = search(w, step, m, w_ref, weights, rho, _l1_merit(w, w_ref, weights, rho, d))
-    return ca.Function("sqp_iteration", [w, m, w_ref, weights, lbw, ubw, rho], [w_next, violation, alpha],
-                       ["w", "m", "w_ref", "weights", "lbw", "ubw", "rho"], ["w_next", "violation", "alpha"])
+    return ca.conic("nmpc_qp", qp, {"h": ca.Sparsity.dense(*args["h"].shape), "a": ca.Sparsity.dense(*args["a"].shape)},
+                    {**quiet.get(qp, {}), "error_on_fail": True})
 
 
 def line_search(problem: Problem, trial_merit: ca.Function, halvings: int, level: int = 0) -> ca.Function:
@@ -108,5 +120,11 @@ class InPlaceCall:
         for array, value in zip(self.inputs, args, strict=True):
             array[:] = value
         self._evaluate()  # raises RuntimeError like a plain call (a failed QP: "conic process failed")
+        return self.outputs
+
+    def again(self, first: np.ndarray) -> list[np.ndarray]:
+        """The last call once more with only its first argument changed (an SQP iteration's next w)."""
+        self.inputs[0][:] = first
+        self._evaluate()
         return self.outputs
 

@@ -14,9 +14,19 @@ PANELS = (("x", "(a) x (m)"), ("z", "(b) z (m)"), ("pitch", "(c) pitch (rad)"),
           (("front_flipper", "rear_flipper"), "(d) flipper angles (rad)"))
 
 
+def variant_name(v: str) -> str:
+    """An ablation variant in words: "1" → "Type 1"; "3-over" → "Type 3 w/o L_over" (a leave-one-term-out
+    row); "3+kinematic" → "Type 3, kinematic flippers" (``model.flippers``); "kinematic" → commanded kinematics."""
+    if v == "kinematic":
+        return "commanded kinematics"
+    base, _, flippers = v.partition("+")
+    base, _, term = base.partition("-")
+    return f"Type {base}" + (f" w/o L_{term}" if term else "") + (f", {flippers} flippers" if flippers else "")
+
+
 def plot_rmse(rmse: dict, horizon: int, path: Path) -> Path:
     """rmse[label][component] = {"mean": (H,), "ci90": (H, 2)}; labels: loss types "1".."3", the
-    leave-one-term-out variants ("3-over", …) and "kinematic"."""
+    leave-one-term-out variants ("3-over", …), the flipper modes ("3+kinematic", …) and "kinematic"."""
     j = np.arange(1, horizon + 1)
     extra = iter(("#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#17becf"))
     colors = {label: COLORS.get(label) or next(extra) for label in rmse}
@@ -26,7 +36,7 @@ def plot_rmse(rmse: dict, horizon: int, path: Path) -> Path:
             main = label in COLORS
             for c, style in zip(comp if isinstance(comp, tuple) else (comp,), ("-", "--"), strict=False):
                 mean, ci = np.asarray(per_comp[c]["mean"]), np.asarray(per_comp[c]["ci90"])
-                name = {"kinematic": "commanded kinematics"}.get(label, f"Type {label.replace('-', ' − ')}")
+                name = variant_name(label)
                 if isinstance(comp, tuple):
                     name += " front" if style == "-" else " rear"
                 ax.plot(j, mean, style, color=colors[label], label=name, lw=1.6 if main else 0.9)

@@ -35,17 +35,27 @@ def clip(z: torch.Tensor, delta: float) -> torch.Tensor:
 
 
 def loss_terms(pred_n: torch.Tensor, target_n: torch.Tensor, out_mean: torch.Tensor, out_std: torch.Tensor,
-               trend_x: torch.Tensor, weights: LossWeights, parameters: list[torch.Tensor]) -> dict[str, torch.Tensor]:
-    """Every term of Table I (weighted by its λ); pred_n/target_n (N, 5), trend_x (N,) in metres."""
+               trend_x: torch.Tensor, weights: LossWeights, parameters: list[torch.Tensor],
+               channels: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """Every term of Table I (weighted by its λ); pred_n/target_n (N, 5), trend_x (N,) in metres;
+    ``channels`` (5,): 0 where the network's output is not used (``model.flippers=kinematic``), which
+    L_fit and L_mag then leave out."""
     w_fit = torch.as_tensor(weights.w_fit, dtype=pred_n.dtype)
+    if channels is not None:
+        w_fit = w_fit * channels
+
+    def reached(per_channel: torch.Tensor) -> torch.Tensor:
+        return per_channel if channels is None else per_channel * channels
+
     pred = pred_n * out_std + out_mean
     target = target_n * out_std + out_mean
     sx = out_std[0]
+    # the terms in this order: autograd sums their gradients into pred in the order they were built
     return {
         "fit": ((pred_n - target_n) ** 2 * w_fit).sum(1).mean(),
         "over": weights.over * (torch.clamp(pred[:, 0] - target[:, 0], min=0.0) / sx).pow(2).mean(),
         "sm": weights.sm * ((pred[:, 0] - trend_x) / sx).pow(2).mean(),
-        "mag": weights.mag * clip(pred / out_std, weights.delta).pow(2).sum(1).mean(),
+        "mag": weights.mag * reached(clip(pred / out_std, weights.delta).pow(2)).sum(1).mean(),
         "reg": weights.reg * sum((p**2).sum() for p in parameters),
     }
 

@@ -7,7 +7,8 @@ Export for the MPC (no training code needed to load it), written by ``export``:
   ``W{i}, b{i}`` for residual block i = 1..blocks, ``W_head, b_head``; and ``meta`` (JSON: n_m, k,
   hidden, blocks, activation). The forward pass is
   z = (x − in_mean)/in_std;  h = tanh(W0 z + b0);  h ← h + tanh(W_i h + b_i);
-  Δŝ = (W_head h + b_head) ⊙ out_std + out_mean.
+  Δŝ = (W_head h + b_head) ⊙ out_std + out_mean,
+composed with the flippers' kinematics when ``meta["flippers"]`` says so (``flippers.py``).
 """
 
 import json
@@ -18,11 +19,25 @@ import torch
 from torch import nn
 
 from pipeline.errors import InputError
+from pipeline.kinematics.flippers import FlipperKinematics
+
+
+def kinematic_increments(x: torch.Tensor, flippers: FlipperKinematics) -> torch.Tensor:
+    """κ(x) (N, 5): zero but for the flipper channels, clip(θ + clip(ω, ±ω_max)·Δt, ±θ_max) − θ."""
+    theta, omega = x[:, list(flippers.theta)], x[:, list(flippers.omega)]
+    rate, angle = flippers.rate_limit, flippers.angle_limit
+    step = (theta + omega.clamp(-rate, rate) * flippers.dt).clamp(-angle, angle) - theta
+    return torch.cat([torch.zeros_like(x[:, :3]), step], 1)
 
 
 class ResidualMLP(nn.Module):
-    def __init__(self, n_in: int, hidden: int, blocks: int, n_out: int = 5):
+    def __init__(self, n_in: int, hidden: int, blocks: int, n_out: int = 5,
+                 flippers: FlipperKinematics | None = None):
+        """``flippers``: how the flipper channels compose with κ (None: the paper's, all learned)."""
         super().__init__()
+        self.flippers = flippers
+        if flippers is not None:
+            self.register_buffer("mask", torch.tensor(flippers.mask), persistent=False)
         self.inp = nn.Linear(n_in, hidden)
         self.blocks = nn.ModuleList(nn.Linear(hidden, hidden) for _ in range(blocks))
         self.head = nn.Linear(hidden, n_out)
@@ -44,7 +59,10 @@ class ResidualMLP(nn.Module):
         return self.head(h)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.normalised(x) * self.out_std + self.out_mean
+        out = self.normalised(x) * self.out_std + self.out_mean
+        if self.flippers is None:
+            return out
+        return out * self.mask + kinematic_increments(x, self.flippers)
 
     def predict(self, x: np.ndarray) -> np.ndarray:
         with torch.no_grad():
@@ -73,6 +91,6 @@ def load_checkpoint(path: Path) -> tuple[ResidualMLP, dict]:
     except Exception as exc:
         raise InputError(f"model {path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from exc
     meta = ckpt["meta"]
-    model = ResidualMLP(meta["n_in"], meta["hidden"], meta["blocks"])
+    model = ResidualMLP(meta["n_in"], meta["hidden"], meta["blocks"], flippers=FlipperKinematics.from_meta(meta))
     model.load_state_dict(ckpt["state_dict"])
     return model.eval(), meta

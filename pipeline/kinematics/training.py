@@ -15,8 +15,9 @@ import torch
 
 from pipeline.kinematics.dataset import Dataset
 from pipeline.kinematics.features import absolute_history, make_inputs, n_inputs
+from pipeline.kinematics.flippers import FlipperKinematics, check_mode
 from pipeline.kinematics.losses import LossWeights, loss_terms, total_loss
-from pipeline.kinematics.model import ResidualMLP
+from pipeline.kinematics.model import ResidualMLP, kinematic_increments
 from pipeline.specs import build_spec
 
 
@@ -69,16 +70,30 @@ class Schedule:
 
 
 @dataclass(frozen=True)
+class ServoLimits:
+    """``model.flipper_limits``: the flipper servo's rate (rad/s) and angle (rad) limits, the robot's."""
+
+    rate: float
+    angle: float
+
+
+@dataclass(frozen=True)
 class NetworkSpec:
-    """``conf/model``: f_θ (a residual MLP, ``blocks`` blocks of width ``hidden``), its control-aware loss
-    (Type ``loss_type``, Table I; the weights of eq. 9–13) and its training schedule."""
+    """``conf/model``: f_θ (a residual MLP, ``blocks`` blocks of width ``hidden``; its flipper channels
+    ``flippers``: learned, kinematic or residual, ``flippers.py``), its control-aware loss (Type
+    ``loss_type``, Table I; the weights of eq. 9–13) and its training schedule."""
 
     name: str
     hidden: int
     blocks: int
+    flippers: str
+    flipper_limits: ServoLimits
     loss_type: int
     loss: LossWeights
     train: Schedule
+
+    def __post_init__(self) -> None:
+        check_mode(self.flippers)
 
     @classmethod
     def from_config(cls, model: Mapping[str, Any]) -> "NetworkSpec":
@@ -94,19 +109,26 @@ def train(spec: NetworkSpec, train_data: Dataset, val_data: Dataset, seed: int, 
     tr, va = Samples.from_dataset(train_data), Samples.from_dataset(val_data)
     card = train_data.card
     n_in = n_inputs(card["n_m"], card["k"])
-    model = ResidualMLP(n_in, spec.hidden, spec.blocks)
+    flippers = FlipperKinematics.build(spec.flippers, card["control_dt"], spec.flipper_limits.rate,
+                                       spec.flipper_limits.angle, card["n_m"], card["k"])
+    model = ResidualMLP(n_in, spec.hidden, spec.blocks, flippers=flippers)
     t = spec.train
     lags = t.anchor_lags
-    model.set_normalisation(tr.inputs(rng.integers(0, lags, len(tr.u))), tr.delta)
+    # the network's targets: the increments less κ (κ reads θ and ω, which no anchor moves)
+    tr_target, va_target = (part.delta if flippers is None else
+                            part.delta - kinematic_increments(torch.as_tensor(part.inputs()), flippers).numpy()
+                            for part in (tr, va))
+    model.set_normalisation(tr.inputs(rng.integers(0, lags, len(tr.u))), tr_target)
+    channels = None if flippers is None else torch.tensor(flippers.mask)  # the outputs N reaches
     opt = torch.optim.Adam(model.parameters(), lr=t.lr)
     weights = spec.loss
     matrices = [p for n, p in model.named_parameters() if n.endswith("weight")]
     as_t = lambda v: torch.as_tensor(v, dtype=torch.float32)  # noqa: E731
     xv = as_t(va.inputs(np.random.default_rng(seed + 1).integers(0, lags, len(va.u))))
-    yv = (as_t(va.delta) - model.out_mean) / model.out_std
+    yv = (as_t(va_target) - model.out_mean) / model.out_std
     # inputs for every anchor lag, built once (lags × N × n_in); an epoch gathers one lag per sample
     x_lags = torch.stack([as_t(tr.inputs(np.full(len(tr.u), j))) for j in range(lags)])
-    y_all = (as_t(tr.delta) - model.out_mean) / model.out_std
+    y_all = (as_t(tr_target) - model.out_mean) / model.out_std
     trend_all = as_t(tr.trend_x)
     rows = torch.arange(len(tr.u))
     best, best_state, since = np.inf, None, 0
@@ -119,7 +141,7 @@ def train(spec: NetworkSpec, train_data: Dataset, val_data: Dataset, seed: int, 
         for i in range(0, len(perm), t.batch_size):
             b = perm[i: i + t.batch_size]
             terms = loss_terms(model.normalised(x_all[b]), y_all[b], model.out_mean, model.out_std, trend_all[b],
-                               weights, matrices)
+                               weights, matrices, channels)
             loss = total_loss(terms, loss_type)
             opt.zero_grad()
             loss.backward()
@@ -128,7 +150,8 @@ def train(spec: NetworkSpec, train_data: Dataset, val_data: Dataset, seed: int, 
                 sums[k] = sums.get(k, 0.0) + v.item() * len(b) / len(perm)
         model.eval()
         with torch.no_grad():
-            val_fit = float(((model.normalised(xv) - yv) ** 2).sum(1).mean())
+            sq = (model.normalised(xv) - yv) ** 2
+            val_fit = float((sq if channels is None else sq * channels).sum(1).mean())
         metrics = {f"train_{k}": v for k, v in sums.items()} | {"val_fit": val_fit}
         history.append(metrics)
         if on_epoch is not None:
@@ -144,7 +167,7 @@ def train(spec: NetworkSpec, train_data: Dataset, val_data: Dataset, seed: int, 
     model.eval()
     meta = {"n_in": n_in, "n_m": card["n_m"], "k": card["k"], "d_m": card["d_m"], "hidden": spec.hidden,
             "blocks": spec.blocks, "loss_type": loss_type, "seed": seed,
-            "dataset_hash": card["dataset_hash"]}
+            "dataset_hash": card["dataset_hash"], **({} if flippers is None else {"flippers": flippers.to_meta()})}
     summary = {"epochs": len(history), "best_val_fit": best, "final_train_total": history[-1]["train_total"],
                "first_train_total": history[0]["train_total"]}
     return model, {"meta": meta, "summary": summary, "history": history}

@@ -49,7 +49,9 @@ def read_weights(path: Path) -> tuple[dict[str, np.ndarray], dict]:
 class ModelStore:
     """Where ``stage=train`` puts the f_θ a config describes (``model.store/<hash>``, the hash of what
     determines a trained model: the model config, the dataset it was trained on, the seed), and the weights
-    the controllers use (``model.weights`` when set, else that entry's ``weights.npz``)."""
+    the controllers use (``model.weights`` when set, else that entry's ``weights.npz``). The servo limits
+    (``model.flipper_limits``, the robot's, hashed there) and, for the paper's ``flippers: learned``, the
+    mode itself are left out, so a learned model keeps the hash it had before the hybrid modes existed."""
 
     hash: str
     directory: Path
@@ -58,7 +60,9 @@ class ModelStore:
     @classmethod
     def from_config(cls, cfg: Mapping[str, Any]) -> "ModelStore":
         model = cfg["model"]
-        digest = content_hash(cfg, ("model", "data", "sim", "robot", "seed"), exclude=("model.weights",))
+        paper = model.get("flippers", "learned") == "learned"
+        exclude = ("model.weights", "model.flipper_limits", *(("model.flippers",) if paper else ()))
+        digest = content_hash(cfg, ("model", "data", "sim", "robot", "seed"), exclude=exclude)
         directory = Path(model["store"]) / digest
         return cls(digest, directory, Path(model["weights"]) if model.get("weights") else directory / "weights.npz")
 

@@ -17,6 +17,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline.errors import InputError
+from pipeline.metrics.breakdown import configuration_gaps, reference_gap
 from pipeline.metrics.events import event_rows, event_summary
 from pipeline.metrics.indicators import LABELS
 from pipeline.metrics.penalties import (
@@ -179,6 +180,7 @@ def write_comparison(runs: pd.DataFrame, compare: dict, seed: int, out_dir: Path
                          for _, r in sub.iterrows()} for t, sub in table.groupby("terrain", sort=False)},
         "statistics": block,
         "events": event_summary(events, int(compare["bootstrap"]["resamples"]), seed) if len(events) else {},
+        "reference_gap": reference_gap(runs, scales, int(compare["bootstrap"]["resamples"]), seed),
         "event_window_s": float(compare["event_window_s"]),
         "scales": scales, "pairs": {k: list(v) for k, v in PAIRS.items()},
     }
@@ -224,6 +226,42 @@ def write_sensitivity(runs: pd.DataFrame, scales: dict[str, float], resamples: i
                      f"{imp['mean']:+.1f} % [{imp['ci90'][0]:+.1f}, {imp['ci90'][1]:+.1f}] |")
     (out_dir / "sensitivity.md").write_text("\n".join(lines) + "\n")
     return summary, [out_dir / "sensitivity.json", out_dir / "sensitivity.md"]
+
+
+def write_tuning(runs: pd.DataFrame, scales: dict[str, float], resamples: int, seed: int,
+                 out_dir: Path) -> tuple[list[dict], list[Path]]:
+    """A tuning multirun's configurations against the geometric controller on the same seeds
+    (``configuration_gaps``), ranked, as tuning.{json,md} in ``out_dir``; returns (ranking, paths)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    ranking = configuration_gaps(runs, scales, resamples, seed)
+    (out_dir / "tuning.json").write_text(json.dumps(ranking, indent=1, sort_keys=True) + "\n")
+    terrains = list(dict.fromkeys(runs.terrain))
+
+    def cell(stat: dict) -> str:
+        return "–" if stat["mean"] is None else f"{stat['mean']:+.3f} [{stat['ci90'][0]:+.3f}, {stat['ci90'][1]:+.3f}]"
+
+    def seconds(value: float | None) -> str:
+        return "–" if value is None else f"{value:.1f}"
+
+    lines = ["### Configurations against the geometric controller (geometric − configuration, physical "
+             "aggregate; ≥ 0: not worse)", "",
+             f"| configuration | all | {' | '.join(terrains)} | Stability | Swing | Shock | success | "
+             "time to goal (s) |",
+             "|---" * (len(terrains) + 7) + "|"]
+    for r in ranking:
+        flag = " (fewer successes)" if r["fewer_successes"] else ""
+        lines.append(f"| {r['configuration'] or '(the config)'} | {cell(r['aggregate'])} | "
+                     + " | ".join(cell(r["by_terrain"][t]) if t in r["by_terrain"] else "–" for t in terrains)
+                     + " | " + " | ".join(f"{r['terms'][t]['mean']:+.3f}" if r["terms"][t]["mean"] is not None
+                                          else "–" for t in ("stability", "swing", "shock"))
+                     + f" | {r['success_rate']['method']:.2f}{flag} | {seconds(r['time_to_goal_s']['method'])} |")
+    if ranking:
+        ref = ranking[0]
+        lines += ["", f"geometric on the same seeds: success {ref['success_rate']['reference']:.2f}, time to goal "
+                  f"{seconds(ref['time_to_goal_s']['reference'])} s; pairs per configuration "
+                  f"{ref['aggregate']['pairs']}; 90 % paired-bootstrap intervals ({resamples} resamples)."]
+    (out_dir / "tuning.md").write_text("\n".join(lines) + "\n")
+    return ranking, [out_dir / "tuning.json", out_dir / "tuning.md"]
 
 
 def regulator_statistics(runs: pd.DataFrame, scales: dict[str, float], resamples: int, seed: int,

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.kinematics.figures import variant_name
 from pipeline.metrics.penalties import TERMS, physical_terms
 from pipeline.metrics.statistics import verdict
 from pipeline.params import STATE_NAMES
@@ -140,6 +141,8 @@ def comparison(src: Source | None, paper: PaperClaims, regulator: str, rows: str
         s.table(["terrain", "class", "instructions", "adaptive", "fixed", "improvement [90 % CI]"],
                 [[t, c, e["instructions"], e["adaptive"], e["fixed"], _interval(e["improvement_physical_pct"], " %")]
                  for t, classes in summary["events"].items() for c, e in classes.items()])
+    if summary.get("reference_gap"):
+        _reference_gap(s, summary["reference_gap"])
     s.figures_present(src.directory, (("penalties_physical.png", "Penalties per terrain, physical normalisation, "
                                        "90 % paired-bootstrap intervals"),
                                       ("penalties_paper.png", "Penalties per terrain, paper normalisation (the "
@@ -151,6 +154,47 @@ def comparison(src: Source | None, paper: PaperClaims, regulator: str, rows: str
             {"ledger_row": row, "repeat": int(r["repeat"]), "seed": int(r["seed"])})
     provenance = {"ledger": "runs.csv", "config_hash": src.config_hash, "directory": src.where, "runs": per}
     return s, {**summary, "provenance": provenance}
+
+
+REFERENCE_GAP_ROWS = {"aggregate_physical": "aggregate (whole episode)", "stability_physical": "Stability",
+                      "swing_physical": "Swing", "shock_physical": "Shock",
+                      "approach_physical": "phase: approach (aggregate)",
+                      "feature_physical": "phase: climb or descent (aggregate)",
+                      "level_off_physical": "phase: level-off (aggregate)",
+                      "tracking_front_rms": "front flipper tracking RMS (rad)",
+                      "tracking_rear_rms": "rear flipper tracking RMS (rad)"}
+
+
+def _reference_gap(s: Section, gap: dict) -> None:
+    """Where the fixed NMPC loses to the geometric controller (``metrics.breakdown``), as a measured statement."""
+    ref, ours, by = gap["reference"], gap["method"], gap["by_terrain"]
+    s.text(f"Where {ours} loses to {ref}, whose flipper targets it tracks: {ref} minus {ours} per physical term, "
+           "per phase of the course (approach until the front tip reaches the first edge, climb or descent until "
+           "the COM passes the last edge, level-off to the goal; the physical aggregate of each phase's maxima) and "
+           "in tracking the same rules' flipper targets, paired by repeat, 90 % bootstrap interval (negative: "
+           f"{ref} lower).")
+
+    def cell(stat: dict) -> str:
+        return "–" if stat["mean"] is None else f"{stat['mean']:+.3f} [{stat['ci90'][0]:+.3f}, {stat['ci90'][1]:+.3f}]"
+
+    terrains = list(by)
+    s.table(["", *terrains, f"{ref} / {ours} (all)"],
+            [[label, *[cell(by[t][key]) for t in terrains],
+              "–" if by["all"][key]["mean"] is None else f"{by['all'][key]['reference']:.3f} / "
+                                                       f"{by['all'][key]['method']:.3f}"]
+             for key, label in REFERENCE_GAP_ROWS.items()])
+    everywhere = by["all"]
+    terms = {t: everywhere[f"{t}_physical"]["mean"] for t in ("stability", "swing", "shock")}
+    phases = {p: everywhere[f"{p}_physical"]["mean"] for p in gap["phases"] if everywhere[f"{p}_physical"]["mean"]
+              is not None}
+    worst_term, worst_phase = min(terms, key=terms.get), min(phases, key=phases.get)
+    front = everywhere["tracking_front_rms"]
+    s.text(f"Measured over {everywhere['aggregate_physical']['pairs']} pairs: the largest term gap is "
+           f"{worst_term.capitalize()} (" + ", ".join(f"{t.capitalize()} {v:+.3f}" for t, v in terms.items())
+           + f"; the aggregate, their mean, {everywhere['aggregate_physical']['mean']:+.3f}), the largest phase "
+           f"gap is {worst_phase.replace('_', '-')} ({phases[worst_phase]:+.3f}), and {ours} "
+           f"tracks the same front-flipper targets with an RMS error of {front['method']:.3f} rad against "
+           f"{ref}'s {front['reference']:.3f}.")
 
 
 def sensitivity(directory: Path) -> Section:
@@ -251,12 +295,6 @@ def generalization(src: Source | None, paper: PaperClaims, row: int, regulator: 
     return s
 
 
-def variant_name(v: str) -> str:
-    """"1" → "Type 1"; "3-over" → "Type 3 w/o L_over" (a leave-one-term-out row)."""
-    base, _, term = v.partition("-")
-    return f"Type {base}" + (f" w/o L_{term}" if term else "")
-
-
 def _ci(r: dict, j: int = -1) -> str:
     return f"{r['mean'][j]:.4g} [{r['ci90'][j][0]:.4g}, {r['ci90'][j][1]:.4g}]"
 
@@ -312,7 +350,7 @@ def ablation(src: Source | None, paper: PaperClaims, loss_search: Path) -> tuple
     for line in loss_search_lines(loss_search, a["loss_weights"]):
         s.text(line)
     rmse, versus = a["rmse"], a["step_h_vs_type3"]
-    main = [v for v in a["variants"] if "-" not in v]
+    main = [v for v in a["variants"] if v.isdigit()]
     best = {c: min(main, key=lambda v, c=c: rmse[v][c]["mean"][-1]) for c in STATE_NAMES}
     clear = [c for c in STATE_NAMES if all(versus[v][c]["ci90"][0] > 0 for v in main if v != "3")]
     wins = [c for c, v in best.items() if v == "3"]
@@ -326,6 +364,11 @@ def ablation(src: Source | None, paper: PaperClaims, loss_search: Path) -> tuple
              "lowest (Types 1–3)"],
             [[c, *[_ci(rmse[v][c]) for v in a["variants"]], f"{rmse['kinematic'][c]['mean'][-1]:.4g}",
               f"Type {best[c]}"] for c in STATE_NAMES])
+    kinematic = {c: rmse["kinematic"][c]["mean"][-1] for c in ("front_flipper", "rear_flipper")}
+    s.text(f"The flippers against their commanded kinematics (step-{h} RMSE as a multiple of integrating the "
+           "commanded rate; the target for the model the NMPC plans with is at most 1.5×): " + "; ".join(
+               f"{variant_name(v)} " + " / ".join(f"{rmse[v][c]['mean'][-1] / kinematic[c]:.2f}×" for c in kinematic)
+               for v in a["variants"] if v.isdigit() or "+" in v) + " (front / rear).")
     s.text(f"What each term costs: the step-{h} RMSE of each variant minus Type 3's, paired over the same test "
            "windows (negative: better than the full loss), 90 % interval.")
     s.table(["component", *[f"({variant_name(v)}) − Type 3" for v in versus if v != "kinematic"]],

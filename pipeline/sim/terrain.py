@@ -25,6 +25,13 @@ class Terrain:
     resolution: float
     params: dict[str, float]
 
+    @property
+    def feature_span(self) -> tuple[float, float]:
+        """(first, last) x where the ground's height changes: the course's feature, from its first edge to
+        its last (the approach before it, the level-off after)."""
+        changes = self.edges[1: len(self.heights)][self.heights[1:] != self.heights[:-1]]  # segment i starts at edge i
+        return (float(changes.min()), float(changes.max())) if len(changes) else (self.goal_x, self.goal_x)
+
     def height(self, x: np.ndarray | float) -> np.ndarray:
         """Analytic ground height h(x); outside the course, the nearest end segment."""
         i = np.clip(np.searchsorted(self.edges, x, side="right") - 1, 0, len(self.heights) - 1)

@@ -3,8 +3,10 @@
 Splits, by episode: *train* and *validation* are the dataset's (``data.validation_fraction``; validation
 early-stops every model, and chose the loss weights, ``+experiment=loss_search``); *test* is a dataset of
 its own episodes (``ablation.test``: the same terrains and driver, another seed), generated here when
-the store lacks it and scored once. Every variant (Types 1–3, and Type 3 without each term of
-``ablation.leave_one_out``) is trained with the config's ``model.loss`` for every seed, in
+the store lacks it and scored once. Every variant (Types 1–3, Type 3 without each term of
+``ablation.leave_one_out``, and the config's loss type with each flipper mode of ``ablation.flippers``:
+the learned f_θ composed with the servo's kinematics, ``model.flippers``) is trained with the config's
+``model.loss`` for every seed, in
 ``ablation.workers`` processes of one torch thread each (so the numbers do not depend on the worker
 count). Per variant, component and step j: mean and std over seeds of the test-window RMSE, and a 90 %
 interval from a bootstrap over test windows (the same resamples for every variant, so differences are
@@ -13,6 +15,7 @@ paired). Writes ``ablation.json``, the per-step CSV, ``metrics.json`` and the tw
 
 import csv
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -58,12 +61,23 @@ def test_dataset(cfg: DictConfig) -> Dataset:
 
 
 def _fit(job: tuple) -> tuple[str, int, object, dict, np.ndarray]:
-    """One variant × seed in a worker: (variant, seed, model, summary, squared test errors (W, H, 5))."""
+    """One variant × seed in a worker: (variant, seed, model, summary, squared test errors (W, H, 5)).
+    A variant is a loss type ("3", "3-over") and, after "+", the flippers' mode it trains with."""
     network, train_data, val_data, test_data, rows, seed, variant = job
     torch.set_num_threads(1)
-    model, result = train(network, train_data, val_data, seed, variant)
+    loss_type, _, flippers = variant.partition("+")
+    model, result = train(replace(network, flippers=flippers or network.flippers), train_data, val_data, seed,
+                          loss_type)
     pred, truth = rollout(test_data, rows, model.predict, float(test_data.card["control_dt"]))
     return variant, seed, model, result["summary"], (pred - truth) ** 2
+
+
+def _suffix(variant: str) -> str:
+    """A variant in metric names (MLflow's have no "+"): "3" → type3, "3+residual" → type3_residual_flippers."""
+    if variant == "kinematic":
+        return variant
+    loss_type, _, flippers = variant.partition("+")
+    return f"type{loss_type}" + (f"_{flippers}_flippers" if flippers else "")
 
 
 def bootstrap_rmse(sq: dict[str, list[np.ndarray]], resamples: int, seed: int) -> dict[str, np.ndarray]:
@@ -79,7 +93,8 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     test_data = test_dataset(cfg)
     dt, horizon = float(test_data.card["control_dt"]), int(a.horizon)
     rows = np.stack(windows(test_data, horizon))
-    variants = [str(t) for t in a.types] + [f"3-{term}" for term in a.leave_one_out]
+    variants = [str(t) for t in a.types] + [f"3-{term}" for term in a.leave_one_out] + \
+        [f"{cfg.model.loss_type}+{mode}" for mode in a.flippers]
     seeds = [int(s) for s in a.seeds]
     network = NetworkSpec.from_config(cfg.model)
     jobs = [(network, train_data, val_data, test_data, rows, s, v) for v in variants for s in seeds]
@@ -91,8 +106,8 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
             bar.update()
             sq[variant].append(err)
             first_models.setdefault(variant, model)
-            run.log_metrics({f"best_val_fit_type{variant}_seed{seed}": summary["best_val_fit"],
-                             f"epochs_type{variant}_seed{seed}": summary["epochs"]})
+            run.log_metrics({f"best_val_fit_{_suffix(variant)}_seed{seed}": summary["best_val_fit"],
+                             f"epochs_{_suffix(variant)}_seed{seed}": summary["epochs"]})
     pred, truth = rollout(test_data, rows, None, dt)
     sq["kinematic"] = [(pred - truth) ** 2]
 
@@ -126,7 +141,7 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
                                   "test_episodes": splits["test"]["episodes"]}
     csv_rows = []
     for v, per_comp in table.items():
-        suffix = "kinematic" if v == "kinematic" else f"type{v}"
+        suffix = _suffix(v)
         for c, r in per_comp.items():
             for j in range(horizon):
                 metrics[f"rmse_{c}_step{j + 1}_{suffix}"] = r["mean"][j]

@@ -10,12 +10,27 @@ import logging
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+import pandas as pd
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
+from pipeline.control.geometric import FlipperRules
 from pipeline.errors import InputError
-from pipeline.metrics.comparison import runs_of, write_comparison, write_sensitivity
-from pipeline.results import Scalar, override_values, split_overrides
+from pipeline.metrics.breakdown import PHASES, TRACKING, phase_maxima
+from pipeline.metrics.comparison import runs_of, write_comparison, write_sensitivity, write_tuning
+from pipeline.metrics.indicators import LABELS
+from pipeline.results import (
+    EPISODE_FILE,
+    INDICATORS_FILE,
+    Scalar,
+    join_overrides,
+    override_values,
+    split_overrides,
+)
+from pipeline.sim.episode import Observation
+from pipeline.sim.specs import TerrainSpec
+from pipeline.sim.terrain import build_terrain
 from pipeline.tracking import mlflow as tracking
 from pipeline.tracking.mlflow import MlflowRun
 
@@ -34,9 +49,38 @@ def latest_sweep(root: Path) -> Path:
     return sweeps[-1]
 
 
+def course_columns(job_dir: Path) -> dict[str, float]:
+    """One job's indicator maxima in each phase of its course and its flippers' tracking error against
+    the geometric rules' targets (``metrics.breakdown``), from its logs; NaN where it has no fixed course
+    (``terrain.randomize``) or no flipper rules (PPO)."""
+    cfg = OmegaConf.load(job_dir / ".hydra" / "config.yaml")
+    out = dict.fromkeys([f"{phase}.{name}" for phase in PHASES for name in LABELS] + list(TRACKING), float("nan"))
+    d_m, robot = float(cfg.sim.sensing.d_m), cfg.robot
+    if not cfg.terrain.get("randomize"):
+        terrain = build_terrain(TerrainSpec.from_config(cfg.terrain), d_m)
+        half_length = float(robot.flipper.pivot_x + robot.flipper.length + robot.flipper.tip_radius)
+        out |= phase_maxima(dict(np.load(job_dir / INDICATORS_FILE)), terrain.feature_span, half_length)
+    rules = cfg.controller.get("rules") or cfg.controller.get("flipper_reference")
+    if rules is not None:
+        flipper_rules = FlipperRules.from_config(rules, robot, d_m)
+        log = np.load(job_dir / EPISODE_FILE)
+        targets = np.array([flipper_rules.targets(Observation(t, s, m, h, r, np.zeros((0, 6)), 0.0, np.zeros((0, 3))))
+                            for t, s, m, h, r in zip(log["t"], log["state"], log["height_sequence"], log["history"],
+                                                     log["rates"], strict=True)])
+        errors = log["state"][:, 3:5] - targets
+        out |= dict(zip(TRACKING, np.sqrt(np.mean(errors**2, axis=0)).tolist(), strict=True))
+    return out
+
+
+def with_course_columns(runs: pd.DataFrame) -> pd.DataFrame:
+    """``runs`` with every job's ``course_columns``."""
+    return runs.assign(**pd.DataFrame([course_columns(Path(job)) for job in runs["job_dir"]], index=runs.index))
+
+
 def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     sweep_dir = Path(cfg.compare.sweep_dir) if cfg.compare.sweep_dir else latest_sweep(Path(cfg.paths.root))
-    summary, paths = write_comparison(runs_of(sweep_dir), compare_config(cfg), int(cfg.seed), out_dir)
+    summary, paths = write_comparison(with_course_columns(runs_of(sweep_dir)), compare_config(cfg), int(cfg.seed),
+                                      out_dir)
     for path in paths:
         run.log_artifact(path)
     metrics: dict[str, Scalar] = {"sweep_dir": str(sweep_dir)}
@@ -55,8 +99,8 @@ class ComparisonCallback(Callback):
 
     def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
         sweep_dir = Path(config.hydra.sweep.dir)
-        summary, paths = write_comparison(runs_of(sweep_dir), compare_config(config), int(config.seed),
-                                          sweep_dir / "comparison")
+        summary, paths = write_comparison(with_course_columns(runs_of(sweep_dir)), compare_config(config),
+                                          int(config.seed), sweep_dir / "comparison")
         parent = tracking.parent_run_id_for(sweep_dir)
         if parent is not None:
             tracking.log_artifacts(tracking.TrackingSpec.from_config(config), parent, paths)
@@ -79,3 +123,39 @@ class SensitivityCallback(Callback):
         if parent is not None:
             tracking.log_artifacts(tracking.TrackingSpec.from_config(config), parent, paths)
         log.info("sensitivity: %s", paths[1])
+
+
+TUNING_AXES = ("terrain", "repeat", "+experiment")  # what pairs a job with the reference's, and the experiment
+
+
+def tuning_runs(sweep_dir: Path, reference_sweep: Path) -> pd.DataFrame:
+    """A tuning multirun's jobs, each labelled by its ``configuration`` (its overrides besides terrain and
+    repeat), with the reference controller's jobs on the same seeds (``reference_sweep``)."""
+    if not reference_sweep.is_dir() or not any(reference_sweep.glob("*/metrics.json")):
+        raise InputError(f"tuning: the reference sweep {reference_sweep} holds no finished job (run "
+                         "python -m pipeline +experiment=tuning_reference first)")
+    tuned = with_course_columns(runs_of(sweep_dir))
+    tuned["configuration"] = [join_overrides([o for o in split_overrides(cell)
+                                              if o.partition("=")[0] not in TUNING_AXES])
+                              for cell in tuned["overrides"]]
+    return pd.concat([with_course_columns(runs_of(reference_sweep)).assign(configuration=""), tuned],
+                     ignore_index=True)
+
+
+class TuningCallback(Callback):
+    """At the end of a tuning multirun (``+experiment=nmpc_tuning``): every swept configuration of the
+    fixed NMPC against the geometric controller on the same tuning seeds (``reference_sweep``, written by
+    ``+experiment=tuning_reference``), ranked by the paired gap, in ``<sweep dir>/tuning/``."""
+
+    def __init__(self, reference_sweep: str) -> None:
+        self.reference_sweep = Path(reference_sweep)
+
+    def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
+        sweep_dir = Path(config.hydra.sweep.dir)
+        compare = compare_config(config)
+        _, paths = write_tuning(tuning_runs(sweep_dir, self.reference_sweep), compare["scales"],
+                                int(compare["bootstrap"]["resamples"]), int(config.seed), sweep_dir / "tuning")
+        parent = tracking.parent_run_id_for(sweep_dir)
+        if parent is not None:
+            tracking.log_artifacts(tracking.TrackingSpec.from_config(config), parent, paths)
+        log.info("tuning: %s", paths[1])

@@ -16,7 +16,7 @@ from pipeline.imu.readers import write_sim_log
 from pipeline.metrics.indicators import indicator_signals, raw_indicators
 from pipeline.metrics.penalties import run_penalty
 from pipeline.progress import Progress
-from pipeline.results import INDICATORS_FILE, Scalar
+from pipeline.results import EPISODE_FILE, INDICATORS_FILE, Scalar
 from pipeline.sim import recording
 from pipeline.sim.episode import Episode, Observation
 from pipeline.sim.loop import Controller, drive
@@ -146,7 +146,7 @@ def run_episode(cfg: DictConfig, out_dir: Path, run: MlflowRun, terrain_cfg: Dic
             end = "tipped over" if episode.tipped else "timeout"
             bar.close(f"goal in {episode.t:.1f} s" if episode.success else
                       f"{end} at x = {log['state'][-1, 0]:.2f} m after {episode.t:.1f} s")
-        np.savez_compressed(out_dir / "episode.npz", **{k: log[k] for k in (
+        np.savez_compressed(out_dir / EPISODE_FILE, **{k: log[k] for k in (
             "t", "state", "command", "height_sequence", "history", "rates", "chassis_impulse")})
         write_sim_log(out_dir / "imu.npz", log["imu_t"], log["imu"][:, :3], log["imu"][:, 3:], log["true_speed"])
         # the indicators' signals against time and x at IMU rate: windows of an episode (the event-aligned view)

@@ -1,9 +1,10 @@
 /* Vector widths and register blocks from the target (-march): AVX-512 8 doubles/16 floats, blocks
-   of 4 rows × 4 vectors (double, H rows) and 12 × 2 (float, 5H rows) in its 32 registers; AVX/AVX2
-   4/8, 4 × 2 and 6 × 2 in 16; else SSE2 2/4 likewise — GCC lowers a vector type the target lacks to
+   of 6 rows × 4 vectors (double, H rows) and 12 × 2 (float, 5H rows) in its 32 registers; AVX/AVX2
+   4/8, 6 × 2 and 6 × 2 in 16; else SSE2 2/4 likewise — GCC lowers a vector type the target lacks to
    scalar code. Widths and blocks only choose which elements are computed together: each element's
    arithmetic, and so its bits, is the same on every target. The forward pass runs in double (F exact
-   to CasADi's), the Jacobian in float. */
+   to CasADi's), the Jacobian in float. A block's inner step loads its row of B into registers once
+   and broadcasts each A entry from memory, so FMAs, not loads, bound it. */
 #if defined(__AVX512F__)
 #define VW 8
 #define NQ 4
@@ -49,6 +50,29 @@ static inline vf fma_vf(vf a, vf b, vf c) {
 #endif
 }
 
+/* every lane *a: a broadcast from memory with AVX (on SSE2 0 + a: an add more, the same products) */
+static inline vd splat_vd(const double *a) {
+#if defined(__AVX512F__)
+  return (vd)_mm512_set1_pd(*a);
+#elif defined(__AVX__)
+  return (vd)_mm256_broadcast_sd(a);
+#else
+  return (vd){0} + *a;
+#endif
+}
+static inline vf splat_vf(const float *a) {
+#if defined(__AVX512F__)
+  return (vf)_mm512_set1_ps(*a);
+#elif defined(__AVX__)
+  return (vf)_mm256_broadcast_ss(a);
+#else
+  return (vf){0} + *a;
+#endif
+}
+/* keep v in a register: the compiler would otherwise reload a reused operand from memory at every
+   use, and the loads, not the FMAs, would bound the kernel */
+#define PIN(v) __asm__("" : "+v"(v))
+
 @GEMM_DOUBLE@
 @GEMM_FLOAT@
 /* tanh on a vector: sign(x)·(1 − 2/(e^{2|x|} + 1)), e^y = 2^n e^r with |r| ≤ ln2/2 and a degree-13
@@ -56,34 +80,69 @@ static inline vf fma_vf(vf a, vf b, vf c) {
 typedef long long vi __attribute__((vector_size(8 * VW)));
 #define VD(c) ((vd){0} + (c))
 #define VI(c) ((vi){0} + (c))
-static inline vd vtanh(vd x) {
-  const vi sign_bit = VI((long long)0x8000000000000000ULL), sign = (vi)x & sign_bit;
-  vd a = (vd)((vi)x & ~sign_bit);
-  vi keep = ~(a >= 20.0);  /* tanh(20) = 1 in double; a NaN stays a NaN */
-  a = (vd)(((vi)a & keep) | ((vi)VD(20.0) & ~keep));
-  vd y = 2.0 * a;
-  vd k = y * 0x1.71547652b82fep0 + 0x1.8p52;  /* round(y / ln 2) in the low mantissa bits */
-  vd n = k - 0x1.8p52;
-  vd r = (y - n * 0x1.62e42fee00000p-1) - n * 0x1.a39ef35793c76p-33;
-  vd p = VD(1.0 / 6227020800.0);
+#define TW 4  /* vectors per call, interleaved: the polynomial is a chain of dependent FMAs */
+static inline void vtanh(vd *x) {
+  const vi sign_bit = VI((long long)0x8000000000000000ULL);
+  vi sign[TW];
+  vd k[TW], r[TW], p[TW];
+  for (int q = 0; q < TW; ++q) {
+    sign[q] = (vi)x[q] & sign_bit;
+    vd a = (vd)((vi)x[q] & ~sign_bit);
+    vi keep = ~(a >= 20.0);  /* tanh(20) = 1 in double; a NaN stays a NaN */
+    a = (vd)(((vi)a & keep) | ((vi)VD(20.0) & ~keep));
+    vd y = 2.0 * a;
+    k[q] = y * 0x1.71547652b82fep0 + 0x1.8p52;  /* round(y / ln 2) in the low mantissa bits */
+    vd n = k[q] - 0x1.8p52;
+    r[q] = (y - n * 0x1.62e42fee00000p-1) - n * 0x1.a39ef35793c76p-33;
+    p[q] = VD(1.0 / 6227020800.0);
+  }
   static const double c[13] = {1.0 / 479001600.0, 1.0 / 39916800.0, 1.0 / 3628800.0, 1.0 / 362880.0,
                                1.0 / 40320.0, 1.0 / 5040.0, 1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0,
                                1.0 / 6.0, 0.5, 1.0, 1.0};
-  for (int i = 0; i < 13; ++i) p = fma_vd(p, r, VD(c[i]));
-  vd e = p * (vd)((((vi)k - (vi)VD(0x1.8p52)) + 1023) << 52);
-  vd t = 1.0 - 2.0 / (e + 1.0);
-  return (vd)((vi)t | sign);
+  for (int i = 0; i < 13; ++i)
+    for (int q = 0; q < TW; ++q) p[q] = fma_vd(p[q], r[q], VD(c[i]));
+  for (int q = 0; q < TW; ++q) {
+    vd e = p[q] * (vd)((((vi)k[q] - (vi)VD(0x1.8p52)) + 1023) << 52);
+    vd t = 1.0 - 2.0 / (e + 1.0);
+    x[q] = (vd)((vi)t | sign[q]);
+  }
 }
 
 /* h = tanh(z + b) row by row; slope = 1 − h² (tanh'), kept for the reverse pass. */
 static void tanh_layer(int rows, const double *z, const double *b, double *h, double *slope) {
   for (int r = 0; r < rows; ++r)
-    for (int i = 0; i < NH; i += VW) {
-      vd t = vtanh(*(const vd *)(z + r * NH + i) + *(const vd *)(b + i));
-      *(vd *)(h + r * NH + i) = t;
-      *(vd *)(slope + r * NH + i) = 1.0 - t * t;
+    for (int i = 0; i < NH; i += TW * VW) {
+      vd t[TW];
+      for (int q = 0; q < TW; ++q) t[q] = *(const vd *)(z + r * NH + i + q * VW) + *(const vd *)(b + i + q * VW);
+      vtanh(t);
+      for (int q = 0; q < TW; ++q) {
+        *(vd *)(h + r * NH + i + q * VW) = t[q];
+        *(vd *)(slope + r * NH + i + q * VW) = 1.0 - t[q] * t[q];
+      }
     }
 }
+
+#ifdef KAPPA
+/* κ (kinematics/flippers.py): the flipper target advanced by the clipped commanded rate, clipped to
+   the angle limit, less the current angle, for pair i of stage input x; and its partials in θ and ω,
+   by CasADi's convention for fmin/fmax (½ to each argument on a tie). */
+static const int KT[2] = {KTHETA_F, KTHETA_R}, KW[2] = {KOMEGA_F, KOMEGA_R};     /* columns of x */
+static const int KVT[2] = {KVTHETA_F, KVTHETA_R}, KVW[2] = {KVOMEGA_F, KVOMEGA_R}; /* among the plan's */
+static double clip_slope(double a, double bound) {  /* ∂ fmin(fmax(a, −bound), bound) / ∂a */
+  const double b = fmax(a, -bound);
+  return (a > -bound ? 1.0 : a == -bound ? 0.5 : 0.0) * (b < bound ? 1.0 : b == bound ? 0.5 : 0.0);
+}
+static double kappa(const double *x, int i, double *d_theta, double *d_omega) {
+  const double w = x[KW[i]], th = x[KT[i]];
+  const double a = th + fmin(fmax(w, -KRATE), KRATE) * KDT;
+  if (d_theta) {
+    const double s = clip_slope(a, KANGLE);
+    *d_theta = s - 1.0;
+    *d_omega = s * clip_slope(w, KRATE) * KDT;
+  }
+  return fmin(fmax(a, -KANGLE), KANGLE) - th;
+}
+#endif
 
 /* The last forward pass, per thread: input X, hidden output h, the layers' slopes, increments F.
    The line search's accepted trial point is where the next SQP iteration linearises, so
@@ -123,6 +182,10 @@ static void forward(const double *x, double *w) {
       for (int q = 0; q < 8; ++q) y += acc[q];
       last.F[j * NO + o] = y;
     }
+#ifdef KAPPA
+  for (int j = 0; j < H; ++j)
+    for (int i = 0; i < 2; ++i) last.F[j * NO + 3 + i] += kappa(X + j * NIN, i, 0, 0);
+#endif
   last.valid = 1;
 }
 
@@ -148,6 +211,15 @@ EXPORT int f_theta_lin(const casadi_real **arg, casadi_real **res, casadi_int *i
   for (int j = 0; j < H; ++j)
     for (int v = 0; v < NV; ++v)
       for (int o = 0; o < NO; ++o) res[1][NO * (j * NV + v) + o] = Jv[(NO * j + o) * NVP + v];
+#ifdef KAPPA
+  for (int j = 0; j < H; ++j)
+    for (int i = 0; i < 2; ++i) {
+      double d_theta, d_omega;
+      kappa(last.X + j * NIN, i, &d_theta, &d_omega);
+      res[1][NO * (j * NV + KVT[i]) + 3 + i] += d_theta;
+      res[1][NO * (j * NV + KVW[i]) + 3 + i] += d_omega;
+    }
+#endif
   return 0;
 }
 

@@ -8,9 +8,12 @@ static void GEMM(int M, int N, int K, const REAL *A, int lda, const REAL *B, int
       VEC c[ROWS][NQ] = {{0}};
       for (int k = 0; k < K; ++k) {
         VEC b[NQ];
-        for (int q = 0; q < NQ; ++q) b[q] = *(const VEC *)(B + k * ldb + n + q * WIDTH);
+        for (int q = 0; q < NQ; ++q) {
+          b[q] = *(const VEC *)(B + k * ldb + n + q * WIDTH);
+          PIN(b[q]);
+        }
         for (int i = 0; i < ROWS; ++i) {
-          VEC s = (VEC){0} + a[i * lda + k];
+          VEC s = splat_VEC(a + i * lda + k);
           for (int q = 0; q < NQ; ++q) c[i][q] = FMA(s, b[q], c[i][q]);
         }
       }
@@ -21,7 +24,7 @@ static void GEMM(int M, int N, int K, const REAL *A, int lda, const REAL *B, int
       VEC c[ROWS] = {0};
       for (int k = 0; k < K; ++k) {
         VEC b = *(const VEC *)(B + k * ldb + n);
-        for (int i = 0; i < ROWS; ++i) c[i] = FMA((VEC){0} + a[i * lda + k], b, c[i]);
+        for (int i = 0; i < ROWS; ++i) c[i] = FMA(splat_VEC(a + i * lda + k), b, c[i]);
       }
       for (int i = 0; i < ROWS; ++i) *(VEC *)(C + (m + i) * ldc + n) += c[i];
     }
