@@ -366,6 +366,30 @@ def test_closed_loop_on_a_block_with_the_learned_model(trained_weights) -> None:
     assert mpc.stats.safe_stops == 0 and climbed > 0.8 * cfg.terrain.height  # over the block, not through it
 
 
+def _largest_plan_step(trained_weights: Path, limited: bool) -> float:
+    """Over 40 cycles on the block: the largest stage-to-stage change of any plan, from the command
+    before it, as a multiple of its channel's rate limit."""
+    cfg = config("controller=nmpc_fixed", "terrain=block", f"controller.plan_rate_limit={str(limited).lower()}")
+    f, _, _ = learned_model(trained_weights)
+    spec = NmpcSpec.from_config(cfg)
+    mpc = NeuralMpc(spec, f, model_functions(spec.model(trained_weights)))
+    steps, before = [], [np.array([spec.v0, 0.0, 0.0])]
+
+    def record(obs, u, nxt) -> None:
+        steps.append(np.max(np.abs(np.diff(np.vstack([before[-1], mpc.plan]), axis=0)) / np.array(mpc.du_limits())))
+        before.append(u)
+
+    with Episode.from_config(cfg, build_terrain(TerrainSpec.from_config(cfg.terrain), D_M), 0) as ep:
+        drive(ep, mpc, ep.reset(), record, max_steps=40)
+    assert mpc.stats.failures == 0
+    return float(max(steps))
+
+
+def test_a_rate_limited_plan_moves_no_channel_faster_than_the_applied_control(trained_weights) -> None:
+    """``controller.plan_rate_limit``: every plan's stage-to-stage change, from the command before it,
+    within Δu_max (speed) and flipper_du_max (flippers); without it the learned model's plans jump."""
+    assert _largest_plan_step(trained_weights, True) <= 1 + 1e-6 < _largest_plan_step(trained_weights, False)
+
 def test_bad_construction_is_a_clear_error() -> None:
     cfg = config("controller=nmpc_fixed")
     with pytest.raises(InputError, match="n_m=32, k=4"):

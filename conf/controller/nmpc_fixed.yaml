@@ -28,6 +28,9 @@ params:                     # λ: every entry is a run-time solver parameter (Ta
 v0: 0.12                    # the command before the first cycle (m/s)
 flipper_du_max: 0.18        # the flipper channels' change per control step (rad/s): λ_0's Δu_max, not edited
 terminal_scale: 1.0         # W_e = terminal_scale · W
+plan_rate_limit: false      # true: the plan obeys the applied control's rate limit too, |u_j − u_{j−1}| ≤ Δu_max
+                            # (the flippers' flipper_du_max) from the last command, as QP rows; the paper limits
+                            # only the applied control (pipeline/control/sqp.py)
 state_bounds:               # s_lb ≤ ŝ ≤ s_ub on [x, z, θ_p, θ_f, θ_r]; x, z unbounded (no QP rows)
   lower: [-.inf, -.inf, -1.2, -1.0472, -1.0472]
   upper: [.inf, .inf, 1.2, 1.0472, 1.0472]

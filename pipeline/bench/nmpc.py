@@ -173,7 +173,9 @@ def cycle_split(mpc: NeuralMpc, weights: Path, problems: list[Problem], cycle_ms
     (linearisation, forward), (stage_inputs, condensing) = ([InPlaceCall(f) for f in fs] for fs in (model, plan))
     symbols = [ca.MX.sym(n, k) for n, k in (("w", problem.n_w), ("m", problem.L.shape[1]), ("w_ref", problem.n_w),
                                               ("weights", problem.n_w), ("lbw", problem.n_w), ("ubw", problem.n_w))]
-    *_, qp_args = condensed_qp(problem, model[0], plan, spec.state_bounds.bounded, *symbols)
+    rate = [ca.MX.sym("rate", 6)] if spec.plan_rate_limit else []
+    *_, qp_args = condensed_qp(problem, model[0], plan, spec.state_bounds.bounded, *symbols, *rate)
+    symbols += rate
     qp_inputs = InPlaceCall(ca.Function("qp_inputs", symbols, list(qp_args.values())))
     qp = qp_solver(spec.solver.qp, qp_args)
     conic, slots = InPlaceCall(qp), [qp.name_in().index(name) for name in qp_args]
@@ -201,10 +203,12 @@ def cycle_split(mpc: NeuralMpc, weights: Path, problems: list[Problem], cycle_ms
             cycle["plan maps"] += t_inputs + timed(condensing, linearisation.outputs[1], np.zeros(5 * H),
                                                    cost_weights[: 5 * H])
             values = [np.zeros(qp.nnz_in(j)) for j in range(qp.n_in())]
-            for slot, value in zip(slots, qp_inputs(w, m, w_ref, cost_weights, lbw, ubw), strict=True):
+            for slot, value in zip(slots, qp_inputs(w, m, w_ref, cost_weights, lbw, ubw, *mpc.rate_arguments()),
+                                   strict=True):
                 values[slot] = value.copy()
             cycle["QP"] += timed(conic, *values)
-            w_next, _, alpha = mpc.iteration(w, m, w_ref, cost_weights, lbw, ubw, mpc.merit_penalty)
+            w_next, _, alpha = mpc.iteration(w, m, w_ref, cost_weights, lbw, ubw, mpc.merit_penalty,
+                                             *mpc.rate_arguments())
             trials = min(round(-np.log2(alpha[0])) + 1, mpc.spec.solver.halvings)  # the last step is not tried
             cycle["model"] += trials * timed(forward, X + 1e-9)
             cycle["plan maps"] += trials * t_inputs

@@ -118,8 +118,9 @@ class NeuralMpc(Controller):
         else:
             plan = self.problem.stage_input_function(), self.problem.condensing()
         self.s_lb, self.s_ub = np.asarray(spec.state_bounds.lower), np.asarray(spec.state_bounds.upper)
+        self.plan_rate_limit = spec.plan_rate_limit
         self.iteration = InPlaceCall(sqp_iteration(self.problem, *model, plan, solver.qp, solver.halvings,
-                                                   spec.state_bounds.bounded))
+                                                   spec.state_bounds.bounded, spec.plan_rate_limit))
         self.terminal_scale, self.rate_limit = spec.terminal_scale, spec.flipper_rate
         self.flipper_du_max, self.flipper_reference = spec.flipper_du_max, spec.flipper_reference
         self.track_length = spec.track_length
@@ -193,9 +194,10 @@ class NeuralMpc(Controller):
         w_ref = ocp.stacked_references(s_ref, u_ff)
         m = self.problem.measurement(s0, history_abs, heights)
         w = np.clip(w0, lbw, ubw)
+        rate = self.rate_arguments()
         for i in range(iterations):
-            w_next, violation, alpha = self.iteration(w, m, w_ref, weights, lbw, ubw, self.merit_penalty) if i == 0 \
-                else self.iteration.again(w)  # only w changes within a cycle
+            w_next, violation, alpha = self.iteration(w, m, w_ref, weights, lbw, ubw, self.merit_penalty, *rate) \
+                if i == 0 else self.iteration.again(w)  # only w changes within a cycle
             if violation[0] > BOUND_TOLERANCE:
                 raise QpFailure(f"the QP's solution violates a bound by {violation[0]:.3g}")
             self.stats.step_sizes.append(float(alpha[0]))
@@ -204,6 +206,13 @@ class NeuralMpc(Controller):
             if step <= tol:
                 break
         return w, weights * (w - w_ref) ** 2
+
+    def rate_arguments(self) -> tuple[np.ndarray, ...]:
+        """The iteration's ``rate`` argument with ``plan_rate_limit`` ([u_{−1}, Δu]: the last command, inside
+        the box, since an edit may have moved the box past it), else none."""
+        if not self.plan_rate_limit:
+            return ()
+        return (np.concatenate([np.clip(self.u_prev, *self.box()), self.du_limits()]),)
 
     def warm_start(self, s0: np.ndarray, history_abs: np.ndarray, heights: np.ndarray) -> np.ndarray:
         """The previous solution shifted by one stage (last stage repeated); else a rollout holding u_{t−1}."""

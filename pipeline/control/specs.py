@@ -91,8 +91,9 @@ class ModelSpec:
 @dataclass(frozen=True)
 class NmpcSpec:
     """Everything ``NeuralMpc`` is built from: H and the cycle, the sensing geometry, λ_0 (Table III), the
-    command before the first cycle, the flipper channels' change limit, W_e's scale, the state bounds, the
-    solver's options, the flipper reference rules (eq. 13's targets) and the robot's limits it needs."""
+    command before the first cycle, the flipper channels' change limit, W_e's scale, the state bounds, whether
+    the plan obeys the applied control's rate limit (``sqp_iteration``), the solver's options, the flipper
+    reference rules (eq. 13's targets) and the robot's limits it needs."""
 
     horizon: int
     control_dt: float
@@ -104,6 +105,7 @@ class NmpcSpec:
     flipper_du_max: float
     terminal_scale: float
     state_bounds: StateBounds
+    plan_rate_limit: bool
     solver: SolverOptions
     flipper_reference: FlipperRules
     flipper_rate: float
@@ -122,7 +124,7 @@ class NmpcSpec:
         spec = cls(int(horizon), float(sim.control_dt), int(sim.sensing.n_m), int(sim.sensing.history),
                    float(sim.sensing.d_m), NmpcParams.from_config(ctrl.params), float(ctrl.v0),
                    float(ctrl.flipper_du_max), float(ctrl.terminal_scale), StateBounds.from_config(ctrl.state_bounds),
-                   SolverOptions.from_config(ctrl.solver),
+                   bool(ctrl.plan_rate_limit), SolverOptions.from_config(ctrl.solver),
                    FlipperRules.from_config(ctrl.flipper_reference, robot, float(sim.sensing.d_m)),
                    float(robot.limits.flipper_rate), float(robot.track.wheel_base))
         if spec.flipper_du_max <= 0:

@@ -12,17 +12,20 @@ BOUND_TOLERANCE = 1e-6  # a QP solution further outside a bound is a failed solv
 
 def sqp_iteration(problem: Problem, linearisation: ca.Function, forward: ca.Function,
                   plan: tuple[ca.Function, ca.Function], qp: str, halvings: int,
-                  bounded_states: tuple[int, ...] = (0, 1, 2, 3, 4)) -> ca.Function:
+                  bounded_states: tuple[int, ...] = (0, 1, 2, 3, 4), plan_rate_limit: bool = False) -> ca.Function:
     """One Gauss–Newton SQP iteration with its line search as one CasADi function, the model's
     linearisation compiled in:
 
-        (w, m, w_ref, weights, lbw, ubw, ρ) → (w + αΔ, max bound violation of w + Δ, α)
+        (w, m, w_ref, weights, lbw, ubw, ρ[, rate]) → (w + αΔ, max bound violation of w + Δ, α)
 
     The cost Σ weights·(w − w_ref)² is quadratic in w. The linearised gaps d + D Δ = 0 are condensed
     onto the inputs by ``condensing`` (``Problem.condensing`` or its compiled twin): Δŝ = G Δu + g; the
     QP in Δu (3H variables: Hessian GᵀW_sG + W_u, the bounds of the ``bounded_states`` as general
     rows — an unbounded channel such as x has none —, the input box as bounds) goes to the ``qp``
-    conic plugin, which raises on failure.
+    conic plugin, which raises on failure. With ``plan_rate_limit`` the plan obeys the applied
+    control's rate limit too, |u_j − u_{j−1}| ≤ Δu per channel from u_{−1} (``rate`` = [u_{−1}, Δu]),
+    as rows of the QP: the paper limits only the applied control, and a plan free to jump between
+    stages can zig-zag where the learned model was never trained, deferring every first move.
     The step length α is the first of 1, ½, …, 2^−halvings whose ℓ1 merit cost + ρ‖d‖₁ is below the
     merit at w (else the last): a full Gauss–Newton step overshoots where the learned model bends.
     Each trial is a forward pass of the model only, evaluated only when the longer step failed.
@@ -30,21 +33,26 @@ def sqp_iteration(problem: Problem, linearisation: ca.Function, forward: ca.Func
     w, m = ca.MX.sym("w", problem.n_w), ca.MX.sym("m", problem.L.shape[1])
     w_ref, weights, lbw, ubw = (ca.MX.sym(name, problem.n_w) for name in ("w_ref", "weights", "lbw", "ubw"))
     rho = ca.MX.sym("rho")
-    d, G, g, qp_args = condensed_qp(problem, linearisation, plan, bounded_states, w, m, w_ref, weights, lbw, ubw)
+    rate = ca.MX.sym("rate", 6) if plan_rate_limit else None
+    d, G, g, qp_args = condensed_qp(problem, linearisation, plan, bounded_states, w, m, w_ref, weights, lbw, ubw,
+                                    rate)
     sol = qp_solver(qp, qp_args)(**qp_args)
     step = ca.vertcat(ca.mtimes(G, sol["x"]) + g, sol["x"])
     # DAQP reports success on a bound no input can move (a zero row of G): the violation says so
     violation = ca.mmax(ca.fmax(ca.fmax(lbw - w - step, w + step - ubw), 0))
     search = line_search(problem, l1_merit(problem, plan[0], forward), halvings)
     w_next, alpha = search(w, step, m, w_ref, weights, rho, _l1_merit(w, w_ref, weights, rho, d))
-    return ca.Function("sqp_iteration", [w, m, w_ref, weights, lbw, ubw, rho], [w_next, violation, alpha],
-                       ["w", "m", "w_ref", "weights", "lbw", "ubw", "rho"], ["w_next", "violation", "alpha"])
+    inputs = {"w": w, "m": m, "w_ref": w_ref, "weights": weights, "lbw": lbw, "ubw": ubw, "rho": rho,
+              **({"rate": rate} if rate is not None else {})}
+    return ca.Function("sqp_iteration", list(inputs.values()), [w_next, violation, alpha], list(inputs),
+                       ["w_next", "violation", "alpha"])
 
 
 def condensed_qp(problem: Problem, linearisation: ca.Function, plan: tuple[ca.Function, ca.Function],
                  bounded_states: tuple[int, ...], w: ca.MX, m: ca.MX, w_ref: ca.MX, weights: ca.MX, lbw: ca.MX,
-                 ubw: ca.MX) -> tuple[ca.MX, ca.MX, ca.MX, dict[str, ca.MX]]:
-    """The iteration's QP at w, symbolic: (gaps d, G, g, the conic's arguments h, g, a, lba, uba, lbx, ubx)."""
+                 ubw: ca.MX, rate: ca.MX | None = None) -> tuple[ca.MX, ca.MX, ca.MX, dict[str, ca.MX]]:
+    """The iteration's QP at w, symbolic: (gaps d, G, g, the conic's arguments h, g, a, lba, uba, lbx, ubx);
+    with ``rate`` ([u_{−1}, Δu]) the rows |u_j − u_{j−1}| ≤ Δu below the state bounds' rows."""
     H = problem.horizon
     ns = 5 * H
     stage_inputs, condensing = plan
@@ -55,8 +63,15 @@ def condensed_qp(problem: Problem, linearisation: ca.Function, plan: tuple[ca.Fu
     hessian = Hs + ca.diag(Wu)
     gradient = ca.mtimes(G.T, Ws * (w[:ns] + g - w_ref[:ns])) + Wu * (w[ns:] - w_ref[ns:])
     rows = [5 * j + i for j in range(H) for i in sorted(bounded_states)]
-    return d, G, g, {"h": hessian, "g": gradient, "a": G[rows, :], "lba": (lbw[:ns] - w[:ns] - g)[rows],
-                     "uba": (ubw[:ns] - w[:ns] - g)[rows], "lbx": lbw[ns:] - w[ns:], "ubx": ubw[ns:] - w[ns:]}
+    a, lba, uba = G[rows, :], (lbw[:ns] - w[:ns] - g)[rows], (ubw[:ns] - w[:ns] - g)[rows]
+    if rate is not None:  # D Δu with D the stage difference: (u_j + Δ_j) − (u_{j−1} + Δ_{j−1}) within ±Δu
+        nu = 3 * H
+        difference = ca.DM.eye(nu) - ca.DM(np.eye(nu, k=-3))
+        change = w[ns:] - ca.vertcat(rate[:3], w[ns: ns + nu - 3])
+        du = ca.repmat(rate[3:], H, 1)
+        a, lba, uba = ca.vertcat(a, difference), ca.vertcat(lba, -du - change), ca.vertcat(uba, du - change)
+    return d, G, g, {"h": hessian, "g": gradient, "a": a, "lba": lba, "uba": uba, "lbx": lbw[ns:] - w[ns:],
+                     "ubx": ubw[ns:] - w[ns:]}
 
 
 def qp_solver(qp: str, args: dict[str, ca.MX]) -> ca.Function:
