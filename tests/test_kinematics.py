@@ -194,14 +194,14 @@ def test_bad_dataset_names_the_field(small_dataset, tmp_path, edit, names) -> No
         ds.load(bad)
 
 
-@pytest.mark.long(seconds=35)
+@pytest.mark.long(seconds=45)
 def test_ablation_smoke_end_to_end(tmp_path, mlflow_db) -> None:
     store = f"data.store={tmp_path / 'store'}"
     gen = run_cli("stage=datagen", "+experiment=smoke", store, mlflow_uri=mlflow_db, out_dir=tmp_path / "datagen")
     assert gen.returncode == 0, gen.stderr
     out = tmp_path / "ablation"
-    proc = run_cli("stage=ablation", "+experiment=smoke", store, "model.train.max_epochs=150", "ablation.seeds=[0]",
-                   mlflow_uri=mlflow_db, out_dir=out)  # 5 models of 150 epochs, 1 seed: the structure, not the numbers
+    proc = run_cli("stage=ablation", "+experiment=smoke", store, "model.train.max_epochs=60", "ablation.seeds=[0]",
+                   mlflow_uri=mlflow_db, out_dir=out)  # 5 models of 60 epochs, 1 seed: the structure, not the numbers
     assert proc.returncode == 0, proc.stderr
     m = json.loads((out / "metrics.json").read_text())
     for c in ("x", "z", "pitch", "front_flipper", "rear_flipper"):

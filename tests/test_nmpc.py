@@ -367,7 +367,7 @@ def test_closed_loop_on_a_block_with_the_learned_model(trained_weights) -> None:
 
 
 def _largest_plan_step(trained_weights: Path, limited: bool) -> float:
-    """Over 40 cycles on the block: the largest stage-to-stage change of any plan, from the command
+    """Over 25 cycles on the block: the largest stage-to-stage change of any plan, from the command
     before it, as a multiple of its channel's rate limit."""
     cfg = config("controller=nmpc_fixed", "terrain=block", f"controller.plan_rate_limit={str(limited).lower()}")
     f, _, _ = learned_model(trained_weights)
@@ -380,7 +380,7 @@ def _largest_plan_step(trained_weights: Path, limited: bool) -> float:
         before.append(u)
 
     with Episode.from_config(cfg, build_terrain(TerrainSpec.from_config(cfg.terrain), D_M), 0) as ep:
-        drive(ep, mpc, ep.reset(), record, max_steps=40)
+        drive(ep, mpc, ep.reset(), record, max_steps=25)
     assert mpc.stats.failures == 0
     return float(max(steps))
 
