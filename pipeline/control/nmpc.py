@@ -118,7 +118,6 @@ class NeuralMpc(Controller):
         else:
             plan = self.problem.stage_input_function(), self.problem.condensing()
         self.s_lb, self.s_ub = np.asarray(spec.state_bounds.lower), np.asarray(spec.state_bounds.upper)
-        self.plan_rate_limit = spec.plan_rate_limit
         self.iteration = InPlaceCall(sqp_iteration(self.problem, *model, plan, solver.qp, solver.halvings,
                                                    spec.state_bounds.bounded, spec.plan_rate_limit))
         self.terminal_scale, self.rate_limit = spec.terminal_scale, spec.flipper_rate
@@ -210,7 +209,7 @@ class NeuralMpc(Controller):
     def rate_arguments(self) -> tuple[np.ndarray, ...]:
         """The iteration's ``rate`` argument with ``plan_rate_limit`` ([u_{−1}, Δu]: the last command, inside
         the box, since an edit may have moved the box past it), else none."""
-        if not self.plan_rate_limit:
+        if not self.spec.plan_rate_limit:
             return ()
         return (np.concatenate([np.clip(self.u_prev, *self.box()), self.du_limits()]),)
 

@@ -52,6 +52,11 @@ def _gap(sub: pd.DataFrame, column: str, resamples: int, seed: int) -> dict:
             "reference": float(ref[ok].mean()), "method": float(ours[ok].mean())}
 
 
+def gap_cell(stat: dict) -> str:
+    """A gap (``_gap``'s mean and interval) as a table cell: "+0.012 [-0.004, +0.027]", "–" without pairs."""
+    return "–" if stat["mean"] is None else f"{stat['mean']:+.3f} [{stat['ci90'][0]:+.3f}, {stat['ci90'][1]:+.3f}]"
+
+
 def reference_gap(runs: pd.DataFrame, scales: dict[str, float], resamples: int, seed: int,
                   reference: str = "geometric", method: str = "nmpc_fixed") -> dict:
     """Per terrain and over all (repeats resampled as pairs): the gap ``reference`` − ``method`` in each

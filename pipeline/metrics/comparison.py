@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline.errors import InputError
-from pipeline.metrics.breakdown import configuration_gaps, reference_gap
+from pipeline.metrics.breakdown import configuration_gaps, gap_cell, reference_gap
 from pipeline.metrics.events import event_rows, event_summary
 from pipeline.metrics.indicators import LABELS
 from pipeline.metrics.penalties import (
@@ -31,9 +31,15 @@ from pipeline.metrics.penalties import (
     physical_terms,
 )
 from pipeline.metrics.statistics import improvement_pct, mean_with_interval, resample_indices
-from pipeline.results import sweep_rows
+from pipeline.results import atomic_path, sweep_rows
 
 READINGS = ("paper", "physical")
+
+
+def _write_text(path: Path, text: str) -> None:
+    """A table or summary written whole or not at all (``atomic_path``): a reader never sees half of one."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
 
 
 def runs_of(sweep_dir: Path) -> pd.DataFrame:
@@ -165,7 +171,7 @@ def write_comparison(runs: pd.DataFrame, compare: dict, seed: int, out_dir: Path
     events = event_rows(runs, scales, float(compare["event_window_s"]))
     table.to_csv(out_dir / "comparison.csv", index=False)
     runs.to_csv(out_dir / "runs.csv", index=False)
-    (out_dir / "comparison.md").write_text("".join(
+    _write_text(out_dir / "comparison.md", "".join(
         f"### Penalties, {reading} normalisation\n\n{markdown(table, reading, cells)}\n" for reading in READINGS))
     summary = {
         "aggregate": aggregate(table, "paper"),
@@ -188,7 +194,7 @@ def write_comparison(runs: pd.DataFrame, compare: dict, seed: int, out_dir: Path
         summary["excluded_degraded"] = [{"terrain": r.terrain, "method": r.method, "repeat": int(r.repeat),
                                          "job": str(r.job), "adapt_errors": int(r.adapt_errors)}
                                         for r in left_out.itertuples()]
-    (out_dir / "comparison.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
+    _write_text(out_dir / "comparison.json", json.dumps(summary, indent=1, sort_keys=True) + "\n")
     paths = [out_dir / f for f in ("comparison.csv", "comparison.md", "comparison.json", "runs.csv")]
     return summary, paths + figures(table, out_dir, cells)
 
@@ -217,14 +223,14 @@ def write_sensitivity(runs: pd.DataFrame, scales: dict[str, float], resamples: i
     summary = {"terrain": str(runs.terrain.iloc[0]), "class": str(runs["oracle_class"].iloc[0]),
                "repeats": sorted(int(r) for r in base.index), "probes": probes,
                "interval": f"90 % percentile bootstrap over paired repeats ({resamples} resamples)"}
-    (out_dir / "sensitivity.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
+    _write_text(out_dir / "sensitivity.json", json.dumps(summary, indent=1, sort_keys=True) + "\n")
     lines = [f"### Sensitivity of the {summary['class']} edits on {summary['terrain']} ({len(base)} paired repeats)",
              "", "| probe | success | aggregate (physical) | improvement vs λ_0 [90 % CI] |", "|---|---|---|---|"]
     for probe, r in probes.items():
         imp = r["improvement_physical_pct"]
         lines.append(f"| {probe} | {r['success_rate']:.2f} | {r['aggregate_physical']['mean']:.3f} | "
                      f"{imp['mean']:+.1f} % [{imp['ci90'][0]:+.1f}, {imp['ci90'][1]:+.1f}] |")
-    (out_dir / "sensitivity.md").write_text("\n".join(lines) + "\n")
+    _write_text(out_dir / "sensitivity.md", "\n".join(lines) + "\n")
     return summary, [out_dir / "sensitivity.json", out_dir / "sensitivity.md"]
 
 
@@ -234,11 +240,8 @@ def write_tuning(runs: pd.DataFrame, scales: dict[str, float], resamples: int, s
     (``configuration_gaps``), ranked, as tuning.{json,md} in ``out_dir``; returns (ranking, paths)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     ranking = configuration_gaps(runs, scales, resamples, seed)
-    (out_dir / "tuning.json").write_text(json.dumps(ranking, indent=1, sort_keys=True) + "\n")
+    _write_text(out_dir / "tuning.json", json.dumps(ranking, indent=1, sort_keys=True) + "\n")
     terrains = list(dict.fromkeys(runs.terrain))
-
-    def cell(stat: dict) -> str:
-        return "–" if stat["mean"] is None else f"{stat['mean']:+.3f} [{stat['ci90'][0]:+.3f}, {stat['ci90'][1]:+.3f}]"
 
     def seconds(value: float | None) -> str:
         return "–" if value is None else f"{value:.1f}"
@@ -250,8 +253,8 @@ def write_tuning(runs: pd.DataFrame, scales: dict[str, float], resamples: int, s
              "|---" * (len(terrains) + 7) + "|"]
     for r in ranking:
         flag = " (fewer successes)" if r["fewer_successes"] else ""
-        lines.append(f"| {r['configuration'] or '(the config)'} | {cell(r['aggregate'])} | "
-                     + " | ".join(cell(r["by_terrain"][t]) if t in r["by_terrain"] else "–" for t in terrains)
+        lines.append(f"| {r['configuration'] or '(the config)'} | {gap_cell(r['aggregate'])} | "
+                     + " | ".join(gap_cell(r["by_terrain"][t]) if t in r["by_terrain"] else "–" for t in terrains)
                      + " | " + " | ".join(f"{r['terms'][t]['mean']:+.3f}" if r["terms"][t]["mean"] is not None
                                           else "–" for t in ("stability", "swing", "shock"))
                      + f" | {r['success_rate']['method']:.2f}{flag} | {seconds(r['time_to_goal_s']['method'])} |")
@@ -260,7 +263,7 @@ def write_tuning(runs: pd.DataFrame, scales: dict[str, float], resamples: int, s
         lines += ["", f"geometric on the same seeds: success {ref['success_rate']['reference']:.2f}, time to goal "
                   f"{seconds(ref['time_to_goal_s']['reference'])} s; pairs per configuration "
                   f"{ref['aggregate']['pairs']}; 90 % paired-bootstrap intervals ({resamples} resamples)."]
-    (out_dir / "tuning.md").write_text("\n".join(lines) + "\n")
+    _write_text(out_dir / "tuning.md", "\n".join(lines) + "\n")
     return ranking, [out_dir / "tuning.json", out_dir / "tuning.md"]
 
 

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.kinematics.figures import variant_name
+from pipeline.metrics.breakdown import gap_cell
 from pipeline.metrics.penalties import TERMS, physical_terms
 from pipeline.metrics.statistics import verdict
 from pipeline.params import STATE_NAMES
@@ -174,12 +175,9 @@ def _reference_gap(s: Section, gap: dict) -> None:
            "in tracking the same rules' flipper targets, paired by repeat, 90 % bootstrap interval (negative: "
            f"{ref} lower).")
 
-    def cell(stat: dict) -> str:
-        return "–" if stat["mean"] is None else f"{stat['mean']:+.3f} [{stat['ci90'][0]:+.3f}, {stat['ci90'][1]:+.3f}]"
-
     terrains = list(by)
     s.table(["", *terrains, f"{ref} / {ours} (all)"],
-            [[label, *[cell(by[t][key]) for t in terrains],
+            [[label, *[gap_cell(by[t][key]) for t in terrains],
               "–" if by["all"][key]["mean"] is None else f"{by['all'][key]['reference']:.3f} / "
                                                        f"{by['all'][key]['method']:.3f}"]
              for key, label in REFERENCE_GAP_ROWS.items()])

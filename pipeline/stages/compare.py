@@ -93,6 +93,13 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     return metrics
 
 
+def log_on_parent(config: DictConfig, sweep_dir: Path, paths: list[Path]) -> None:
+    """A multirun callback's files, logged on the sweep's parent MLflow run (where it has one)."""
+    parent = tracking.parent_run_id_for(sweep_dir)
+    if parent is not None:
+        tracking.log_artifacts(tracking.TrackingSpec.from_config(config), parent, paths)
+
+
 class ComparisonCallback(Callback):
     """At the end of a controller multirun (``+experiment=compare``): the Table II analogue in
     ``<sweep dir>/comparison/``, logged on the parent run (this callback ends before the parent's)."""
@@ -101,9 +108,7 @@ class ComparisonCallback(Callback):
         sweep_dir = Path(config.hydra.sweep.dir)
         summary, paths = write_comparison(with_course_columns(runs_of(sweep_dir)), compare_config(config),
                                           int(config.seed), sweep_dir / "comparison")
-        parent = tracking.parent_run_id_for(sweep_dir)
-        if parent is not None:
-            tracking.log_artifacts(tracking.TrackingSpec.from_config(config), parent, paths)
+        log_on_parent(config, sweep_dir, paths)
         log.info("comparison: %s; aggregate penalty (paper normalisation) %s", paths[1], summary["aggregate"])
 
 
@@ -119,9 +124,7 @@ class SensitivityCallback(Callback):
         runs["oracle_class"] = str(config.controller.oracle_class)
         _, paths = write_sensitivity(runs, compare_config(config)["scales"], int(config.compare.bootstrap.resamples),
                                      int(config.seed), sweep_dir / "sensitivity")
-        parent = tracking.parent_run_id_for(sweep_dir)
-        if parent is not None:
-            tracking.log_artifacts(tracking.TrackingSpec.from_config(config), parent, paths)
+        log_on_parent(config, sweep_dir, paths)
         log.info("sensitivity: %s", paths[1])
 
 
@@ -155,7 +158,5 @@ class TuningCallback(Callback):
         compare = compare_config(config)
         _, paths = write_tuning(tuning_runs(sweep_dir, self.reference_sweep), compare["scales"],
                                 int(compare["bootstrap"]["resamples"]), int(config.seed), sweep_dir / "tuning")
-        parent = tracking.parent_run_id_for(sweep_dir)
-        if parent is not None:
-            tracking.log_artifacts(tracking.TrackingSpec.from_config(config), parent, paths)
+        log_on_parent(config, sweep_dir, paths)
         log.info("tuning: %s", paths[1])
