@@ -17,7 +17,8 @@ where x_v are the n_v inputs that vary with the plan (history buffer and input: 
 anchor are constants of the horizon, eq. 5b) — only those columns are ever needed. A model whose
 flipper channels compose with the servo's kinematics (``model.flippers``: Δŝ = m ⊙ N(x) + κ(x)) has
 m folded into the head and κ, with its two partials, added in C. Gradients of the
-tanh layers run in reverse mode from the 5 outputs, all stages in one product per layer. The last
+tanh layers run in reverse mode from the outputs the network reaches (5, or 3 with kinematic
+flippers), all stages in one product per layer. The last
 forward pass is kept: the line search's accepted trial point (``f_theta_fwd``) is where the next
 SQP iteration linearises, so ``f_theta_lin`` on the same X only runs the reverse pass.
 
@@ -50,7 +51,7 @@ from pipeline.errors import InputError
 from pipeline.kinematics.flippers import FlipperKinematics
 from pipeline.kinematics.weights import read_weights
 
-SOURCE_VERSION = "f_theta_lin-v8"
+SOURCE_VERSION = "f_theta_lin-v9"
 
 
 def cflags(march: str) -> list[str]:
@@ -94,17 +95,19 @@ def source(weights: dict[str, np.ndarray], meta: dict, horizon: int, varying: np
     if hidden % 32:
         raise InputError(f"compiled model: hidden width {hidden} must be a multiple of 32")
     n_v = len(varying)
-    # padding: n_v to whole vectors, H rows to the double blocks (6), 5H rows to the float blocks (ROWS_F | 12)
-    n_v_pad, h_pad, m_pad = -(-n_v // 16) * 16, -(-horizon // 6) * 6, -(-5 * horizon // 12) * 12
+    flippers = FlipperKinematics.from_meta(meta)
+    # the outputs the network reaches (the reverse pass runs from these alone): all five, or the mask's
+    learned = [o for o, m in enumerate(flippers.mask if flippers is not None else (1.0,) * 5) if m]
+    # padding: n_v to whole vectors, H rows to the double blocks (6), NL·H rows to the float blocks (ROWS_F | 12)
+    n_v_pad, h_pad, m_pad = -(-n_v // 16) * 16, -(-horizon // 6) * 6, -(-len(learned) * horizon // 12) * 12
     W0 = weights["W0"].astype(float) / weights["in_std"].astype(float)[None, :]  # x ↦ W0 (x − μ)/σ + b0
     b0 = weights["b0"] - W0 @ weights["in_mean"]
     W0V = np.zeros((hidden, n_v_pad))
     W0V[:, :n_v] = W0[:, varying]
     out_std = weights["out_std"].astype(float)
     head_weights, head_bias = out_std[:, None] * weights["W_head"], out_std * weights["b_head"] + weights["out_mean"]
-    defines = {"NIN": n_in, "NH": hidden, "NB": blocks, "NO": 5, "NV": n_v, "NVP": n_v_pad, "H": horizon,
-               "HP": h_pad, "MP": m_pad}
-    flippers = FlipperKinematics.from_meta(meta)
+    defines = {"NIN": n_in, "NH": hidden, "NB": blocks, "NO": 5, "NL": len(learned), "NV": n_v, "NVP": n_v_pad,
+               "H": horizon, "HP": h_pad, "MP": m_pad}
     if flippers is not None:  # Δŝ = m ⊙ N(x) + κ(x): m folded into the head, κ added in C
         mask = np.asarray(flippers.mask)
         head_weights, head_bias = mask[:, None] * head_weights, mask * head_bias
@@ -113,7 +116,8 @@ def source(weights: dict[str, np.ndarray], meta: dict, horizon: int, varying: np
         for name, (front, rear) in (("THETA", flippers.theta), ("OMEGA", flippers.omega)):
             defines |= {f"K{name}_F": front, f"K{name}_R": rear,
                         f"KV{name}_F": _plan_index(varying, front), f"KV{name}_R": _plan_index(varying, rear)}
-    head = "\n".join(f"#define {k} {v}" for k, v in defines.items())
+    head = "\n".join(f"#define {k} {v}" for k, v in defines.items()) + \
+        f"\nstatic const int LO[{len(learned)}] = {{{','.join(map(str, learned))}}};"
     kernels = _c("f_theta.c").replace("@GEMM_DOUBLE@", _gemm("gemm_d", "double", "vd", "VW", "6", "NQ")).replace(
         "@GEMM_FLOAT@", _gemm("gemm_f", "float", "vf", "VWF", "ROWS_F", "2"))
     blocks_range = range(1, blocks + 1)

@@ -153,7 +153,7 @@ static _Thread_local struct {
   double X[HP * NIN], h[HP * NH], S[(NB + 1) * HP * NH], F[H * NO];
 } last;
 
-/* Work (doubles): z HP×NH | t HP×NH, then (floats) J MP×NH | A MP×NH | Jv MP×NVP */
+/* Work (doubles): z HP×NH | t HP×NH, then (floats) J MP×NH | A MP×NH | Jv MP×NVP (MP: NL·H rows padded) */
 #define WORK_D (2 * HP * NH)
 #define WORK (WORK_D + (2 * MP * NH + MP * NVP + 1) / 2)
 
@@ -196,21 +196,25 @@ EXPORT int f_theta_lin(const casadi_real **arg, casadi_real **res, casadi_int *i
   const double *S = last.S;
   float *J = (float *)(w + WORK_D), *A = J + MP * NH, *Jv = A + MP * NH;
   if (!res[1]) return 0;
-  /* reverse: J = ∂y/∂h for rows r = NO·j + o, back through h ← h + tanh(W h + b), then the input layer */
-  for (int j = 0; j < H; ++j) memcpy(J + j * NO * NH, WHF, sizeof(float) * NO * NH);
-  memset(J + NO * H * NH, 0, sizeof(float) * (MP - NO * H) * NH);
-  memset(A + NO * H * NH, 0, sizeof(float) * (MP - NO * H) * NH);
+  /* reverse: J = ∂y/∂h for rows r = NL·j + q (output LO[q]), back through h ← h + tanh(W h + b), then the
+     input layer. Only the NL outputs the network reaches: a masked output's rows would be zeros (its
+     Jacobian is +0 before κ's partials), and each row's sums are its own, so the others keep their bits. */
+  for (int j = 0; j < H; ++j)
+    for (int q = 0; q < NL; ++q) memcpy(J + (NL * j + q) * NH, WHF + LO[q] * NH, sizeof(float) * NH);
+  memset(J + NL * H * NH, 0, sizeof(float) * (MP - NL * H) * NH);
+  memset(A + NL * H * NH, 0, sizeof(float) * (MP - NL * H) * NH);
   memset(Jv, 0, sizeof(float) * MP * NVP);
   for (int l = NB; l >= 0; --l) {
     const double *s = S + l * HP * NH;
-    for (int r = 0; r < NO * H; ++r)
-      for (int i = 0; i < NH; ++i) A[r * NH + i] = J[r * NH + i] * (float)s[(r / NO) * NH + i];
+    for (int r = 0; r < NL * H; ++r)
+      for (int i = 0; i < NH; ++i) A[r * NH + i] = J[r * NH + i] * (float)s[(r / NL) * NH + i];
     if (l > 0) gemm_f(MP, NH, NH, A, NH, WF[l - 1], NH, J, NH);
   }
   gemm_f(MP, NVP, NH, A, NH, W0VF, NVP, Jv, NVP);
+  memset(res[1], 0, sizeof(double) * NO * NV * H);
   for (int j = 0; j < H; ++j)
     for (int v = 0; v < NV; ++v)
-      for (int o = 0; o < NO; ++o) res[1][NO * (j * NV + v) + o] = Jv[(NO * j + o) * NVP + v];
+      for (int q = 0; q < NL; ++q) res[1][NO * (j * NV + v) + LO[q]] = Jv[(NL * j + q) * NVP + v];
 #ifdef KAPPA
   for (int j = 0; j < H; ++j)
     for (int i = 0; i < 2; ++i) {
