@@ -1,5 +1,5 @@
 /* Vector widths and register blocks from the target (-march): AVX-512 8 doubles/16 floats, blocks
-   of 6 rows × 4 vectors (double, H rows) and 12 × 2 (float, 5H rows) in its 32 registers; AVX/AVX2
+   of 6 rows × 4 vectors (double, H rows) and 12 × 2 (float, NL·H rows) in its 32 registers; AVX/AVX2
    4/8, 6 × 2 and 6 × 2 in 16; else SSE2 2/4 likewise — GCC lowers a vector type the target lacks to
    scalar code. Widths and blocks only choose which elements are computed together: each element's
    arithmetic, and so its bits, is the same on every target. The forward pass runs in double (F exact
@@ -211,7 +211,7 @@ EXPORT int f_theta_lin(const casadi_real **arg, casadi_real **res, casadi_int *i
     if (l > 0) gemm_f(MP, NH, NH, A, NH, WF[l - 1], NH, J, NH);
   }
   gemm_f(MP, NVP, NH, A, NH, W0VF, NVP, Jv, NVP);
-  memset(res[1], 0, sizeof(double) * NO * NV * H);
+  if (NL < NO) memset(res[1], 0, sizeof(double) * NO * NV * H);  /* the masked outputs' entries: +0 */
   for (int j = 0; j < H; ++j)
     for (int v = 0; v < NV; ++v)
       for (int q = 0; q < NL; ++q) res[1][NO * (j * NV + v) + LO[q]] = Jv[(NL * j + q) * NVP + v];
