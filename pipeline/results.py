@@ -128,11 +128,16 @@ def replace_dir(src: Path, dest: Path) -> Path:
     return dest
 
 
-def write_metrics(out_dir: Path, metrics: Mapping[str, object]) -> Path:
-    path = Path(out_dir) / METRICS_FILE
+def write_text(path: Path, text: str) -> Path:
+    """A table, card or summary written whole or not at all (``atomic_path``): a reader never sees half of one."""
     with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(validate_metrics(metrics), indent=2, sort_keys=True) + "\n")
-    return path
+        tmp.write_text(text)
+    return Path(path)
+
+
+def write_metrics(out_dir: Path, metrics: Mapping[str, object]) -> Path:
+    text = json.dumps(validate_metrics(metrics), indent=2, sort_keys=True) + "\n"
+    return write_text(Path(out_dir) / METRICS_FILE, text)
 
 
 def read_metrics(out_dir: Path) -> dict[str, Scalar]:
@@ -140,10 +145,8 @@ def read_metrics(out_dir: Path) -> dict[str, Scalar]:
 
 
 def write_timing(out_dir: Path, phases: Mapping[str, float]) -> Path:
-    path = Path(out_dir) / TIMING_FILE
-    with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps({k: round(v, 4) for k, v in phases.items()}, indent=2) + "\n")
-    return path
+    text = json.dumps({k: round(v, 4) for k, v in phases.items()}, indent=2) + "\n"
+    return write_text(Path(out_dir) / TIMING_FILE, text)
 
 
 def read_timing(out_dir: Path) -> dict[str, float]:
@@ -290,8 +293,7 @@ def write_table(rows: list[dict[str, Scalar]], stem: Path, headline: Sequence[st
         writer = csv.DictWriter(f, fieldnames=columns)
         writer.writeheader()
         writer.writerows(rows)
-    with atomic_path(md_path) as tmp:
-        tmp.write_text(markdown_table(rows, columns))
+    write_text(md_path, markdown_table(rows, columns))
     return [csv_path, md_path]
 
 

@@ -25,6 +25,7 @@ from pipeline.results import (
     split_overrides,
     validate_metrics,
     write_metrics,
+    write_text,
     write_updates,
 )
 
@@ -35,6 +36,22 @@ def test_round_trip_plain_types(tmp_path) -> None:
     back = read_metrics(tmp_path)
     assert back == {"success": True, "n": 3, "x": 0.5, "name": "imu", "wall_s": 1.25}
     assert type(back["x"]) is float
+
+
+def test_a_failed_write_leaves_the_previous_file_whole_and_no_temporary(tmp_path, monkeypatch) -> None:
+    """A disk that fills half way through a summary: the old summary stays as it was, one error names the file."""
+    path = write_text(tmp_path / "summary.json", '{"old": 1}\n')
+
+    def half_then_full(self, text: str) -> int:
+        with open(self, "w") as f:
+            f.write(text[: len(text) // 2])
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(type(path), "write_text", half_then_full)
+    with pytest.raises(PipelineError, match=r"summary\.json: could not be written \(No space left on device\)"):
+        write_text(path, '{"new": 2, "padding": "' + "x" * 100 + '"}\n')
+    monkeypatch.undo()
+    assert path.read_text() == '{"old": 1}\n' and sorted(f.name for f in tmp_path.iterdir()) == ["summary.json"]
 
 
 @pytest.mark.parametrize("bad", [math.nan, math.inf, [1, 2], {"a": 1}, None])

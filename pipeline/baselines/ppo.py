@@ -19,7 +19,7 @@ import numpy as np
 
 from pipeline.errors import InputError, first_line
 from pipeline.progress import Progress
-from pipeline.results import atomic_path
+from pipeline.results import atomic_path, write_text
 from pipeline.sim.episode import Observation
 from pipeline.sim.gym_env import PolicyInterface, TrackedRobotEnv
 from pipeline.sim.loop import Controller, Panel, drive
@@ -162,7 +162,7 @@ def train(spec: PpoSpec, run: MlflowRun) -> dict[str, float | int]:
         envs.close()
     with atomic_path(spec.store.policy) as tmp:  # the policy controller=ppo loads: whole or absent
         model.save(tmp)
-    (store / "curve.json").write_text(json.dumps(curve, indent=1))
+    write_text(store / "curve.json", json.dumps(curve, indent=1))
     return {"timesteps": int(model.num_timesteps), "rollouts": len(curve),
             **({k: v for k, v in curve[-1].items() if k != "timesteps"} if curve else {}),
             "store": str(store), "curve": curve}

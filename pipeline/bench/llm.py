@@ -26,6 +26,7 @@ from pipeline.adapt.prompt import TEMPLATES, compact_messages, context_of, full_
 from pipeline.adapt.server import ManagedClient
 from pipeline.adapt.specs import LlmSpec
 from pipeline.errors import ConfigError
+from pipeline.results import write_text
 
 Row = tuple[str, float | int | str, str]
 
@@ -122,7 +123,7 @@ def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int], list[Ro
                     calls.append({"template": template, "schema": schema, **call})
     finally:
         managed.close()
-    (out_dir / "calls.jsonl").write_text("".join(json.dumps(c) + "\n" for c in calls))
+    write_text(out_dir / "calls.jsonl", "".join(json.dumps(c) + "\n" for c in calls))
     for template in TEMPLATES:
         for schema in (False, True):
             sel = [c for c in calls if c["template"] == template and c["schema"] == schema]

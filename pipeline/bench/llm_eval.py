@@ -31,7 +31,7 @@ from pipeline.adapt.regulator import LanguageRegulator
 from pipeline.adapt.specs import AdaptationSpec, LlmSpec
 from pipeline.errors import ConfigError, InputError
 from pipeline.progress import Progress
-from pipeline.results import atomic_path
+from pipeline.results import write_text
 
 Row = tuple[str, float | int | str, str]
 CONDITIONS = ("instruction", "shuffled", "content_free")
@@ -172,8 +172,7 @@ def run(cfg: DictConfig, out_dir: Path) -> tuple[dict[str, float | int | str], l
         finally:
             regulator.close()
     results |= {"targets": TARGETS, "best": best_model(results["answerers"])}
-    with atomic_path(out_dir / "llm_eval.json") as tmp:
-        tmp.write_text(json.dumps(results, indent=1, sort_keys=True) + "\n")
+    write_text(out_dir / "llm_eval.json", json.dumps(results, indent=1, sort_keys=True) + "\n")
     metrics: dict[str, float | int | str] = {"items": len(items),
                                              "always_default.accuracy": results["always_default"]["accuracy"]}
     rows: list[Row] = [("always default: accuracy", results["always_default"]["accuracy"], "")]

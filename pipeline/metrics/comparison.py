@@ -31,15 +31,9 @@ from pipeline.metrics.penalties import (
     physical_terms,
 )
 from pipeline.metrics.statistics import improvement_pct, mean_with_interval, resample_indices
-from pipeline.results import atomic_path, sweep_rows
+from pipeline.results import atomic_path, sweep_rows, write_text
 
 READINGS = ("paper", "physical")
-
-
-def _write_text(path: Path, text: str) -> None:
-    """A table or summary written whole or not at all (``atomic_path``): a reader never sees half of one."""
-    with atomic_path(path) as tmp:
-        tmp.write_text(text)
 
 
 def runs_of(sweep_dir: Path) -> pd.DataFrame:
@@ -169,9 +163,10 @@ def write_comparison(runs: pd.DataFrame, compare: dict, seed: int, out_dir: Path
     table = penalties(runs, scales, list(compare["paper_methods"]))
     cells, block = statistics(runs, scales, int(compare["bootstrap"]["resamples"]), seed)
     events = event_rows(runs, scales, float(compare["event_window_s"]))
-    table.to_csv(out_dir / "comparison.csv", index=False)
-    runs.to_csv(out_dir / "runs.csv", index=False)
-    _write_text(out_dir / "comparison.md", "".join(
+    for frame, name in ((table, "comparison.csv"), (runs, "runs.csv")):
+        with atomic_path(out_dir / name) as tmp:
+            frame.to_csv(tmp, index=False)
+    write_text(out_dir / "comparison.md", "".join(
         f"### Penalties, {reading} normalisation\n\n{markdown(table, reading, cells)}\n" for reading in READINGS))
     summary = {
         "aggregate": aggregate(table, "paper"),
@@ -194,7 +189,7 @@ def write_comparison(runs: pd.DataFrame, compare: dict, seed: int, out_dir: Path
         summary["excluded_degraded"] = [{"terrain": r.terrain, "method": r.method, "repeat": int(r.repeat),
                                          "job": str(r.job), "adapt_errors": int(r.adapt_errors)}
                                         for r in left_out.itertuples()]
-    _write_text(out_dir / "comparison.json", json.dumps(summary, indent=1, sort_keys=True) + "\n")
+    write_text(out_dir / "comparison.json", json.dumps(summary, indent=1, sort_keys=True) + "\n")
     paths = [out_dir / f for f in ("comparison.csv", "comparison.md", "comparison.json", "runs.csv")]
     return summary, paths + figures(table, out_dir, cells)
 
@@ -223,14 +218,14 @@ def write_sensitivity(runs: pd.DataFrame, scales: dict[str, float], resamples: i
     summary = {"terrain": str(runs.terrain.iloc[0]), "class": str(runs["oracle_class"].iloc[0]),
                "repeats": sorted(int(r) for r in base.index), "probes": probes,
                "interval": f"90 % percentile bootstrap over paired repeats ({resamples} resamples)"}
-    _write_text(out_dir / "sensitivity.json", json.dumps(summary, indent=1, sort_keys=True) + "\n")
+    write_text(out_dir / "sensitivity.json", json.dumps(summary, indent=1, sort_keys=True) + "\n")
     lines = [f"### Sensitivity of the {summary['class']} edits on {summary['terrain']} ({len(base)} paired repeats)",
              "", "| probe | success | aggregate (physical) | improvement vs λ_0 [90 % CI] |", "|---|---|---|---|"]
     for probe, r in probes.items():
         imp = r["improvement_physical_pct"]
         lines.append(f"| {probe} | {r['success_rate']:.2f} | {r['aggregate_physical']['mean']:.3f} | "
                      f"{imp['mean']:+.1f} % [{imp['ci90'][0]:+.1f}, {imp['ci90'][1]:+.1f}] |")
-    _write_text(out_dir / "sensitivity.md", "\n".join(lines) + "\n")
+    write_text(out_dir / "sensitivity.md", "\n".join(lines) + "\n")
     return summary, [out_dir / "sensitivity.json", out_dir / "sensitivity.md"]
 
 
@@ -240,7 +235,7 @@ def write_tuning(runs: pd.DataFrame, scales: dict[str, float], resamples: int, s
     (``configuration_gaps``), ranked, as tuning.{json,md} in ``out_dir``; returns (ranking, paths)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     ranking = configuration_gaps(runs, scales, resamples, seed)
-    _write_text(out_dir / "tuning.json", json.dumps(ranking, indent=1, sort_keys=True) + "\n")
+    write_text(out_dir / "tuning.json", json.dumps(ranking, indent=1, sort_keys=True) + "\n")
     terrains = list(dict.fromkeys(runs.terrain))
 
     def seconds(value: float | None) -> str:
@@ -263,7 +258,7 @@ def write_tuning(runs: pd.DataFrame, scales: dict[str, float], resamples: int, s
         lines += ["", f"geometric on the same seeds: success {ref['success_rate']['reference']:.2f}, time to goal "
                   f"{seconds(ref['time_to_goal_s']['reference'])} s; pairs per configuration "
                   f"{ref['aggregate']['pairs']}; 90 % paired-bootstrap intervals ({resamples} resamples)."]
-    _write_text(out_dir / "tuning.md", "\n".join(lines) + "\n")
+    write_text(out_dir / "tuning.md", "\n".join(lines) + "\n")
     return ranking, [out_dir / "tuning.json", out_dir / "tuning.md"]
 
 

@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from pipeline.results import write_text
+
 Block = tuple[str, Any]  # ("text", str) | ("code", str) | ("table", (header, rows)) | ("figure", (path, caption))
 
 
@@ -135,9 +137,9 @@ def write(out_dir: Path, title: str, sections: list[Section], extra: dict[str, d
                 shutil.copy(value[0], figdir / name)
                 figures[value[0]] = f"figures/{name}"
     paths = [out_dir / "report.md", out_dir / "report.html"]
-    paths[0].write_text(markdown(title, sections, figures))
-    paths[1].write_text(to_html(title, sections, figures))
+    write_text(paths[0], markdown(title, sections, figures))
+    write_text(paths[1], to_html(title, sections, figures))
     for name, doc in extra.items():
-        (out_dir / name).write_text(json.dumps(doc, indent=1, sort_keys=True) + "\n")
+        write_text(out_dir / name, json.dumps(doc, indent=1, sort_keys=True) + "\n")
         paths.append(out_dir / name)
     return paths + sorted(figdir.iterdir())

@@ -31,7 +31,7 @@ from pipeline.kinematics.training import NetworkSpec, train
 from pipeline.metrics.statistics import bounds, interval, resample_indices
 from pipeline.params import STATE_NAMES
 from pipeline.progress import Progress
-from pipeline.results import Scalar
+from pipeline.results import Scalar, atomic_path, write_text
 from pipeline.stages import spawn_pool
 from pipeline.stages.datagen import generate
 from pipeline.tracking.mlflow import MlflowRun
@@ -135,7 +135,7 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
                            "of the mean over seeds",
                "splits": splits, "terrain_ranges": card["terrain_ranges"], "rmse": table,
                "step_h_vs_type3": vs_type3}
-    (out_dir / "ablation.json").write_text(json.dumps(summary, indent=1))
+    write_text(out_dir / "ablation.json", json.dumps(summary, indent=1))
 
     metrics: dict[str, Scalar] = {"test_windows": len(rows), "horizon": horizon, "seeds": len(seeds),
                                   "test_episodes": splits["test"]["episodes"]}
@@ -149,7 +149,7 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
                     metrics[f"rmse_{c}_step{j + 1}_{suffix}_std"] = r["std"][j]
                 csv_rows.append({"method": suffix, "component": c, "step": j + 1, "rmse_mean": r["mean"][j],
                                  "rmse_std": r["std"][j], "ci90_low": r["ci90"][j][0], "ci90_high": r["ci90"][j][1]})
-    with (out_dir / "rmse_per_step.csv").open("w", newline="") as f:
+    with atomic_path(out_dir / "rmse_per_step.csv") as tmp, tmp.open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(csv_rows[0]))
         writer.writeheader()
         writer.writerows(csv_rows)

@@ -12,7 +12,7 @@ from rich.console import Console
 from rich.table import Table
 
 from pipeline.errors import ConfigError
-from pipeline.results import Scalar
+from pipeline.results import Scalar, write_text
 from pipeline.tracking.mlflow import MlflowRun
 
 BENCHMARKS: dict[str, str] = {
@@ -40,6 +40,5 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     for quantity, value, unit in rows:
         table.add_row(quantity, f"{value:.4g}" if isinstance(value, float) else str(value), unit)
     Console().print(table)
-    (out_dir / "table.txt").write_text(
-        "\n".join(f"{q}\t{v}\t{u}" for q, v, u in rows) + "\n")
+    write_text(out_dir / "table.txt", "\n".join(f"{q}\t{v}\t{u}" for q, v, u in rows) + "\n")
     return {"bench": name, **metrics}

@@ -24,7 +24,7 @@ from pipeline.errors import InputError
 from pipeline.kinematics import dataset as ds
 from pipeline.kinematics.dataset import Dataset
 from pipeline.progress import Progress
-from pipeline.results import Scalar
+from pipeline.results import Scalar, write_text
 from pipeline.sim.episode import Episode, Observation
 from pipeline.sim.loop import drive
 from pipeline.sim.specs import TerrainSpec
@@ -120,7 +120,7 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
         bar.close(f"{data.card['episodes']} episodes")
     wall = time.perf_counter() - t0
     path = ds.save(data, out_dir / "dataset.npz")
-    (out_dir / "dataset_card.json").write_text(json.dumps(data.card, indent=2, sort_keys=True) + "\n")
+    write_text(out_dir / "dataset_card.json", json.dumps(data.card, indent=2, sort_keys=True) + "\n")
     store = ds.DataSpec.from_config(cfg).store_path
     store.parent.mkdir(parents=True, exist_ok=True)
     ds.save(data, store)

@@ -22,7 +22,7 @@ from omegaconf import DictConfig
 
 from pipeline.metrics.indicators import indicator_signals
 from pipeline.metrics.penalties import physical_terms
-from pipeline.results import Scalar
+from pipeline.results import Scalar, write_text
 from pipeline.sim.terrain import Terrain
 from pipeline.stages.episode import run_episode
 from pipeline.tracking.mlflow import MlflowRun
@@ -92,7 +92,7 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     result = run_episode(cfg, out_dir, run, cfg.generalize.course)
     metrics, log, terrain = result.metrics, result.log, result.terrain
     rows = per_height(log, terrain, float(cfg.generalize.margin_m), dict(cfg.compare.scales))
-    (out_dir / "per_height.json").write_text(json.dumps(rows, indent=1, allow_nan=False))
+    write_text(out_dir / "per_height.json", json.dumps(rows, indent=1, allow_nan=False))
     updates = [u.as_dict() for u in getattr(result.controller, "updates", [])]  # the language-guided λ, if any
     figure(log, terrain, rows, updates, out_dir / "generalize.png",
            f"{cfg.controller.name} on the multi-height course (no retraining, initial λ as for every terrain)")

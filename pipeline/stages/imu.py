@@ -13,7 +13,7 @@ from omegaconf import DictConfig
 from pipeline.imu.analysis import analyse, summary_metrics
 from pipeline.imu.readers import load
 from pipeline.imu.views import log_signals, plot_residual_and_speed, rerun_views
-from pipeline.results import Scalar
+from pipeline.results import Scalar, atomic_path
 from pipeline.tracking.mlflow import MlflowRun
 from pipeline.tracking.rerun import recording
 
@@ -28,7 +28,7 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     figure = plot_residual_and_speed(imu, result, out_dir / "imu_residual_speed.png",
                                      float(opts.impact.threshold_g), float(opts.smoothing_window_s))
     run.log_artifact(figure, "figures")
-    with (out_dir / "impacts.csv").open("w", newline="") as f:
+    with atomic_path(out_dir / "impacts.csv") as tmp, tmp.open("w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["start_s", "end_s", "peak_abs_residual_g"])
         w.writerows(result.impacts)

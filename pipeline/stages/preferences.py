@@ -21,7 +21,7 @@ from pipeline.adapt.cache import LlmCache
 from pipeline.errors import InputError
 from pipeline.metrics.comparison import CONTRASTS, preference_contrasts
 from pipeline.metrics.penalties import INDICATORS, finite_or_none
-from pipeline.results import Scalar, atomic_path, job_overrides, llm_keys, sweep_rows
+from pipeline.results import Scalar, job_overrides, llm_keys, sweep_rows, write_text
 from pipeline.stages.compare import compare_config
 from pipeline.tracking.mlflow import MlflowRun
 
@@ -78,8 +78,7 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
            "interval": f"90 % percentile bootstrap over (terrain, repeat) pairs, terrains as strata "
                        f"({compare['bootstrap']['resamples']} resamples)", "answerers": contrasts,
            "episodes": episodes}
-    with atomic_path(out_dir / "preferences.json") as tmp:
-        tmp.write_text(json.dumps(doc, indent=1, sort_keys=True, allow_nan=False) + "\n")
+    write_text(out_dir / "preferences.json", json.dumps(doc, indent=1, sort_keys=True, allow_nan=False) + "\n")
     run.log_artifact(out_dir / "preferences.json")
     metrics: dict[str, Scalar] = {"episodes": len(runs), "records_exported": exported}
     for answerer, c in contrasts.items():

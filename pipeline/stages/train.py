@@ -19,7 +19,7 @@ from pipeline.kinematics.model import export
 from pipeline.kinematics.training import NetworkSpec, train
 from pipeline.kinematics.weights import ModelStore
 from pipeline.progress import Progress
-from pipeline.results import Scalar, replace_dir
+from pipeline.results import Scalar, replace_dir, write_text
 from pipeline.tracking.mlflow import MlflowRun
 
 
@@ -42,7 +42,7 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     files = export(model, result["meta"], out_dir / "model")
     store = ModelStore.from_config(cfg)
     card = {**result["meta"], **result["summary"], "model_hash": store.hash}
-    (out_dir / "model" / "card.json").write_text(json.dumps(card, indent=2, sort_keys=True) + "\n")
+    write_text(out_dir / "model" / "card.json", json.dumps(card, indent=2, sort_keys=True) + "\n")
     replace_dir(out_dir / "model", store.directory)  # swapped in whole: a reader never sees half a model
     for f in [*files, out_dir / "model" / "card.json"]:
         run.log_artifact(f, "model")

@@ -25,7 +25,7 @@ from pipeline import derived_seed
 from pipeline.baselines.ppo import LoadedPolicy, PolicyStore, PpoSpec, RandomPolicy, evaluate, train
 from pipeline.control.geometric import GeometricController
 from pipeline.progress import Progress
-from pipeline.results import Scalar
+from pipeline.results import Scalar, write_text
 from pipeline.sim.episode import Observation
 from pipeline.sim.gym_env import PolicyInterface
 from pipeline.sim.specs import GymEnvSpec
@@ -107,7 +107,7 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
     curve = result.pop("curve")
     rows = evaluation(cfg)
     summary = summarise(rows)
-    (out_dir / "evaluation.json").write_text(json.dumps({"summary": summary, "episodes": rows}, indent=1))
+    write_text(out_dir / "evaluation.json", json.dumps({"summary": summary, "episodes": rows}, indent=1))
     run.log_artifact(out_dir / "evaluation.json")
     if curve:
         baselines = {p: summary["training"][p] for p in ("random", "geometric")}

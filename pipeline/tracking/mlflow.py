@@ -22,7 +22,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from pipeline import timing
 from pipeline.errors import InputError, first_line, redact
-from pipeline.results import Scalar
+from pipeline.results import Scalar, write_text
 from pipeline.tracking.content import content_hash
 
 log = logging.getLogger(__name__)
@@ -349,8 +349,7 @@ def start_parent_run(spec: TrackingSpec, sweep: JobRecord, sweep_dir: Path) -> s
     tags = _run_tags(sweep.name, {"kind": "multirun", "hydra.sweep_dir": str(sweep_dir), **sweep.tags})
     run = client.create_run(exp_id, tags=tags, run_name=sweep.name)
     MlflowRun(client, exp_id, run.info.run_id).log_params(sweep.params)
-    sweep_dir.mkdir(parents=True, exist_ok=True)
-    (sweep_dir / PARENT_RUN_FILE).write_text(run.info.run_id)
+    write_text(sweep_dir / PARENT_RUN_FILE, run.info.run_id)  # a worker reads a whole id or none
     log.info("MLflow parent run %s (%s)", run.info.run_id, spec.uri)
     return run.info.run_id
 
