@@ -85,13 +85,11 @@ def test_closed_loop_records_then_replays_offline_identically(tmp_path, trained_
     """On the block (flat, ascend, descend, flat), the terrain the small test model was trained on. On
     stairs_down that model predicts a nose-dive off the last step dearer than stopping: a converged
     SQP stops there on 6 of 6 seeds, three iterations a cycle on 4, two on none (with the model that
-    `make run` trains, every bench seed and comparison repeat descends). The small model also stalls at
-    the block's face when eq. 14's ramp starts below v_ref (the trained one does not: every comparison
-    run reaches the goal), so the ramp's floor is v_ref here."""
-    cache_dir, floor = tmp_path / "cache", "controller.v0=0.3"
-    first, updates = _adaptive_run(tmp_path / "a", trained_weights, cache_dir, mlflow_db, "terrain=block", floor,
+    `make run` trains, every bench seed and comparison repeat descends)."""
+    cache_dir = tmp_path / "cache"
+    first, updates = _adaptive_run(tmp_path / "a", trained_weights, cache_dir, mlflow_db, "terrain=block",
                                    "llm.cache.mode=record")
-    second, replayed = _adaptive_run(tmp_path / "b", trained_weights, cache_dir, mlflow_db, "terrain=block", floor,
+    second, replayed = _adaptive_run(tmp_path / "b", trained_weights, cache_dir, mlflow_db, "terrain=block",
                                      "llm.cache.mode=replay", env=offline_env())
     assert first["success"] and first["adapt_instructions"] >= 2 and first["adapt_applied"] >= 2
     assert any(u["after"] != u["before"] for u in updates)  # guidance changed λ
@@ -177,7 +175,7 @@ def test_the_choices_task_drives_the_closed_loop(tmp_path, trained_weights, mlfl
     """llm.task=choices with the rule table: the climb's answer is a word per group, and code sets λ from it
     (level raised: W_pitch 20, through the rate cap and eq. 19's smoothing)."""
     metrics, updates = _adaptive_run(tmp_path / "c", trained_weights, tmp_path / "cache", mlflow_db, "terrain=block",
-                                     "controller.v0=0.3", "llm.task=choices", "llm.cache.mode=record")
+                                     "llm.task=choices", "llm.cache.mode=record")
     assert metrics["adapt_applied"] >= 2 and all(u["error"] is None and not u["dropped"] for u in updates)
     climb = next(u for u in updates if u["terrain"]["class"] == "ascend")
     assert '"level": "raise"' in climb["response"] and '"flippers": "raise"' in climb["response"]

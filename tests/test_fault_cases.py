@@ -32,7 +32,7 @@ def _stalled_run(tmp_path: Path, name: str, weights: Path, cache: Path, mlflow_d
     env = {"PYTHONPATH": os.pathsep.join(filter(None, [str(STALL), os.environ.get("PYTHONPATH", "")])),
            "STALL_EVERY": "7", "STALL_MS": "80"} if stall else None
     out = tmp_path / name
-    proc = run_cli("stage=control", "controller=nmpc_adaptive", "terrain=block", "controller.v0=0.3",
+    proc = run_cli("stage=control", "controller=nmpc_adaptive", "terrain=block",
                    "sim.timeout_s=12", f"model.weights={weights}", f"llm.cache.dir={cache}", *extra,
                    mlflow_uri=mlflow_db, out_dir=out, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]

@@ -102,8 +102,8 @@ def test_moving_the_checkout_or_changing_workers_keeps_the_hash(digest) -> None:
 def test_the_papers_learned_model_keeps_its_hash_and_each_flipper_mode_has_its_own() -> None:
     """The hybrid flipper modes (``model.flippers``) came after the committed models: ``learned`` must
     hash as before (its servo limits are the robot's, hashed there), each other mode apart."""
-    learned = model_hash(config())
-    before = config()
+    learned = model_hash(config("model.flippers=learned"))
+    before = config("model.flippers=learned")
     OmegaConf.set_struct(before, False)
     del before.model["flippers"], before.model["flipper_limits"]  # the model config as it was
     assert learned == model_hash(before)

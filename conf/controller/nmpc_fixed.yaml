@@ -7,7 +7,9 @@ name: nmpc_fixed
 kind: nmpc_fixed  # which controller make_controller builds (name: the method's label)
 tracked_groups: [model]   # the config groups it reads, logged as MLflow params with the stage's
 horizon: 12                 # H
-params:                     # λ: every entry is a run-time solver parameter (Table III)
+params:                     # λ: every entry is a run-time solver parameter (Table III); the paper's defaults
+                            # (Sec. V-A) but v_max, chosen with v0 and model.flippers on tuning seeds 200–209
+                            # against the geometric controller (+experiment=nmpc_tuning; reports/tuning/)
   W_fwd: 3.0
   W_z: 0.5
   W_pitch: 15.0
@@ -24,8 +26,9 @@ params:                     # λ: every entry is a run-time solver parameter (Ta
   alpha_sm: 0.8
   v_ref: 0.30
   v_min: 0.0
-  v_max: 0.5
-v0: 0.12                    # the command before the first cycle (m/s)
+  v_max: 0.35              # the paper's 0.5 let the plan chase the x reference past v_ref at the edges
+v0: 0.30                    # the command before the first cycle and the floor of eq. 14's ramp (m/s); the
+                            # paper's 0.12 left the plan's first move too small to leave a step face
 flipper_du_max: 0.18        # the flipper channels' change per control step (rad/s): λ_0's Δu_max, not edited
 terminal_scale: 1.0         # W_e = terminal_scale · W
 plan_rate_limit: false      # true: the plan obeys the applied control's rate limit too, |u_j − u_{j−1}| ≤ Δu_max

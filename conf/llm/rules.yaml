@@ -12,9 +12,9 @@ exemplars: ${paths.root}/data/llm/exemplars.jsonl
 # 10 repeats paired with λ_0 on seeds apart from the comparison's; improvement of the physical aggregate,
 # 90 % interval): an edit stays when it keeps every run succeeding and its point estimate helps.
 rules:
-  - name: flat-efficient    # flat under the whole footprint: back to λ_0, the paper's defaults, for all the
+  - name: flat-efficient    # flat under the whole footprint: back to λ_0 (controller.params) for all the  
     terrain: [flat]         # climb and descent edit (the earlier v_ref 0.35 here sped the robot into obstacles)
-    edits: {v_ref: 0.30, v_max: 0.5, du_max: 0.18, W_pitch: 15.0, W_front: 5.0, W_rear: 5.0, Kp_front: 2.0,
+    edits: {v_ref: 0.30, v_max: 0.35, du_max: 0.18, W_pitch: 15.0, W_front: 5.0, W_rear: 5.0, Kp_front: 2.0,
             Kp_rear: 2.0}
   - name: climb-steady      # stairs_up: W_front/W_rear 8 +5.1 % [−0.8, +10.9], Kp 2.5 +3.2 % [−6.2, +12.3],
     terrain: [ascend]       # W_pitch 20 +0.9 % [−7.9, +8.9]; v_ref 0.25 dropped: 6 of 10 runs stall at a riser

@@ -2,9 +2,11 @@
 name: residual_mlp
 hidden: 128
 blocks: 3
-flippers: learned        # the flipper increments: learned (the paper's, all five from the network) | kinematic
+flippers: kinematic      # the flipper increments: learned (the paper's, all five from the network) | kinematic
                          # (commanded rate × Δt within the servo's limits; only x, z, θ_p learned) | residual
-                         # (that plus a learned correction); pipeline/kinematics/flippers.py
+                         # (that plus a learned correction); pipeline/kinematics/flippers.py. kinematic: chosen
+                         # with the fixed NMPC's speed on tuning seeds (reports/tuning/); the ablation's Types
+                         # are the paper's learned f_θ
 flipper_limits:          # the servo's limits those apply: the robot's
   rate: ${robot.limits.flipper_rate}
   angle: ${robot.limits.flipper_angle}

@@ -35,6 +35,9 @@ loss_search: ${paths.root}/reports/loss_search.csv
 # The one-at-a-time sensitivity behind conf/llm/rules.yaml: the sensitivity.json of each
 # `+experiment=sensitivity_<class>` multirun, committed by `make sensitivity` (not part of `make run`).
 sensitivity: ${paths.root}/reports/sensitivity
+# The tuning behind the fixed NMPC's configuration (controller.v0, λ_0's v_max, model.flippers): the
+# tuning.json of a `+experiment=nmpc_tuning` multirun on seeds 200–209, committed (not part of `make run`).
+tuning: ${paths.root}/reports/tuning/nmpc.json
 # "Regulators side by side": the adaptive NMPC's episodes under other regulators (llm config groups),
 # each from the newest `+experiment=regulators` multirun and `stage=generalize` run of that group, beside
 # the rule table's (the comparison's). The cache-hit latency beside theirs: `stage=bench bench=llm`'s

@@ -29,8 +29,8 @@ then a column of the ledger's overrides) it counts as failed, as on a real robot
 a safe stop.
 
 References (GenerateReference(M)): x from the ramped speed (eq. 14), starting at the measured
-speed v_0 = v_t — floored at the paper's initial command ``controller.v0`` (from a standstill the
-learned model's ramp asks for so little progress that the robot never starts) and clipped to
+speed v_0 = v_t — floored at the initial command ``controller.v0`` (from a standstill a lower
+floor's ramp asks for so little progress that the robot never starts) and clipped to
 [v_min, v_max] — and reaching v_ref at the last stage (from the last command instead, the reference
 ran ahead of a slipping robot and the commanded speed ratcheted past v_ref);
 z following the terrain under x_ref at the current clearance; pitch the terrain slope over the

@@ -195,6 +195,32 @@ def _reference_gap(s: Section, gap: dict) -> None:
            f"{ref}'s {front['reference']:.3f}.")
 
 
+TUNING_COMMAND = ("python -m pipeline +experiment=tuning_reference hydra/launcher=local_parallel; python -m pipeline "
+                  "+experiment=nmpc_tuning hydra/launcher=local_parallel model.flippers=learned,kinematic "
+                  "controller.params.v_max=0.3,0.35")
+
+
+def tuning(path: Path) -> Section:
+    """The tuning behind the fixed NMPC's configuration (``+experiment=nmpc_tuning``, committed JSON)."""
+    s = Section("The fixed NMPC's configuration, chosen on tuning seeds")
+    if not path.is_file():
+        return _missing(s, TUNING_COMMAND)
+    ranking = json.loads(path.read_text())
+    s.text("The fixed NMPC (and the adaptive NMPC's start) run with `controller.v0` = 0.30 m/s, λ_0's v_max = "
+           "0.35 m/s and `model.flippers=kinematic`, chosen against the geometric controller on repeats 200–209 of "
+           "the three terrains, seeds no other number here uses (`" + TUNING_COMMAND + "`). Geometric minus "
+           "configuration, physical aggregate, 90 % paired-bootstrap intervals; ≥ 0: not worse. Read success and "
+           "time to goal with it: a timed-out episode's maxima stay small, and the max-based aggregate rewards "
+           "driving slowly.")
+    terrains = sorted({t for r in ranking for t in r["by_terrain"]})
+    s.table(["configuration", "pairs", "all", *terrains, "success", "time to goal (s)", "geometric's (s)"],
+            [[f"`{r['configuration']}`", r["aggregate"]["pairs"], gap_cell(r["aggregate"]),
+              *(gap_cell(r["by_terrain"][t]) if t in r["by_terrain"] else "–" for t in terrains),
+              f"{r['success_rate']['method']:.2f}", fmt(r["time_to_goal_s"]["method"]),
+              fmt(r["time_to_goal_s"]["reference"])] for r in ranking])
+    return s
+
+
 def sensitivity(directory: Path) -> Section:
     """The one-at-a-time sensitivity behind the rule table (``make sensitivity``, committed JSON)."""
     s = Section("Sensitivity of the rule table's edits (the evidence behind conf/llm/rules.yaml)")

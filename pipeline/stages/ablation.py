@@ -4,8 +4,9 @@ Splits, by episode: *train* and *validation* are the dataset's (``data.validatio
 early-stops every model, and chose the loss weights, ``+experiment=loss_search``); *test* is a dataset of
 its own episodes (``ablation.test``: the same terrains and driver, another seed), generated here when
 the store lacks it and scored once. Every variant (Types 1–3, Type 3 without each term of
-``ablation.leave_one_out``, and the config's loss type with each flipper mode of ``ablation.flippers``:
-the learned f_θ composed with the servo's kinematics, ``model.flippers``) is trained with the config's
+``ablation.leave_one_out``, all the paper's learned f_θ whatever ``model.flippers`` says, and the config's
+loss type with each flipper mode of ``ablation.flippers``: the learned f_θ composed with the servo's
+kinematics) is trained with the config's
 ``model.loss`` for every seed, in
 ``ablation.workers`` processes of one torch thread each (so the numbers do not depend on the worker
 count). Per variant, component and step j: mean and std over seeds of the test-window RMSE, and a 90 %
@@ -62,12 +63,12 @@ def test_dataset(cfg: DictConfig) -> Dataset:
 
 def _fit(job: tuple) -> tuple[str, int, object, dict, np.ndarray]:
     """One variant × seed in a worker: (variant, seed, model, summary, squared test errors (W, H, 5)).
-    A variant is a loss type ("3", "3-over") and, after "+", the flippers' mode it trains with."""
+    A variant is a loss type ("3", "3-over") of the paper's learned f_θ and, after "+", the flippers' mode it
+    trains with instead."""
     network, train_data, val_data, test_data, rows, seed, variant = job
     torch.set_num_threads(1)
     loss_type, _, flippers = variant.partition("+")
-    model, result = train(replace(network, flippers=flippers or network.flippers), train_data, val_data, seed,
-                          loss_type)
+    model, result = train(replace(network, flippers=flippers or "learned"), train_data, val_data, seed, loss_type)
     pred, truth = rollout(test_data, rows, model.predict, float(test_data.card["control_dt"]))
     return variant, seed, model, result["summary"], (pred - truth) ** 2
 

@@ -149,7 +149,8 @@ def run(cfg: DictConfig, out_dir: Path, run: MlflowRun) -> dict[str, Scalar]:
                                                           span(ledger_numbers(rows, section="comparison")))
     generalize_row = next(iter(ledger_numbers(rows, section="generalization")), 0)  # the comparison regulator's
     ablation_section, ablation = report_sections.ablation(sources["ablation"], paper, Path(cfg.report.loss_search))
-    sections = [compare_section, report_sections.sensitivity(Path(cfg.report.sensitivity)),
+    sections = [compare_section, report_sections.tuning(Path(cfg.report.tuning)),
+                report_sections.sensitivity(Path(cfg.report.sensitivity)),
                 report_sections.sweep(found_sweeps, sources["compare"], ledger_numbers(rows, section="sweep"),
                                       regulator),
                 report_sections.generalization(sources["generalize"], paper, generalize_row, regulator,
