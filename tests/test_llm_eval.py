@@ -25,6 +25,7 @@ from tests.test_sim import config
 CFG = config("controller=nmpc_adaptive", "stage=bench", "bench=llm_eval")
 SPEC = AdaptationSpec.from_config(CFG)
 EVAL_SET, EXEMPLARS = REPO / "data" / "llm" / "eval_set.jsonl", REPO / "data" / "llm" / "exemplars.jsonl"
+TRAIN_CONTEXTS = REPO / "data" / "llm" / "train_contexts.json"
 LAMBDA_0 = NmpcParams.from_config(CFG.controller.params)
 
 
@@ -36,6 +37,20 @@ def test_default_is_lambda_0_and_every_choice_lies_inside_table_iii() -> None:
         for name, value in choices.edits(dict.fromkeys(GROUPS, option)).items():
             assert bounds[name][0] <= value <= bounds[name][1], (option, name)
     assert choices.edits(dict.fromkeys(GROUPS, "raise"))["du_max"] < LAMBDA_0.du_max  # raise smoothness: smoother
+
+
+def test_every_recorded_context_stands_at_lambda_0() -> None:
+    """The labelled set, the worked examples and the training contexts were recorded with λ_0 in force. A prompt
+    shows λ as choices relative to λ_0 ("now"), so contexts that carry another λ_0 would tell every question that
+    a group is already raised: when λ_0 changes they are restated with it (and the fine-tuning retrained)."""
+    contexts = [i.context for i in read_labelled(EVAL_SET)]
+    contexts += [w.context for w in read_labelled(EXEMPLARS, complete=True)]
+    contexts += [c for per_class in json.loads(TRAIN_CONTEXTS.read_text()).values() for c in per_class]
+    assert len(contexts) == 80 + 8 + 9
+    for context in contexts:
+        active = context["active_parameters"]
+        assert active == {n: getattr(LAMBDA_0, n) for n in active}, context
+        assert SPEC.choices.of_edits(active) == dict.fromkeys(GROUPS, "default")
 
 
 def test_every_rule_of_the_table_is_expressible_as_choices() -> None:

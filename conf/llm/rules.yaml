@@ -12,7 +12,7 @@ exemplars: ${paths.root}/data/llm/exemplars.jsonl
 # 10 repeats paired with λ_0 on seeds apart from the comparison's; improvement of the physical aggregate,
 # 90 % interval): an edit stays when it keeps every run succeeding and its point estimate helps.
 rules:
-  - name: flat-efficient    # flat under the whole footprint: back to λ_0 (controller.params) for all the  
+  - name: flat-efficient    # flat under the whole footprint: back to λ_0 (controller.params) for all the
     terrain: [flat]         # climb and descent edit (the earlier v_ref 0.35 here sped the robot into obstacles)
     edits: {v_ref: 0.30, v_max: 0.35, du_max: 0.18, W_pitch: 15.0, W_front: 5.0, W_rear: 5.0, Kp_front: 2.0,
             Kp_rear: 2.0}
