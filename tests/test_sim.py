@@ -1,6 +1,7 @@
 """The PyBullet world: terrains, sensing, determinism, IMU, tip-over, geometric baseline, Gymnasium env."""
 
 import json
+import math
 import re
 
 import numpy as np
@@ -64,6 +65,26 @@ def test_flat_drives_straight() -> None:
     lateral = np.abs(log["rates"][:, 6] - log["rates"][0, 6]).max()
     assert heading_drift < np.radians(2.0) and lateral < 0.05
     assert np.abs(log["state"][:, 2]).max() < np.radians(2.0)  # level
+
+
+def test_the_flipper_rules_visit_every_sample_within_reach_that_a_full_scan_finds() -> None:
+    """FlipperRules._past looks only at the samples near a pivot. Over random terrain and pivots, some exactly
+    on a sample or exactly a reach from one, it finds the samples, and φ bit for bit, that scanning all of
+    M_t gives."""
+    cfg = config()
+    rules = GeometricController.from_config(cfg.controller, cfg.robot, D_M).rules
+    xs = rules.offsets(32).tolist()
+    rng = np.random.default_rng(0)
+    pivots = [*rng.uniform(-1.0, 1.0, 300), *xs[10:-10], *(x - rules.reach for x in xs[10:-10]),
+              *(x + rules.reach for x in xs[10:-10])]
+    for x in pivots:
+        heights, z = rng.normal(0.0, 0.1, len(xs)).tolist(), float(rng.normal(0.0, 0.1))
+        for outwards in (1.0, -1.0):
+            full = [(math.atan2(h + rules.clearance - z, d), h) for xi, h in zip(xs, heights, strict=True)
+                    if 0.0 < (d := outwards * (xi - x)) <= rules.reach]
+            phi, within = rules._past(xs, heights, x, z, outwards)
+            assert full and within == [h for _, h in full], (x, outwards)
+            assert phi == max(p for p, _ in full)
 
 
 def test_same_seed_same_trajectory_bit_for_bit() -> None:

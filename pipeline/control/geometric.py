@@ -16,7 +16,8 @@ use them too); ``GeometricController`` tracks them by a P-law on the flipper rat
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -42,6 +43,7 @@ class FlipperRules:
     level_tolerance: float  # |θ_p| below this counts as level (rad)
     edge_tolerance: float   # height changes below this are flat (m)
     d_m: float
+    _offsets: dict[int, np.ndarray] = field(default_factory=dict, repr=False, compare=False)
 
     @classmethod
     def from_config(cls, rules: DictConfig, robot: DictConfig, d_m: float) -> FlipperRules:
@@ -52,33 +54,49 @@ class FlipperRules:
                    float(deg(rules.drop_deg)), float(deg(rules.flight_dip_deg)), float(deg(rules.pitch_max_deg)),
                    float(deg(rules.level_tolerance_deg)), float(rules.edge_tolerance), d_m)
 
-    def _pivots(self, state: np.ndarray) -> list[tuple[float, float]]:
+    def _pivots(self, state: np.ndarray) -> tuple[tuple[float, float], tuple[float, float]]:
         """(x offset from the COM, z) of the front and rear pivot axes."""
-        z, pitch = state[1], state[2]
-        c, s = np.cos(pitch), np.sin(pitch)
-        out = []
-        for sign in (1, -1):
-            out.append((sign * self.pivot_x * c + self.axle_below_com * s,
-                        z + sign * self.pivot_x * s - self.axle_below_com * c))
-        return out
+        z, pitch = float(state[1]), float(state[2])
+        c, s = math.cos(pitch), math.sin(pitch)
+        return ((self.pivot_x * c + self.axle_below_com * s, z + self.pivot_x * s - self.axle_below_com * c),
+                (-self.pivot_x * c + self.axle_below_com * s, z + -self.pivot_x * s - self.axle_below_com * c))
 
     def offsets(self, n_m: int) -> np.ndarray:
-        """Where the samples of M_t lie along the heading, relative to the COM: (−n_m … n_m)·d_m."""
-        return np.arange(-n_m, n_m + 1) * self.d_m
+        """Where the samples of M_t lie along the heading, relative to the COM: (−n_m … n_m)·d_m (read-only,
+        made once per n_m: every cycle asks for them)."""
+        if n_m not in self._offsets:
+            offsets = np.arange(-n_m, n_m + 1) * self.d_m
+            offsets.flags.writeable = False
+            self._offsets[n_m] = offsets
+        return self._offsets[n_m]
+
+    def _past(self, xs: list[float], heights: list[float], x: float, z: float, outwards: float
+              ) -> tuple[float, list[float]]:
+        """(φ, their heights) over the samples within ``reach`` past a pivot at (x, z), outwards (+1 ahead of it,
+        −1 behind): φ = max_i atan2(h_i + clearance − z, d_i), −inf where there are none. Only the indices
+        that can lie there are visited (a sample's spacing either side), in plain floats: every cycle asks."""
+        n_m = (len(xs) - 1) // 2
+        near, far = sorted((x, x + outwards * self.reach))
+        lo, hi = max(0, math.floor(near / self.d_m) + n_m - 1), min(len(xs), math.floor(far / self.d_m) + n_m + 2)
+        phi, within = -math.inf, []
+        for i in range(lo, hi):
+            d = outwards * (xs[i] - x)
+            if 0.0 < d <= self.reach:
+                phi = max(phi, math.atan2(heights[i] + self.clearance - z, d))
+                within.append(heights[i])
+        return phi, within
 
     def targets(self, obs: Observation) -> tuple[float, float]:
-        m, pitch = obs.height_sequence, obs.state[2]
+        m, pitch = obs.height_sequence, float(obs.state[2])
         offsets = self.offsets((len(m) - 1) // 2)
+        xs, heights = offsets.tolist(), m.tolist()
         (front_x, front_z), (rear_x, rear_z) = self._pivots(obs.state)
-        # both pivots at once (rows: front, rear): the distance of each sample past the pivot, outwards
-        d = np.array([[1.0], [-1.0]]) * (offsets - np.array([[front_x], [rear_x]]))
-        window = (d > 0) & (d <= self.reach)
-        elevation = np.arctan2(m + self.clearance - np.array([[front_z], [rear_z]]), d)
-        phis = np.where(window, elevation, -np.inf).max(axis=1).tolist()
-        ahead, ground = m[window[0]], np.interp(front_x, offsets, m)
-        drop_ahead = bool(ahead.min() < ground - self.edge_tolerance)
-        rise_ahead = bool(ahead.max() > ground + self.edge_tolerance)
-        theta_f, theta_r = phis[0] - pitch, phis[1] + pitch
+        phi_f, ahead = self._past(xs, heights, front_x, front_z, 1.0)
+        phi_r, _ = self._past(xs, heights, rear_x, rear_z, -1.0)
+        ground = float(np.interp(front_x, offsets, m))
+        drop_ahead = min(ahead) < ground - self.edge_tolerance
+        rise_ahead = max(ahead) > ground + self.edge_tolerance
+        theta_f, theta_r = phi_f - pitch, phi_r + pitch
         if drop_ahead and abs(pitch) < self.level_tolerance:
             theta_f = min(theta_f, -self.drop)
         if rise_ahead and pitch > self.level_tolerance:  # on a rising flight: keep the weight on the tracks
@@ -86,8 +104,7 @@ class FlipperRules:
         if pitch > self.pitch_max:
             theta_r = min(theta_r, -(pitch - self.pitch_max) * 2.0)
         lim = self.angle_limit
-        return min(max(float(theta_f), -lim), lim), min(max(float(theta_r), -lim), lim)
-
+        return min(max(theta_f, -lim), lim), min(max(theta_r, -lim), lim)
 
 
 @dataclass
