@@ -47,16 +47,18 @@ run: $(STAMP)
 
 # Re-run every row of the committed ledger offline in strict replay; exit 2 unless every metric is identical. Then the
 # labelled-set evaluation and the preference experiment, replayed over a fresh cache of the committed records only,
-# must give the committed reports/llm_eval.json and reports/preferences.json byte for byte.
+# must give the committed reports/llm_eval.json and reports/preferences.json byte for byte (llm.cache.records follows
+# llm.cache.dir unless named: the preference episodes' records are cache/llm/).
 verify: $(STAMP)
 	$(PY) -m pipeline stage=verify
 	rm -rf outputs/verify_llm
 	$(PY) -m pipeline stage=bench bench=llm_eval llm.cache.dir=outputs/verify_llm/cache hydra.run.dir=outputs/verify_llm/llm_eval
 	cmp outputs/verify_llm/llm_eval/llm_eval.json reports/llm_eval.json
 	$(PY) -m pipeline +experiment=preferences hydra/launcher=local_parallel llm.cache.dir=outputs/verify_llm/cache \
-	  hydra.sweep.dir=outputs/verify_llm/preferences/adaptive
+	  llm.cache.records=$(CURDIR)/cache/llm hydra.sweep.dir=outputs/verify_llm/preferences/adaptive
 	$(PY) -m pipeline +experiment=preferences hydra/launcher=local_parallel controller=nmpc_freeze_only llm=rules \
-	  llm.cache.dir=outputs/verify_llm/cache hydra.sweep.dir=outputs/verify_llm/preferences/freeze_only
+	  llm.cache.dir=outputs/verify_llm/cache llm.cache.records=$(CURDIR)/cache/llm \
+	  hydra.sweep.dir=outputs/verify_llm/preferences/freeze_only
 	$(PY) -m pipeline stage=preferences preferences.root=outputs/verify_llm/preferences hydra.run.dir=outputs/verify_llm/table
 	cmp outputs/verify_llm/table/preferences.json reports/preferences.json
 
