@@ -85,11 +85,13 @@ def test_closed_loop_records_then_replays_offline_identically(tmp_path, trained_
     """On the block (flat, ascend, descend, flat), the terrain the small test model was trained on. On
     stairs_down that model predicts a nose-dive off the last step dearer than stopping: a converged
     SQP stops there on 6 of 6 seeds, three iterations a cycle on 4, two on none (with the model that
-    `make run` trains, every bench seed and comparison repeat descends)."""
-    cache_dir = tmp_path / "cache"
-    first, updates = _adaptive_run(tmp_path / "a", trained_weights, cache_dir, mlflow_db, "terrain=block",
+    `make run` trains, every bench seed and comparison repeat descends). The small model also stalls at the
+    block's face under the tuned λ_0's v_max (0.35; the trained one reaches the goal in every comparison run),
+    so v_max is the paper's 0.5 here."""
+    cache_dir, v_max = tmp_path / "cache", "controller.params.v_max=0.5"
+    first, updates = _adaptive_run(tmp_path / "a", trained_weights, cache_dir, mlflow_db, "terrain=block", v_max,
                                    "llm.cache.mode=record")
-    second, replayed = _adaptive_run(tmp_path / "b", trained_weights, cache_dir, mlflow_db, "terrain=block",
+    second, replayed = _adaptive_run(tmp_path / "b", trained_weights, cache_dir, mlflow_db, "terrain=block", v_max,
                                      "llm.cache.mode=replay", env=offline_env())
     assert first["success"] and first["adapt_instructions"] >= 2 and first["adapt_applied"] >= 2
     assert any(u["after"] != u["before"] for u in updates)  # guidance changed λ
@@ -173,9 +175,9 @@ def test_the_freeze_holds_the_last_command_and_keeps_the_shifted_plan() -> None:
 
 def test_the_choices_task_drives_the_closed_loop(tmp_path, trained_weights, mlflow_db) -> None:
     """llm.task=choices with the rule table: the climb's answer is a word per group, and code sets λ from it
-    (level raised: W_pitch 20, through the rate cap and eq. 19's smoothing)."""
+    (level raised: W_pitch 20, through the rate cap and eq. 19's smoothing). v_max as in the test above."""
     metrics, updates = _adaptive_run(tmp_path / "c", trained_weights, tmp_path / "cache", mlflow_db, "terrain=block",
-                                     "llm.task=choices", "llm.cache.mode=record")
+                                     "controller.params.v_max=0.5", "llm.task=choices", "llm.cache.mode=record")
     assert metrics["adapt_applied"] >= 2 and all(u["error"] is None and not u["dropped"] for u in updates)
     climb = next(u for u in updates if u["terrain"]["class"] == "ascend")
     assert '"level": "raise"' in climb["response"] and '"flippers": "raise"' in climb["response"]

@@ -143,7 +143,7 @@ def test_training_reduces_the_loss_and_is_seeded(small_dataset, tmp_path) -> Non
     _, data, _ = small_dataset
     tr, te = data.train_validation()
     mcfg = NetworkSpec.from_config(config("model.train.max_epochs=120", "model.train.patience=1000",
-                                          "model.train.lr=1e-3").model)
+                                          "model.train.lr=1e-3", "model.flippers=learned").model)  # the formula's
     m1, r1 = train(mcfg, tr, te, seed=5, loss_type=3)
     m2, r2 = train(mcfg, tr, te, seed=5, loss_type=3)
     assert r1["history"][-1]["train_total"] < 0.5 * r1["history"][0]["train_total"]

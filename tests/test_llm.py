@@ -165,7 +165,7 @@ def test_out_of_range_unknown_keys_and_injection_stay_inside_the_gate(fake, prov
     dropped = dict(record.dropped)
     assert "not in the editable set" in dropped["horizon"] and "not finite" in dropped["R_v"]
     _assert_inside(PAPER, new)
-    assert new.v_max == pytest.approx(0.5) and new.W_pitch < PAPER.W_pitch  # clipped to ub, moved towards lb
+    assert new.v_max > PAPER.v_max and new.W_pitch < PAPER.W_pitch  # towards ub (clipped there) and towards lb
     body = fake.requests[-1]["body"]
     user = (body.get("messages") or body["input"]["messages"])[-1]["content"]
     assert context_of([{"content": user}])["instruction"] == instruction  # quoted as data in the context

@@ -48,7 +48,7 @@ def test_tracks_the_speed_reference_within_every_bound() -> None:
 
 
 def test_the_ramp_starts_at_the_measured_speed_and_du_max_limits_the_speed_alone() -> None:
-    """Eq. 14's v_0 is the measured speed (floored at the paper's initial command); Table III's Δu_max
+    """Eq. 14's v_0 is the measured speed (floored at ``controller.v0``); Table III's Δu_max
     rate-limits the speed channel, the flippers keep their own limit."""
     from dataclasses import replace
 
@@ -57,7 +57,7 @@ def test_the_ramp_starts_at_the_measured_speed_and_du_max_limits_the_speed_alone
     with Episode.from_config(cfg, build_terrain(TerrainSpec.from_config(cfg.terrain), D_M), 0) as ep:
         obs = ep.reset()
     dt, v_ref, H = mpc.dt, mpc.params.v_ref, mpc.H
-    for measured, start in ((0.42, 0.42), (0.0, cfg.controller.v0)):
+    for measured, start in ((0.33, 0.33), (0.0, cfg.controller.v0)):
         rates = obs.rates.copy()
         rates[0] = measured
         s_ref, _ = mpc.references(replace(obs, rates=rates))
@@ -68,7 +68,8 @@ def test_the_ramp_starts_at_the_measured_speed_and_du_max_limits_the_speed_alone
 
 
 def test_a_lambda_change_takes_effect_without_a_rebuild() -> None:
-    cfg = config("controller=nmpc_fixed", "terrain=flat")
+    """The ramp's floor below the edited v_ref: the tuned floor (0.30) holds a lower v_ref's ramp at min(v0, v_max)."""
+    cfg = config("controller=nmpc_fixed", "terrain=flat", "controller.v0=0.12")
     mpc = NeuralMpc(NmpcSpec.from_config(cfg), analytic_model(32, 4, 0.1))
     built = (mpc.problem, mpc.iteration)
     run_closed_loop(cfg, mpc, steps=30)

@@ -28,7 +28,8 @@ params:                     # λ: every entry is a run-time solver parameter (Ta
   v_min: 0.0
   v_max: 0.35              # the paper's 0.5 let the plan chase the x reference past v_ref at the edges
 v0: 0.30                    # the command before the first cycle and the floor of eq. 14's ramp (m/s); the
-                            # paper's 0.12 left the plan's first move too small to leave a step face
+                            # paper's 0.12 left the plan's first move too small to leave a step face; as a floor
+                            # it also holds an edited v_ref below it at min(v0, v_max)
 flipper_du_max: 0.18        # the flipper channels' change per control step (rad/s): λ_0's Δu_max, not edited
 terminal_scale: 1.0         # W_e = terminal_scale · W
 plan_rate_limit: false      # true: the plan obeys the applied control's rate limit too, |u_j − u_{j−1}| ≤ Δu_max
