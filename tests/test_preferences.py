@@ -80,7 +80,8 @@ def test_the_experiment_runs_both_preferences_and_the_stage_reads_and_commits_th
                                                                                    mlflow_db) -> None:
     """+experiment=preferences at one pair (the rule table in the choices task, block, repeat 0), then
     stage=preferences: the contrast of that pair and the answers it used, exported as records; each episode
-    a ledger row that re-runs it (the choices task and the preference among its overrides)."""
+    a ledger row that re-runs it (the choices task and the preference among its overrides). v_max is the paper's:
+    the small test model stalls at the block's face under the tuned 0.35 (test_adaptive.py)."""
     import json
 
     from pipeline.stages.preferences import preference_jobs
@@ -90,7 +91,7 @@ def test_the_experiment_runs_both_preferences_and_the_stage_reads_and_commits_th
     common = (f"llm.cache.dir={tmp_path / 'cache'}", f"llm.cache.records={tmp_path / 'records'}",
               f"preferences.root={tmp_path / 'sweep'}")
     proc = run_cli("+experiment=preferences", "llm=rules", "terrain=block", "repeat=0", "llm.cache.mode=record",
-                   f"model.weights={trained_weights}", "controller.v0=0.3", *common, mlflow_uri=mlflow_db)
+                   f"model.weights={trained_weights}", "controller.params.v_max=0.5", *common, mlflow_uri=mlflow_db)
     assert proc.returncode == 0, proc.stderr[-3000:]
     jobs = sorted((tmp_path / "sweep" / "nmpc_adaptive").glob("[0-9]"))
     instructions = [json.loads((job / "adaptation.jsonl").read_text().splitlines()[0])["instruction"] for job in jobs]
